@@ -1,0 +1,38 @@
+# Two commands on a fresh machine: `make test` and `make demo`.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+TORCH   := torch==2.13.0
+export SDL_VIDEODRIVER ?= dummy
+export SDL_AUDIODRIVER ?= dummy
+export PYGAME_HIDE_SUPPORT_PROMPT ?= 1
+
+.PHONY: setup test test-all demo lint bench clean
+
+setup: $(STAMP)
+
+# torch first: the CPU wheel on disk satisfies the project's torch range, so nothing big downloads.
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q $(TORCH)
+	$(BIN)/python -m pip install -q -e '.[dev,mujoco]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not expensive"
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+demo: $(STAMP)
+	$(BIN)/vidimit learn recordings/flapper --out runs/demo --seed 0 --force-new
+	$(BIN)/vidimit evaluate runs/demo --episodes 20 --seed 1000
+
+clean:
+	rm -rf $(VENV) runs

@@ -1,0 +1,184 @@
+"""The run folder and atomic writes.
+
+Everything vidimit writes goes through these helpers so that an interrupted run (Ctrl-C, a crash,
+a full disk) never leaves a half-written file where a good one stood: each file is written to a
+temporary name in the same folder, flushed, and renamed over the target (rename is atomic on POSIX).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import tempfile
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vidimit.errors import InputError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; on success rename it over `path`, on failure remove it.
+
+    For writers that insist on a file name (cv2.VideoWriter, rerun). `suffix` keeps the extension
+    some writers need to pick a format (defaults to the target's suffix).
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{target.name}.", suffix=(target.suffix if suffix is None else suffix), dir=target.parent
+    )
+    os.close(fd)
+    tmp_path = Path(tmp)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes 0600; the result should look like any other file
+    try:
+        yield tmp_path
+        os.replace(tmp_path, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write `data` to `path` atomically (fsync'd temp file, then rename)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+
+
+def atomic_save_npz(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
+    """np.savez_compressed, atomically."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def atomic_torch_save(path: str | os.PathLike[str], obj: Any) -> None:
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_npz(path: str | os.PathLike[str], required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Load an .npz into a dict, with a clear error for a missing, corrupt or incomplete file."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile.BadZipFile, ValueError, OSError, EOFError ...
+        raise InputError(f"{p}: not a readable .npz file ({type(e).__name__}: {e})") from None
+    missing = [k for k in required if k not in out]
+    if missing:
+        raise InputError(f"{p}: missing array(s) {', '.join(missing)} (has {', '.join(sorted(out))})")
+    return out
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def check_output_dir(path: str | os.PathLike[str], force: bool = False) -> Path:
+    """Make sure `path` can be written to: create it, or refuse a non-empty one without `force`."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out} exists and is not a folder; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise InputError(f"{out} is not empty; choose another --out or pass --force")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".vidimit-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(f"{out} is not writable ({e.strerror}); choose another --out") from None
+    return out
+
+
+class MetricsLog:
+    """Append-only `metrics.jsonl`: one JSON object per line, `{"metric": "stage/name", "step": n, "value": x}`.
+
+    Appends are flushed line by line, so a Ctrl-C loses at most the line being written; readers skip
+    a torn last line.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - lives as long as the run
+
+    def log(self, metric: str, value: float, step: int, **extra: Any) -> None:
+        if "/" not in metric:
+            raise ValueError(f"metric names are 'stage/metric', got {metric!r}")
+        row = {"metric": metric, "step": int(step), "value": float(value), "time": round(time.time(), 3)}
+        row.update(extra)
+        self._f.write(json.dumps(row, default=_json_default) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> MetricsLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_metrics(path: str | os.PathLike[str]) -> dict[str, list[tuple[int, float]]]:
+    """Read `metrics.jsonl` back as {metric: [(step, value), ...]}, skipping a torn last line."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    p = Path(path)
+    if not p.is_file():
+        return out
+    for line in p.read_text(encoding="utf-8").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        out.setdefault(row["metric"], []).append((int(row["step"]), float(row["value"])))
+    return out
+
+
+def parse_kv(pairs: list[str] | None) -> Mapping[str, Any]:
+    """Parse `K=V` flags; V is read as a Python literal where it is one (False, 3, 0.5, 'x'), else a string."""
+    import ast
+
+    out: dict[str, Any] = {}
+    for item in pairs or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip() or not key.strip().isidentifier():
+            raise InputError(f"bad K=V argument {item!r}: expected NAME=VALUE, e.g. render_fps=30")
+        try:
+            value: Any = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            value = raw
+        out[key.strip()] = value
+    return out
