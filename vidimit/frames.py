@@ -1,0 +1,62 @@
+"""The ONE preprocessing between a raw RGB frame and the policy: grayscale, 80x80, stack of 4 (the paper).
+
+Video frames and env frames both go through `preprocess`, so a policy trained on expert videos sees
+env frames exactly as it saw the videos. Changing anything here changes what every policy sees:
+bump `PREPROCESS_VERSION` so checkpoints made with the old one are refused.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+FRAME_SIZE = 80
+STACK = 4
+PREPROCESS_VERSION = 1
+
+
+def preprocess(frame_rgb: np.ndarray) -> np.ndarray:
+    """[H, W, 3] uint8 RGB -> [80, 80] uint8 grayscale (area-averaged, which also damps codec noise)."""
+    import cv2
+
+    if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
+        raise ValueError(f"expected an RGB uint8 frame [H, W, 3], got {frame_rgb.shape} {frame_rgb.dtype}")
+    gray = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2GRAY)
+    return cv2.resize(gray, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
+
+
+def stack_frames(gray80: np.ndarray) -> np.ndarray:
+    """[T, 80, 80] preprocessed frames of one episode -> [T, 4, 80, 80] stacks, oldest first.
+
+    Stack t holds frames t-3..t; before the episode's start the first frame is repeated, exactly as
+    `FrameStacker` does at `reset`, so the policy's first decisions see the same input in both worlds.
+    """
+    if gray80.ndim != 3:
+        raise ValueError(f"expected [T, 80, 80], got {gray80.shape}")
+    T = len(gray80)
+    idx = np.arange(T)[:, None] + np.arange(-STACK + 1, 1)[None, :]
+    return gray80[np.clip(idx, 0, None)]
+
+
+class FrameStacker:
+    """Online twin of `stack_frames` for an env: `reset(frame)` then `push(frame)` each step."""
+
+    def __init__(self) -> None:
+        self._frames: deque[np.ndarray] = deque(maxlen=STACK)
+
+    def reset(self, frame_rgb: np.ndarray) -> np.ndarray:
+        g = preprocess(frame_rgb)
+        self._frames.clear()
+        self._frames.extend([g] * STACK)
+        return self.stack()
+
+    def push(self, frame_rgb: np.ndarray) -> np.ndarray:
+        if not self._frames:
+            return self.reset(frame_rgb)
+        self._frames.append(preprocess(frame_rgb))
+        return self.stack()
+
+    def stack(self) -> np.ndarray:
+        """[4, 80, 80] uint8, oldest first."""
+        return np.stack(self._frames, axis=0)
