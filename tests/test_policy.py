@@ -1,0 +1,170 @@
+"""vidimit.policy: class weights, calibration, the stack/action timing, learning, determinism, checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vidimit.errors import InputError
+from vidimit.frames import PREPROCESS_VERSION, stack_frames
+from vidimit.policy import (
+    CnnPolicy,
+    PolicyConfig,
+    TrainedPolicy,
+    _Samples,
+    balanced_accuracy,
+    calibrate_bias,
+    class_weights,
+    load_policy,
+    save_policy,
+    train_policy,
+)
+
+TINY = PolicyConfig(channels=(4, 8, 8), hidden=16, dropout=0.0, epochs=3, batch_size=32, shift_px=1,
+                    brightness=0.05, evals_per_epoch=1)
+
+
+def _square_task(n_videos: int = 3, T: int = 120, seed: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Action t is 1 exactly when frame t (the newest in stack t) shows a bright square; ~20% ones."""
+    rng = np.random.default_rng(seed)
+    frames, actions = [], []
+    for _ in range(n_videos):
+        f = rng.integers(20, 60, size=(T + 1, 80, 80), dtype=np.uint8)
+        a = (rng.random(T) < 0.2).astype(np.int64)
+        for t in np.nonzero(a)[0]:
+            y, x = rng.integers(10, 50, size=2)
+            f[t, y:y + 20, x:x + 20] = 230
+        frames.append(f)
+        actions.append(a)
+    return frames, actions
+
+
+def test_class_weights_known_answer() -> None:
+    w = class_weights(np.array([0, 0, 0, 1]), 2)
+    np.testing.assert_allclose(w, [4 / (2 * 3), 4 / (2 * 1)], rtol=1e-6)
+    # each present class then carries the same total weight
+    assert w[0] * 3 == pytest.approx(w[1] * 1)
+    # an absent class gets 0, the two present ones share the balance
+    np.testing.assert_allclose(class_weights(np.array([0, 2, 2, 2]), 3), [2.0, 0.0, 4 / 6], rtol=1e-6)
+    # power 0 = unweighted
+    np.testing.assert_allclose(class_weights(np.array([0, 0, 0, 1]), 2, power=0.0), [1.0, 1.0])
+
+
+def test_balanced_accuracy_known_answer() -> None:
+    labels = np.array([0, 0, 0, 0, 1, 1])
+    pred = np.array([0, 0, 0, 1, 1, 0])
+    assert balanced_accuracy(pred, labels, 2) == pytest.approx((3 / 4 + 1 / 2) / 2)
+
+
+def test_calibrate_bias_matches_target_rate() -> None:
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(1000, 2)).astype(np.float32)
+    b = calibrate_bias(logits, np.array([0.9, 0.1]))
+    assert np.mean((logits + b).argmax(1) == 1) == pytest.approx(0.1, abs=1e-3)
+    logits3 = rng.normal(size=(2000, 3)).astype(np.float32)
+    b3 = calibrate_bias(logits3, np.array([0.7, 0.2, 0.1]))
+    rates = np.bincount((logits3 + b3).argmax(1), minlength=3) / 2000
+    np.testing.assert_allclose(rates, [0.7, 0.2, 0.1], atol=0.01)
+
+
+def test_stack_t_ends_at_frame_t_and_pairs_with_action_t() -> None:
+    # frame t has value t: the stack for action t must be frames t-3..t, the first frame repeated before 0
+    T = 10
+    frames = np.repeat(np.arange(T + 1, dtype=np.uint8)[:, None, None], 80, 1).repeat(80, 2)
+    actions = np.arange(T) % 2
+    valid = np.ones(T, bool)
+    valid[5] = False
+    s = _Samples([frames], [actions], [valid], 2)
+    stacks = s.stacks(np.arange(len(s.labels)))[:, :, 0, 0]
+    kept = [t for t in range(T) if t != 5]
+    np.testing.assert_array_equal(stacks[:, -1], kept)
+    np.testing.assert_array_equal(stacks[0], [0, 0, 0, 0])
+    np.testing.assert_array_equal(stacks[3], [0, 1, 2, 3])
+    np.testing.assert_array_equal(s.labels, actions[kept])
+    # the same stacks as vidimit.frames.stack_frames, which the env side mirrors with FrameStacker
+    np.testing.assert_array_equal(s.stacks(np.arange(len(kept))), stack_frames(frames)[kept])
+
+
+def test_train_policy_learns_separable_task() -> None:
+    frames, actions = _square_task()
+    pol = train_policy(frames, actions, None, 2, PolicyConfig(**{**TINY.__dict__, "epochs": 10}), seed=0)
+    f_test, a_test = _square_task(n_videos=1, seed=7)
+    pred = pol.act_batch(stack_frames(f_test[0])[: len(a_test[0])])
+    assert balanced_accuracy(pred, a_test[0], 2) > 0.95
+    assert pol.stats is not None and pol.stats.n_val > 0
+    # calibration: the predicted flap rate on the training frames matches the labels'
+    assert pol.stats.predicted_rates[1] == pytest.approx(pol.stats.label_rates[1], abs=0.01)
+    # act() on one stack agrees with the batch call
+    assert pol.act(stack_frames(f_test[0])[3]) == pred[3]
+
+
+def test_train_policy_deterministic() -> None:
+    frames, actions = _square_task(n_videos=2, T=60)
+    cfg = TINY.__class__(**{**TINY.__dict__, "epochs": 1})
+    a = train_policy(frames, actions, None, 2, cfg, seed=3)
+    b = train_policy(frames, actions, None, 2, cfg, seed=3)
+    x = stack_frames(frames[0])[:60]
+    np.testing.assert_array_equal(a.logits(x), b.logits(x))
+    c = train_policy(frames, actions, None, 2, cfg, seed=4)
+    assert not np.array_equal(a.logits(x), c.logits(x))
+
+
+def test_bad_training_input() -> None:
+    frames, actions = _square_task(n_videos=1, T=20)
+    with pytest.raises(ValueError, match="frames"):
+        train_policy([frames[0][:5]], actions, None, 2, TINY, seed=0)
+    with pytest.raises(ValueError, match="actions"):
+        train_policy(frames, [actions[0] + 2], None, 2, TINY, seed=0)
+
+
+def test_save_load_round_trip(tmp_path) -> None:
+    torch.manual_seed(0)
+    pol = TrainedPolicy(CnnPolicy(3, channels=(4, 8, 8), hidden=16), np.array([0.0, -0.5, 0.25]),
+                        PolicyConfig(channels=(4, 8, 8), hidden=16))
+    path = tmp_path / "policy.pt"
+    save_policy(path, pol, {"env_id": "vidimit/Flapper-v0", "env_kwargs": {"a": 1}})
+    loaded, meta = load_policy(path)
+    assert meta["env_id"] == "vidimit/Flapper-v0" and meta["env_kwargs"] == {"a": 1}
+    assert meta["preprocess_version"] == PREPROCESS_VERSION
+    x = np.random.default_rng(0).integers(0, 255, size=(5, 4, 80, 80), dtype=np.uint8)
+    np.testing.assert_allclose(loaded.logits(x), pol.logits(x), rtol=1e-6)
+    np.testing.assert_array_equal(loaded.bias, pol.bias)
+    assert loaded.cfg == pol.cfg
+    assert [p.name for p in tmp_path.iterdir()] == ["policy.pt"]  # no temporary file left behind
+
+
+def test_load_bad_checkpoints(tmp_path) -> None:
+    with pytest.raises(InputError, match="no such"):
+        load_policy(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="not a readable"):
+        load_policy(bad)
+    # a truncated real checkpoint
+    pol = TrainedPolicy(CnnPolicy(2, channels=(4, 8, 8), hidden=16), cfg=PolicyConfig(channels=(4, 8, 8), hidden=16))
+    good = tmp_path / "good.pt"
+    save_policy(good, pol, {})
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(InputError):
+        load_policy(cut)
+    # another torch file that is not a policy
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(InputError, match="not a vidimit policy"):
+        load_policy(other)
+    # made with another preprocessing version
+    ckpt = torch.load(good, weights_only=True)
+    ckpt["preprocess_version"] = PREPROCESS_VERSION + 1
+    old = tmp_path / "old.pt"
+    torch.save(ckpt, old)
+    with pytest.raises(InputError, match="preprocessing version"):
+        load_policy(old)
+    # weights that do not fit the stored architecture
+    ckpt = torch.load(good, weights_only=True)
+    ckpt["config"]["hidden"] = 32
+    wrong = tmp_path / "wrong.pt"
+    torch.save(ckpt, wrong)
+    with pytest.raises(InputError, match="incompatible"):
+        load_policy(wrong)

@@ -1,0 +1,301 @@
+"""Headless rollouts of a trained policy -> episode statistics.
+
+The policy sees what it saw in the videos: the env's *rendered* RGB frame (`env.render()`, never the
+observation, which for many envs is a state vector), through `vidimit.frames.FrameStacker`. Frame t is
+rendered before action t is chosen, exactly the timing of the videos (see `vidimit.types`).
+
+Each episode runs in a FRESH env seeded `seed + i`: some envs keep render state (an animation phase, a
+scrolling background) across `reset`, and a fresh env makes episode i independent of the episodes before it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vidimit.errors import InputError
+
+DEFAULT_ENV_ID = "vidimit/Flapper-v0"
+DEFAULT_MAX_STEPS = 1000  # used only when the env has no time limit of its own
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Per-episode outcomes of `evaluate`.
+
+    returns: [N] float64, the sum of the env's rewards per episode
+    lengths: [N] int64, steps per episode
+    scores:  [N] float64, info["score"] at each episode's end, or None where the env reports no score
+    action_counts: [K] int64, how often each action was taken over all steps
+    """
+
+    env_id: str
+    env_kwargs: dict[str, Any]
+    seed: int
+    returns: np.ndarray
+    lengths: np.ndarray
+    scores: np.ndarray | None
+    action_counts: np.ndarray
+    truncated: np.ndarray  # [N] bool: ended by a time limit (or max_steps), not by failure
+    seconds: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def episodes(self) -> int:
+        return len(self.returns)
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns)) if self.episodes else float("nan")
+
+    @property
+    def std_return(self) -> float:
+        return float(np.std(self.returns)) if self.episodes else float("nan")
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths)) if self.episodes else float("nan")
+
+    @property
+    def std_length(self) -> float:
+        return float(np.std(self.lengths)) if self.episodes else float("nan")
+
+    @property
+    def mean_score(self) -> float | None:
+        return None if self.scores is None else float(np.mean(self.scores))
+
+    @property
+    def std_score(self) -> float | None:
+        return None if self.scores is None else float(np.std(self.scores))
+
+    @property
+    def action_rates(self) -> list[float]:
+        total = int(self.action_counts.sum())
+        return [float(c) / total if total else 0.0 for c in self.action_counts]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "env_id": self.env_id,
+            "env_kwargs": dict(self.env_kwargs),
+            "seed": self.seed,
+            "episodes": self.episodes,
+            "mean_return": self.mean_return,
+            "std_return": self.std_return,
+            "mean_length": self.mean_length,
+            "std_length": self.std_length,
+            "mean_score": self.mean_score,
+            "std_score": self.std_score,
+            "action_rates": self.action_rates,
+            "returns": [float(r) for r in self.returns],
+            "lengths": [int(n) for n in self.lengths],
+            "scores": None if self.scores is None else [float(s) for s in self.scores],
+            "truncated": [bool(t) for t in self.truncated],
+            "seconds": round(self.seconds, 3),
+            **self.extra,
+        }
+
+
+class _NoViewer:
+    """Stand-in when vidimit.viewer is not there: every call is a no-op."""
+
+    def __getattr__(self, name: str) -> Any:
+        return lambda *args, **kwargs: None
+
+
+def default_viewer() -> Any:
+    try:
+        from vidimit.viewer import NullViewer
+    except ImportError:
+        return _NoViewer()
+    return NullViewer()
+
+
+def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> Any:
+    """`gymnasium.make(env_id, render_mode="rgb_array", **env_kwargs)` with one-line InputErrors.
+
+    `env_id` may be `module:Id` (gymnasium imports the module first). vidimit's own envs are registered
+    on import of vidimit.envs.
+    """
+    import gymnasium as gym
+
+    with contextlib.suppress(ImportError):
+        import vidimit.envs  # noqa: F401  (registers vidimit/Flapper-v0 and friends)
+    kwargs = dict(env_kwargs or {})
+    try:
+        env = gym.make(env_id, render_mode="rgb_array", **kwargs)
+    except gym.error.Error as e:
+        raise InputError(f"cannot make env {env_id!r}: {e}") from None
+    except ModuleNotFoundError as e:
+        raise InputError(f"cannot make env {env_id!r}: {e}") from None
+    except TypeError as e:
+        raise InputError(f"env {env_id!r} does not accept --env-kwargs {kwargs}: {e}") from None
+    except (ValueError, AttributeError) as e:
+        raise InputError(f"cannot make env {env_id!r} with {kwargs}: {e}") from None
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        env.close()
+        raise InputError(f"env {env_id!r} has action space {env.action_space}; vidimit's policy needs Discrete")
+    return env
+
+
+def _render_rgb(env: Any, env_id: str) -> np.ndarray:
+    frame = env.render()
+    if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3:
+        got = type(frame).__name__ if not isinstance(frame, np.ndarray) else f"array {frame.shape}"
+        raise InputError(f"env {env_id!r} cannot render rgb_array frames (render() gave {got})")
+    return frame if frame.dtype == np.uint8 else np.clip(frame, 0, 255).astype(np.uint8)
+
+
+def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
+    """A TrainedPolicy, a checkpoint file or a run folder (RUN/policy.pt) -> (policy, meta).
+
+    For a run folder, meta falls back on RUN/config.json for env_id / env_kwargs.
+    """
+    from vidimit.policy import TrainedPolicy, load_policy
+
+    if isinstance(policy_or_path, TrainedPolicy):
+        return policy_or_path, {}
+    p = Path(policy_or_path)
+    run_dir = p if p.is_dir() else None
+    if run_dir is not None:
+        p = run_dir / "policy.pt"
+        if not p.is_file():
+            raise InputError(f"{run_dir}: no policy.pt in this run folder (did `vidimit learn` finish a cycle?)")
+    policy, meta = load_policy(p)
+    cfg_path = (run_dir or p.parent) / "config.json"
+    if ("env_id" not in meta or "env_kwargs" not in meta) and cfg_path.is_file():
+        try:
+            cfg = json.loads(cfg_path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as e:
+            raise InputError(f"{cfg_path}: not readable JSON ({e})") from None
+        if isinstance(cfg, dict):
+            meta.setdefault("env_id", cfg.get("env_id"))
+            meta.setdefault("env_kwargs", cfg.get("env_kwargs") or {})
+    return policy, meta
+
+
+def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None,
+             episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
+             viewer: Any = None, progress: bool = True) -> EvalResult:
+    """Play `episodes` episodes, each in a fresh env seeded `seed + i`; the policy acts greedily.
+
+    env_id / env_kwargs default to the checkpoint's meta (or the run's config.json), then to the flapper.
+    `max_steps` caps an episode (on top of the env's own time limit); without either, 1000 steps.
+    `video_path` writes every episode's rendered frames, one after another, to one video file.
+    """
+    from tqdm import tqdm
+
+    from vidimit.frames import FrameStacker
+
+    if episodes < 1:
+        raise InputError(f"--episodes must be >= 1, got {episodes}")
+    if max_steps is not None and max_steps < 1:
+        raise InputError(f"--max-steps must be >= 1, got {max_steps}")
+    policy, meta = resolve_policy(policy_or_path)
+    if env_id is None:
+        env_id = meta.get("env_id") or DEFAULT_ENV_ID
+        if env_kwargs is None:
+            env_kwargs = meta.get("env_kwargs") or {}
+    env_kwargs = dict(env_kwargs or {})
+    viewer = viewer if viewer is not None else default_viewer()
+
+    returns, lengths, scores, truncs = [], [], [], []
+    has_score = True
+    counts = np.zeros(policy.n_actions, np.int64)
+    probe = make_env(env_id, env_kwargs)  # fail on a bad id / kwargs / action space before anything starts
+    n = int(probe.action_space.n)
+    probe.close()
+    if n != policy.n_actions:
+        raise InputError(f"env {env_id!r} has {n} actions, the policy was trained for {policy.n_actions}")
+    writer = None
+    t0 = time.perf_counter()
+    bar = tqdm(range(episodes), desc="evaluate", unit="ep", disable=not progress, leave=False)
+    try:
+        for i in bar:
+            env = make_env(env_id, env_kwargs)
+            try:
+                limit = max_steps
+                if limit is None:
+                    spec_limit = getattr(env.spec, "max_episode_steps", None) if env.spec else None
+                    limit = spec_limit or DEFAULT_MAX_STEPS
+                _, info = env.reset(seed=seed + i)
+                frame = _render_rgb(env, env_id)
+                stacker = FrameStacker()
+                stack = stacker.reset(frame)
+                if video_path is not None and writer is None:
+                    from vidimit.video import VideoWriter
+
+                    fps = float(env.metadata.get("render_fps") or 30)
+                    writer = VideoWriter(video_path, fps, (frame.shape[1], frame.shape[0]))
+                ret, steps, truncated = 0.0, 0, False
+                while True:
+                    if writer is not None:
+                        writer.write(frame)
+                    viewer.eval_frame(i, steps, frame)
+                    action = policy.act(stack)
+                    viewer.eval_action(i, steps, action)
+                    counts[action] += 1
+                    _, reward, term, trunc, info = env.step(action)
+                    ret += float(reward)
+                    steps += 1
+                    frame = _render_rgb(env, env_id)
+                    stack = stacker.push(frame)
+                    if term or trunc or steps >= limit:
+                        truncated = bool(trunc or (steps >= limit and not term))
+                        break
+                if writer is not None:
+                    writer.write(frame)  # the final frame, so the video shows how the episode ended
+            finally:
+                env.close()
+            returns.append(ret)
+            lengths.append(steps)
+            truncs.append(truncated)
+            if isinstance(info, dict) and "score" in info:
+                scores.append(float(info["score"]))
+            else:
+                has_score = False
+            viewer.eval_return(i, ret)
+            bar.set_postfix(ret=f"{ret:.1f}", len=steps)
+        if writer is not None:
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        bar.close()
+    return EvalResult(
+        env_id=env_id, env_kwargs=env_kwargs, seed=int(seed), returns=np.asarray(returns, np.float64),
+        lengths=np.asarray(lengths, np.int64), scores=np.asarray(scores, np.float64) if has_score else None,
+        action_counts=counts, truncated=np.asarray(truncs, bool), seconds=time.perf_counter() - t0,
+    )
+
+
+def format_result(res: EvalResult, title: str = "") -> str:
+    """A small table of the episode statistics (for the terminal)."""
+    def pm(m: float | None, s: float | None, fmt: str = "{:.2f}") -> str:
+        if m is None or (isinstance(m, float) and math.isnan(m)):
+            return "-"
+        return f"{fmt.format(m)} ± {fmt.format(s)}"
+
+    rows = [
+        ("env", f"{res.env_id} {res.env_kwargs or ''}".strip()),
+        ("episodes", f"{res.episodes} (seeds {res.seed}..{res.seed + res.episodes - 1})"),
+        ("return", pm(res.mean_return, res.std_return)
+         + f"  [min {res.returns.min():.2f}, max {res.returns.max():.2f}]"),
+        ("length", pm(res.mean_length, res.std_length, "{:.1f}") + f"  ({int(res.truncated.sum())} reached the limit)"),
+        ("score", pm(res.mean_score, res.std_score)),
+        ("action rates", ", ".join(f"{a}: {r:.3f}" for a, r in enumerate(res.action_rates))),
+        ("time", f"{res.seconds:.1f} s"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    lines = [title] if title else []
+    lines += [f"{k:<{w}}  {v}" for k, v in rows]
+    return "\n".join(lines)

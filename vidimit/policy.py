@@ -1,0 +1,422 @@
+"""The CNN policy and class-balanced behaviour cloning on (expert frame stacks, actions).
+
+The policy at step t sees the stack of preprocessed frames t-3..t (`vidimit.frames`) and is trained on
+action t (the timing convention in `vidimit.types`). The actions may be inferred (learn) or true (the
+BC baseline in `vidimit.baselines`): both go through the same `train_policy`, so the two can be compared.
+
+Why the training choices (each was measured by playing, see BENCHMARKS.md):
+- Flaps are rare (~10% of steps): an unweighted loss learns "never flap". Balanced class weights fix the
+  recall, but a balanced classifier over-predicts the rare class (it flaps about twice as often as the
+  expert). So after training, the decision is *calibrated*: a per-class bias on the logits is chosen so
+  that the policy's predicted action frequencies on the training frames match the label frequencies.
+  This uses only the training labels (no env, no reward, no truth).
+- 10 videos show few gap heights; small random vertical/horizontal shifts of the whole stack (the same
+  shift for its 4 frames, so motion is kept) and brightness jitter make the net rely on relative positions.
+- The checkpoint is chosen by balanced accuracy on held-out videos (early stopping).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from vidimit.errors import InputError
+from vidimit.frames import FRAME_SIZE, PREPROCESS_VERSION, STACK
+
+POLICY_FORMAT = "vidimit-policy"
+POLICY_FORMAT_VERSION = 1
+
+LogFn = Callable[[str, int, float], None]
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Behaviour-cloning settings. Defaults train on 10 videos x 1000 steps in about a minute on 2 CPU cores."""
+
+    channels: tuple[int, int, int] = (16, 32, 32)  # Nature-DQN shape (8x8/4, 4x4/2, 3x3/1), narrower
+    hidden: int = 256  # fully connected layer after the convolutions
+    dropout: float = 0.2  # before the output layer
+    epochs: int = 12  # passes over the training samples
+    batch_size: int = 64
+    lr: float = 1e-3  # Adam
+    weight_decay: float = 1e-5
+    label_smoothing: float = 0.0
+    class_balance: float = 1.0  # class weight = (N / (K n_c)) ** class_balance; 0 = unweighted, 1 = balanced
+    calibrate: bool = True  # bias the logits so predicted action frequencies match the labels' (training frames)
+    shift_px: int = 4  # max random shift (80x80 px) of a stack, vertically and horizontally; 0 = off
+    shift_y_px: int | None = None  # vertical max shift if different from shift_px
+    brightness: float = 0.1  # random contrast factor in [1-b, 1+b] and offset in [-b, b] * 255; 0 = off
+    val_fraction: float = 0.1  # fraction of videos held out for early stopping (at least one if >= 2 videos)
+    evals_per_epoch: int = 2  # held-out evaluations per epoch; the best one (balanced accuracy) is kept
+    refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
+    threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
+
+
+@dataclass(frozen=True)
+class TrainStats:
+    """What `train_policy` measured (for summaries and tests)."""
+
+    n_train: int
+    n_val: int
+    label_rates: tuple[float, ...]  # action frequencies of the training labels
+    class_weights: tuple[float, ...]
+    best_step: int
+    best_val_balanced_accuracy: float  # NaN without held-out data
+    train_balanced_accuracy: float  # after calibration, on un-augmented training samples
+    predicted_rates: tuple[float, ...]  # after calibration, on the training samples
+    bias: tuple[float, ...]
+    steps: int
+    seconds: float
+
+
+class CnnPolicy(nn.Module):
+    """[B, 4, 80, 80] uint8 frame stacks -> logits [B, n_actions]."""
+
+    def __init__(self, n_actions: int, channels: Sequence[int] = (16, 32, 32), hidden: int = 256,
+                 dropout: float = 0.0):
+        super().__init__()
+        c1, c2, c3 = (int(c) for c in channels)
+        self.n_actions = int(n_actions)
+        self.features = nn.Sequential(
+            nn.Conv2d(STACK, c1, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(c1, c2, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(c2, c3, 3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            n_flat = self.features(torch.zeros(1, STACK, FRAME_SIZE, FRAME_SIZE)).shape[1]
+        self.head = nn.Sequential(
+            nn.Linear(n_flat, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, self.n_actions)
+        )
+
+    def forward(self, stacks: torch.Tensor) -> torch.Tensor:
+        x = stacks.float() / 255.0 if stacks.dtype == torch.uint8 else stacks
+        return self.head(self.features(x))
+
+
+class TrainedPolicy:
+    """A trained `CnnPolicy` plus its calibrated logit bias: what evaluation and the CLI use."""
+
+    def __init__(self, model: CnnPolicy, bias: np.ndarray | None = None, cfg: PolicyConfig | None = None,
+                 stats: TrainStats | None = None):
+        self.model = model.eval()
+        self.n_actions = model.n_actions
+        self.bias = np.zeros(self.n_actions, np.float32) if bias is None else np.asarray(bias, np.float32)
+        self.cfg = cfg or PolicyConfig()
+        self.stats = stats
+        self._bias_t = torch.from_numpy(self.bias.copy())
+
+    @torch.no_grad()
+    def logits(self, stacks_u8: np.ndarray) -> np.ndarray:
+        """[B, 4, 80, 80] uint8 -> calibrated logits [B, n_actions] (float32)."""
+        x = torch.from_numpy(np.ascontiguousarray(stacks_u8))
+        return (self.model(x) + self._bias_t).numpy()
+
+    def probs(self, stacks_u8: np.ndarray) -> np.ndarray:
+        """Softmax over the calibrated logits, [B, n_actions]."""
+        z = self.logits(stacks_u8)
+        z = np.exp(z - z.max(axis=1, keepdims=True))
+        return z / z.sum(axis=1, keepdims=True)
+
+    def act_batch(self, stacks_u8: np.ndarray) -> np.ndarray:
+        return self.logits(stacks_u8).argmax(axis=1).astype(np.int64)
+
+    def act(self, stack_u8: np.ndarray, rng: np.random.Generator | None = None) -> int:
+        """[4, 80, 80] uint8 -> action: the most probable one, or a sample from the softmax when given `rng`."""
+        if stack_u8.shape != (STACK, FRAME_SIZE, FRAME_SIZE):
+            raise ValueError(f"expected a stack [{STACK}, {FRAME_SIZE}, {FRAME_SIZE}], got {stack_u8.shape}")
+        if rng is None:
+            return int(self.act_batch(stack_u8[None])[0])
+        p = self.probs(stack_u8[None])[0].astype(np.float64)
+        return int(rng.choice(self.n_actions, p=p / p.sum()))
+
+
+def class_weights(labels: np.ndarray, n_actions: int, power: float = 1.0) -> np.ndarray:
+    """Weights (N / (K n_c)) ** power for the K classes present; 0 for absent ones.
+
+    With power 1 each present class carries the same total weight in the loss, whatever its frequency.
+    """
+    counts = np.bincount(np.asarray(labels, np.int64), minlength=n_actions).astype(np.float64)
+    present = counts > 0
+    w = np.zeros(n_actions, np.float64)
+    w[present] = (counts.sum() / (present.sum() * counts[present])) ** power
+    return w.astype(np.float32)
+
+
+def balanced_accuracy(pred: np.ndarray, labels: np.ndarray, n_actions: int) -> float:
+    """Mean recall over the classes present in `labels` (NaN when empty)."""
+    recalls = [float(np.mean(pred[labels == c] == c)) for c in range(n_actions) if np.any(labels == c)]
+    return float(np.mean(recalls)) if recalls else float("nan")
+
+
+def calibrate_bias(logits: np.ndarray, target_rates: np.ndarray, iters: int = 200) -> np.ndarray:
+    """A bias b [K] such that argmax(logits + b) picks each class about as often as `target_rates` says.
+
+    Two classes: an exact quantile of the logit difference. More: a multiplicative fixed point.
+    Classes with target 0 keep bias 0 (the training labels never chose them).
+    """
+    N, K = logits.shape
+    target = np.asarray(target_rates, np.float64)
+    b = np.zeros(K, np.float64)
+    if N == 0:
+        return b.astype(np.float32)
+    if K == 2:
+        if target[1] <= 0 or target[1] >= 1:
+            return b.astype(np.float32)
+        d = np.sort((logits[:, 1] - logits[:, 0]).astype(np.float64))
+        k = round(float(target[1]) * N)  # pick 1 on the k largest differences
+        k = min(max(k, 1), N - 1)
+        thr = 0.5 * (d[N - k - 1] + d[N - k])  # between the (N-k)th and (N-k+1)th smallest
+        return np.array([0.0, -thr], np.float32)
+    for _ in range(iters):
+        pred = np.bincount((logits + b).argmax(axis=1), minlength=K) / N
+        step = np.log((target + 1e-3) / (pred + 1e-3))
+        if np.max(np.abs(pred - target)) < 0.5 / N:
+            break
+        b += 0.5 * step
+    return b.astype(np.float32)
+
+
+class _Samples:
+    """All training samples as indices into one concatenated frame array (no [N, 4, 80, 80] copy)."""
+
+    def __init__(self, frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
+                 valid: Sequence[np.ndarray] | None, n_actions: int):
+        if len(frames80) != len(actions) or len(frames80) == 0:
+            raise ValueError(f"need one action array per frame array, got {len(frames80)} and {len(actions)}")
+        if valid is not None and len(valid) != len(actions):
+            raise ValueError(f"need one valid mask per action array, got {len(valid)} and {len(actions)}")
+        frames, stack_idx, labels, video = [], [], [], []
+        offset = 0
+        for i, (f, a) in enumerate(zip(frames80, actions, strict=True)):
+            f = np.asarray(f)
+            a = np.asarray(a)
+            T = len(a)
+            if f.dtype != np.uint8 or f.shape[1:] != (FRAME_SIZE, FRAME_SIZE) or len(f) not in (T, T + 1):
+                raise ValueError(f"video {i}: frames {f.shape} {f.dtype} must be [T+1, {FRAME_SIZE}, {FRAME_SIZE}] "
+                                 f"uint8 for {T} actions")
+            if a.ndim != 1 or (T and (a.min() < 0 or a.max() >= n_actions)):
+                raise ValueError(f"video {i}: actions must be [T] ints in [0, {n_actions})")
+            keep = np.ones(T, bool) if valid is None else np.asarray(valid[i], bool)
+            if keep.shape != (T,):
+                raise ValueError(f"video {i}: valid {keep.shape} must be [{T}]")
+            t = np.nonzero(keep)[0]
+            # stack t = frames t-3..t, the first frame repeated before the start (as vidimit.frames does)
+            idx = np.clip(t[:, None] + np.arange(-STACK + 1, 1)[None, :], 0, None) + offset
+            frames.append(f[:T])
+            stack_idx.append(idx)
+            labels.append(a[t].astype(np.int64))
+            video.append(np.full(len(t), i, np.int64))
+            offset += T
+        self.frames = np.concatenate(frames) if offset else np.zeros((0, FRAME_SIZE, FRAME_SIZE), np.uint8)
+        self.stack_idx = np.concatenate(stack_idx)
+        self.labels = np.concatenate(labels)
+        self.video = np.concatenate(video)
+        self.n_videos = len(frames80)
+
+    def stacks(self, sel: np.ndarray) -> np.ndarray:
+        return self.frames[self.stack_idx[sel]]
+
+
+def _augment(x: np.ndarray, cfg: PolicyConfig, rng: np.random.Generator) -> torch.Tensor:
+    """Random shift (the same for the 4 frames of a stack) and brightness jitter; uint8 [B,4,80,80] -> float."""
+    B = len(x)
+    sx = int(cfg.shift_px)
+    sy = int(cfg.shift_px if cfg.shift_y_px is None else cfg.shift_y_px)
+    if sx > 0 or sy > 0:
+        padded = np.pad(x, ((0, 0), (0, 0), (sy, sy), (sx, sx)), mode="edge")
+        dy = rng.integers(0, 2 * sy + 1, size=B)
+        dx = rng.integers(0, 2 * sx + 1, size=B)
+        x = np.stack([padded[b, :, dy[b]:dy[b] + FRAME_SIZE, dx[b]:dx[b] + FRAME_SIZE] for b in range(B)])
+    out = torch.from_numpy(np.ascontiguousarray(x)).float() / 255.0
+    if cfg.brightness > 0:
+        scale = torch.from_numpy(rng.uniform(1 - cfg.brightness, 1 + cfg.brightness, (B, 1, 1, 1)).astype(np.float32))
+        shift = torch.from_numpy(rng.uniform(-cfg.brightness, cfg.brightness, (B, 1, 1, 1)).astype(np.float32))
+        out = (out * scale + shift).clamp_(0.0, 1.0)
+    return out
+
+
+@torch.no_grad()
+def _predict_logits(model: CnnPolicy, samples: _Samples, sel: np.ndarray, batch: int = 512) -> np.ndarray:
+    model.eval()
+    out = [model(torch.from_numpy(samples.stacks(sel[i:i + batch]))).numpy() for i in range(0, len(sel), batch)]
+    return np.concatenate(out) if out else np.zeros((0, model.n_actions), np.float32)
+
+
+def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_actions: int, cfg: PolicyConfig,
+         seed: int, weights: np.ndarray, log: LogFn | None, n_steps: int | None = None
+         ) -> tuple[CnnPolicy, int, float, int]:
+    """One training run. Returns (model at the best held-out evaluation, best step, best val bal. acc., steps)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights), label_smoothing=cfg.label_smoothing)
+    bs = int(cfg.batch_size)
+    steps_per_epoch = max(1, math.ceil(len(train_sel) / bs))
+    total = n_steps if n_steps is not None else steps_per_epoch * int(cfg.epochs)
+    eval_every = max(1, steps_per_epoch // max(1, int(cfg.evals_per_epoch)))
+    labels_t = torch.from_numpy(samples.labels)
+    best_state, best_step, best_acc = None, 0, -1.0
+    step = 0
+    order = np.zeros(0, np.int64)
+    pos = 0
+    while step < total:
+        if pos >= len(order):
+            order = rng.permutation(train_sel)
+            pos = 0
+        sel = order[pos:pos + bs]
+        pos += bs
+        model.train()
+        x = _augment(samples.stacks(sel), cfg, rng)
+        loss = loss_fn(model(x), labels_t[sel])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        if log is not None and (step % 20 == 0 or step == total):
+            log("policy/loss", step, loss.item())
+        if len(val_sel) and (step % eval_every == 0 or step == total):
+            pred = _predict_logits(model, samples, val_sel).argmax(axis=1)
+            acc = balanced_accuracy(pred, samples.labels[val_sel], n_actions)
+            if log is not None:
+                log("policy/balanced_accuracy", step, acc)
+            if acc >= best_acc:  # on a tie the later (longer trained) model
+                best_state, best_step, best_acc = copy.deepcopy(model.state_dict()), step, acc
+    if best_state is not None and n_steps is None:
+        model.load_state_dict(best_state)
+    else:
+        best_step = step
+    model.eval()
+    return model, best_step, (best_acc if best_acc >= 0 else float("nan")), step
+
+
+def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
+                 valid: Sequence[np.ndarray] | None, n_actions: int, cfg: PolicyConfig = PolicyConfig(),
+                 seed: int = 0, device: str = "cpu", log: LogFn | None = None) -> TrainedPolicy:
+    """Behaviour cloning on expert videos: frames80[i] [T+1, 80, 80] uint8, actions[i] [T] int64.
+
+    Samples where `valid[i]` is False (a gap-filled phi, an unsure inferred action) are left out.
+    Same seed and thread count -> the same policy. `device` is accepted for the CLI's sake; training runs on
+    the CPU unless it is "cuda" and CUDA exists.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    if n_actions < 2:
+        raise ValueError(f"n_actions must be >= 2, got {n_actions}")
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, min(int(cfg.threads), prev_threads)))
+    try:
+        samples = _Samples(frames80, actions, valid, n_actions)
+        if len(samples.labels) == 0:
+            raise ValueError("no valid training samples")
+        rng = np.random.default_rng(seed)
+        n_val_videos = 0
+        if cfg.val_fraction > 0 and samples.n_videos >= 2:
+            n_val_videos = min(samples.n_videos - 1, max(1, round(cfg.val_fraction * samples.n_videos)))
+        if n_val_videos:
+            val_videos = rng.permutation(samples.n_videos)[:n_val_videos]
+            is_val = np.isin(samples.video, val_videos)
+        elif cfg.val_fraction > 0 and len(samples.labels) >= 20:
+            # one video: hold out its last part (a contiguous block, so neighbours do not leak)
+            is_val = np.arange(len(samples.labels)) >= round((1 - cfg.val_fraction) * len(samples.labels))
+        else:
+            is_val = np.zeros(len(samples.labels), bool)
+        train_sel = np.nonzero(~is_val)[0]
+        val_sel = np.nonzero(is_val)[0]
+        weights = class_weights(samples.labels[train_sel], n_actions, cfg.class_balance)
+        model, best_step, best_acc, steps = _fit(samples, train_sel, val_sel, n_actions, cfg, seed, weights, log)
+        if cfg.refit_all and len(val_sel):
+            all_sel = np.arange(len(samples.labels))
+            weights = class_weights(samples.labels, n_actions, cfg.class_balance)
+            n_steps = max(1, round(best_step * len(all_sel) / max(1, len(train_sel))))
+            model, _, _, steps2 = _fit(samples, all_sel, np.zeros(0, np.int64), n_actions, cfg, seed + 1,
+                                       weights, log, n_steps=n_steps)
+            steps += steps2
+            train_sel = all_sel
+        label_rates = np.bincount(samples.labels[train_sel], minlength=n_actions) / len(train_sel)
+        logits = _predict_logits(model, samples, train_sel)
+        bias = calibrate_bias(logits, label_rates) if cfg.calibrate else np.zeros(n_actions, np.float32)
+        pred = (logits + bias).argmax(axis=1)
+        pred_rates = np.bincount(pred, minlength=n_actions) / len(train_sel)
+        train_acc = balanced_accuracy(pred, samples.labels[train_sel], n_actions)
+        if log is not None:
+            log("policy/train_balanced_accuracy", steps, train_acc)
+        stats = TrainStats(
+            n_train=len(train_sel), n_val=len(val_sel), label_rates=tuple(float(r) for r in label_rates),
+            class_weights=tuple(float(w) for w in weights), best_step=int(best_step),
+            best_val_balanced_accuracy=float(best_acc), train_balanced_accuracy=float(train_acc),
+            predicted_rates=tuple(float(r) for r in pred_rates), bias=tuple(float(b) for b in bias),
+            steps=int(steps), seconds=time.perf_counter() - t0,
+        )
+        return TrainedPolicy(model, bias, cfg, stats)
+    finally:
+        torch.set_num_threads(prev_threads)
+
+
+def _config_from_dict(d: dict[str, Any]) -> PolicyConfig:
+    names = {f.name for f in dataclasses.fields(PolicyConfig)}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
+    return PolicyConfig(**kw)
+
+
+def save_policy(path: str | Path, trained: TrainedPolicy, meta: dict[str, Any]) -> None:
+    """Write a checkpoint atomically. `meta` should hold env_id and env_kwargs (for `vidimit evaluate`)."""
+    from vidimit.runs import atomic_torch_save
+
+    m = dict(meta)
+    m.setdefault("preprocess_version", PREPROCESS_VERSION)
+    ckpt = {
+        "format": POLICY_FORMAT,
+        "format_version": POLICY_FORMAT_VERSION,
+        "preprocess_version": PREPROCESS_VERSION,
+        "n_actions": trained.n_actions,
+        "config": dataclasses.asdict(trained.cfg),
+        "bias": [float(b) for b in trained.bias],
+        "state_dict": trained.model.state_dict(),
+        "stats": dataclasses.asdict(trained.stats) if trained.stats is not None else None,
+        "meta": m,
+    }
+    atomic_torch_save(path, ckpt)
+
+
+def load_policy(path: str | Path) -> tuple[TrainedPolicy, dict[str, Any]]:
+    """Read a checkpoint written by `save_policy` -> (policy, meta). InputError if missing, corrupt or incompatible."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such policy checkpoint")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # pickle/zip errors, truncated files, EOFError ...
+        raise InputError(f"{p}: not a readable policy checkpoint ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != POLICY_FORMAT:
+        raise InputError(f"{p}: not a vidimit policy checkpoint")
+    if ckpt.get("format_version") != POLICY_FORMAT_VERSION:
+        raise InputError(f"{p}: policy format version {ckpt.get('format_version')} is not "
+                         f"{POLICY_FORMAT_VERSION}; retrain it with this vidimit")
+    if ckpt.get("preprocess_version") != PREPROCESS_VERSION:
+        raise InputError(f"{p}: made with preprocessing version {ckpt.get('preprocess_version')}, this vidimit "
+                         f"uses {PREPROCESS_VERSION}; retrain the policy")
+    try:
+        cfg = _config_from_dict(ckpt["config"])
+        n_actions = int(ckpt["n_actions"])
+        model = CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+        model.load_state_dict(ckpt["state_dict"])
+        bias = np.asarray(ckpt["bias"], np.float32)
+        if bias.shape != (n_actions,):
+            raise ValueError(f"bias shape {bias.shape}")
+        stats = TrainStats(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in ckpt["stats"].items()}) \
+            if ckpt.get("stats") else None
+    except Exception as e:
+        raise InputError(f"{p}: incompatible policy checkpoint ({type(e).__name__}: {e})") from None
+    return TrainedPolicy(model, bias, cfg, stats), dict(ckpt.get("meta") or {})
