@@ -1,0 +1,405 @@
+"""The rerun viewer: every entity lands in the .rrd with the rows we logged, modes fall back instead of hanging,
+`--rerun off` writes and imports nothing, and `vidimit inspect` reads recordings back."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vidimit.errors import InputError
+from vidimit.viewer import (
+    ENTITY_PATHS,
+    NullViewer,
+    ViewerConfig,
+    add_rerun_args,
+    make_viewer,
+    make_viewer_from_args,
+    parse_url,
+    port_open,
+    read_rrd_summary,
+)
+
+H, W = 512, 288
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def strict_rerun():
+    """Make rerun raise on a bad archetype argument instead of logging a warning and dropping the row."""
+    import rerun as rr
+
+    old = rr.strict_mode()
+    rr.set_strict_mode(True)
+    yield
+    rr.set_strict_mode(old)
+
+
+def _frame(seed: int) -> np.ndarray:
+    """A Flapper-like frame: sky, a ground band, a red square where the 'bird' is (RGB order matters)."""
+    f = np.zeros((H, W, 3), np.uint8)
+    f[:] = (110, 190, 230)
+    f[440:] = (200, 170, 90)
+    y = 100 + 7 * seed % 300
+    f[y:y + 24, 60:84] = (230, 30, 30)
+    return f
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env.update(extra)
+    return env
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _log_everything(v, n_videos=2, n_frames=12, n_steps=40, n_episodes=3, ep_len=9) -> dict[str, int]:
+    """Call every logging method with small data; return the temporal rows each entity must hold."""
+    misses = 0
+    for k in range(n_videos):
+        for t in range(n_frames):
+            v.video_frame(k, t, _frame(t))
+            found = t % 5 != 2
+            misses += not found
+            v.video_phi(k, t, (72.0, 110.0 + t) if found else None, "bird")
+            v.predictor_next_phi(k, t, (72.5, 111.0 + t), 1.5)
+            v.inference_action(k, t, t % 2, 0.25 + 0.01 * t, true_action=(t // 2) % 2)
+    for s in range(n_steps):
+        v.reward_estimated(s, np.exp(-s / 10))
+        v.explorer_frame(s, _frame(s))
+        v.explorer_td_loss(s, 1.0 / (1 + s))
+        if s % 10 == 9:
+            v.explorer_return(s, float(s))
+        v.dynamics_loss(s, 2.0 / (1 + s))
+        v.policy_loss(s, 0.7 - 0.01 * s)
+        v.policy_balanced_accuracy(s, 0.5 + 0.01 * s)
+    for ep in range(n_episodes):
+        for s in range(ep_len):
+            v.eval_frame(ep, s, _frame(s))
+            v.eval_action(ep, s, s % 2)
+        v.eval_return(ep, float(ep_len))
+    v.scalar("learn/iteration_s", 0, 1.25)
+    n_vid = n_videos * n_frames
+    every_x, every_e = v.cfg.explorer_frame_every, v.cfg.eval_frame_every
+    return {
+        "video/frame": n_vid, "video/phi": n_vid, "video/gap": n_vid, "predictor/next_phi": n_vid,
+        "predictor/error": n_vid, "inference/action": n_vid, "inference/confidence": n_vid,
+        "inference/true_action": n_vid, "inference/agreement": n_vid,
+        "reward/estimated": n_steps, "explorer/frame": -(-n_steps // every_x), "explorer/td_loss": n_steps,
+        "explorer/return": n_steps // 10, "dynamics/loss": n_steps, "policy/loss": n_steps,
+        "policy/balanced_accuracy": n_steps,
+        "eval/frame": n_episodes * -(-ep_len // every_e), "eval/action": n_episodes * ep_len,
+        "eval/return": n_episodes, "learn/iteration_s": 1, "_misses": misses,
+    }
+
+
+def test_save_holds_every_entity_with_the_rows_logged(tmp_path):
+    v = make_viewer("save", tmp_path, config=ViewerConfig(explorer_frame_every=4, eval_frame_every=2))
+    want = _log_everything(v)
+    v.close()
+    misses = want.pop("_misses")
+    s = read_rrd_summary(tmp_path / "run.rrd")
+    assert s.has_footer
+    assert set(ENTITY_PATHS) <= set(want)
+    for path, n in want.items():
+        assert s.rows(path) == n, (path, s.rows(path), n)
+    # a miss is a red box on video/gap and a cleared point on video/phi, never a stale detection
+    phi, gap = s.entities["/video/phi"].components, s.entities["/video/gap"].components
+    assert gap["Boxes2D:centers"] == misses and phi["Clear:is_recursive"] == misses
+    assert phi["Points2D:positions"] == want["video/phi"] - misses
+    # the two videos are laid end to end on the one `frame` axis; episodes likewise on `eval_step`
+    assert s.entities["/video/frame"].timelines["frame"] == (0, 23)
+    assert s.entities["/video/frame"].timelines["video"] == (0, 1)
+    assert s.entities["/eval/action"].timelines["eval_step"] == (0, 26)
+    assert s.entities["/eval/return"].timelines["episode"] == (0, 2)
+    assert s.entities["/eval/return"].timelines["eval_step"] == (8, 26)  # each at its episode's last step
+    assert s.entities["/reward/estimated"].timelines == {"step": (0, 39)}
+    # the blueprint built in code is stored beside the data
+    assert "expert video: detection (green), gap (red), prediction (orange)" in s.blueprint_views
+    assert {"training (timeline: step)", "policy balanced accuracy", "evaluation return"} <= set(s.blueprint_views)
+
+
+def test_frames_are_jpeg_rgb_and_small(tmp_path):
+    import cv2
+    from rerun.chunk import RrdReader
+
+    v = make_viewer("save", tmp_path)
+    frame = _frame(3)
+    v.video_frame(0, 0, frame)
+    v.close()
+    blobs = []
+    for c in RrdReader(tmp_path / "run.rrd").stream():
+        if c.entity_path == "/video/frame" and not c.is_static:
+            batch = c.to_record_batch()
+            blobs += batch.column("EncodedImage:blob").to_pylist()
+            assert batch.column("EncodedImage:media_type").to_pylist() == [["image/jpeg"]]
+    assert len(blobs) == 1
+    data = bytes(np.asarray(blobs[0][0], np.uint8))
+    assert len(data) < 30_000  # raw would be 442 kB
+    back = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert back.shape == frame.shape
+    assert np.abs(back.astype(int) - frame).mean() < 4
+    bird = back[100 + 21 + 4:100 + 21 + 20, 64:80].reshape(-1, 3).mean(0)
+    assert bird[0] > 180 and bird[2] < 80  # red stays red: no RGB/BGR swap
+
+
+def test_off_logs_nothing_writes_nothing_and_imports_no_rerun(tmp_path):
+    code = f"""
+import sys, numpy as np
+from vidimit.viewer import make_viewer, NullViewer
+v = make_viewer("off", {str(tmp_path)!r})
+assert isinstance(v, NullViewer) and not v.enabled
+f = np.zeros((8, 8, 3), np.uint8)
+for t in range(5):
+    v.video_frame(0, t, f); v.video_phi(0, t, (1, 2), "x"); v.predictor_next_phi(0, t, (1, 2), 0.1)
+    v.inference_action(0, t, 1, 0.5, 1); v.reward_estimated(t, 1.0); v.explorer_frame(t, f)
+    v.explorer_return(t, 1.0); v.explorer_td_loss(t, 1.0); v.dynamics_loss(t, 1.0); v.policy_loss(t, 1.0)
+    v.policy_balanced_accuracy(t, 1.0); v.eval_frame(0, t, f); v.eval_action(0, t, 1); v.scalar("a/b", t, 1.0)
+v.eval_return(0, 1.0); v.close()
+assert "rerun" not in sys.modules, "--rerun off imported rerun"
+print("ok")
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_null_viewer_is_free():
+    v, f = NullViewer(), np.zeros((H, W, 3), np.uint8)
+    t0 = time.perf_counter()
+    for t in range(10_000):
+        v.video_frame(0, t, f)
+        v.reward_estimated(t, 1.0)
+    assert (time.perf_counter() - t0) < 0.5  # ~0.2 us a call; a logging viewer is ~1000x that per frame
+
+
+def test_spawn_without_display_falls_back_to_save_without_hanging(tmp_path):
+    code = f"""
+from vidimit.viewer import make_viewer
+v = make_viewer("spawn", {str(tmp_path)!r})
+assert v.mode == "save", v.mode
+for s in range(25):
+    v.reward_estimated(s, 0.5)
+v.close()
+"""
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT,
+                       env=_env())
+    assert r.returncode == 0, r.stderr
+    assert time.monotonic() - t0 < 20  # rerun's own spawn would wait ~16 s and drop the data
+    warning = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(warning) == 1 and "no display" in warning[0] and "saving to" in warning[0]
+    assert read_rrd_summary(tmp_path / "run.rrd").rows("reward/estimated") == 25
+
+
+def test_connect_to_nothing_warns_and_saves_quickly(tmp_path, capfd):
+    url = f"rerun+http://127.0.0.1:{_closed_port()}/proxy"
+    t0 = time.monotonic()
+    v = make_viewer("connect", tmp_path, url)
+    assert time.monotonic() - t0 < 3  # probed, not the ~10 s gRPC connect timeout
+    assert v.mode == "save"
+    v.dynamics_loss(0, 1.0)
+    v.close()
+    err = capfd.readouterr().err
+    assert "no rerun viewer listening at" in err and url in err
+    assert read_rrd_summary(tmp_path / "run.rrd").rows("dynamics/loss") == 1
+
+
+def test_connect_without_run_folder_to_nothing_is_input_error():
+    with pytest.raises(InputError, match="no rerun viewer listening"):
+        make_viewer("connect", None, str(_closed_port()))
+
+
+def test_connect_streams_to_a_listening_server_and_still_saves(tmp_path):
+    from vidimit.viewer import rerun_executable
+
+    port = _closed_port()
+    server = subprocess.Popen([str(rerun_executable()), "--serve-grpc", "--port", str(port), "--bind", "127.0.0.1"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(RERUN_APP_ONLY="true"))
+    try:
+        deadline = time.monotonic() + 20
+        while not port_open("127.0.0.1", port, 0.2):
+            assert server.poll() is None and time.monotonic() < deadline, "rerun --serve-grpc did not start"
+            time.sleep(0.1)
+        v = make_viewer("connect", tmp_path, f"127.0.0.1:{port}")
+        assert v.mode == "connect" and v.url == f"rerun+http://127.0.0.1:{port}/proxy"
+        for s in range(10):
+            v.policy_loss(s, 1.0)
+        v.close()
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+    assert read_rrd_summary(tmp_path / "run.rrd").rows("policy/loss") == 10  # the tee kept the file
+
+
+def test_serve_hosts_a_web_viewer_on_localhost_and_saves(tmp_path, capfd):
+    v = make_viewer("serve", tmp_path)
+    try:
+        assert v.web_url.startswith("http://127.0.0.1:")
+        assert v.web_url in capfd.readouterr().err
+        html = urllib.request.urlopen(v.web_url, timeout=10).read()
+        assert b"<html" in html.lower()
+        v.eval_return(0, 3.0)
+    finally:
+        v.close()
+    assert read_rrd_summary(tmp_path / "run.rrd").rows("eval/return") == 1
+
+
+def test_unwritable_run_is_input_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(InputError, match=r"not writable|not a folder"):
+        make_viewer("save", blocker / "run")
+    with pytest.raises(InputError, match="not a folder"):
+        make_viewer("save", blocker)
+    with pytest.raises(InputError, match="needs a run folder"):
+        make_viewer("save", None)
+
+
+def test_bad_mode_url_and_config_are_input_errors():
+    with pytest.raises(InputError, match="unknown --rerun mode"):
+        make_viewer("bogus")
+    with pytest.raises(InputError, match="not a rerun gRPC address"):
+        parse_url("http://example.com:9876/proxy")
+    assert parse_url("9877")[0] == "rerun+http://127.0.0.1:9877/proxy"
+    assert parse_url("rerun+http://10.0.0.2:1234/proxy")[1:] == ("10.0.0.2", 1234)
+    with pytest.raises(InputError, match="explorer_frame_every"):
+        ViewerConfig(explorer_frame_every=0)
+
+
+def test_cli_flags_build_the_viewer(tmp_path):
+    p = argparse.ArgumentParser()
+    add_rerun_args(p)
+    assert p.parse_args([]).rerun == "save"
+    v = make_viewer_from_args(p.parse_args(["--rerun", "save", "--rerun-frame-every", "3"]), tmp_path)
+    assert v.cfg.explorer_frame_every == 3 and v.cfg.eval_frame_every == 3
+    v.close()
+    assert isinstance(make_viewer_from_args(p.parse_args(["--rerun", "off"]), tmp_path), NullViewer)
+    with pytest.raises(InputError, match="only applies to --rerun connect"):
+        make_viewer_from_args(p.parse_args(["--rerun-url", "9876"]), tmp_path)
+
+
+def test_two_viewers_in_one_process_do_not_collide(tmp_path):
+    a, b = make_viewer("save", tmp_path / "a"), make_viewer("save", tmp_path / "b")
+    for s in range(7):
+        a.dynamics_loss(s, 1.0)
+    for s in range(3):
+        b.dynamics_loss(s, 1.0)
+    a.close()
+    b.close()
+    sa, sb = read_rrd_summary(tmp_path / "a" / "run.rrd"), read_rrd_summary(tmp_path / "b" / "run.rrd")
+    assert (sa.rows("dynamics/loss"), sb.rows("dynamics/loss")) == (7, 3)
+    assert sa.recording_ids != sb.recording_ids
+
+
+def test_image_budget_stops_frames_but_not_scalars(tmp_path, capfd):
+    v = make_viewer("save", tmp_path, config=ViewerConfig(image_budget_mb=0.05))  # ~ a few frames
+    for t in range(30):
+        v.video_frame(0, t, _frame(t))
+        v.predictor_next_phi(0, t, (1.0, 2.0), 0.5)
+    v.close()
+    s = read_rrd_summary(tmp_path / "run.rrd")
+    assert 0 < s.rows("video/frame") < 30 and s.rows("predictor/error") == 30
+    assert capfd.readouterr().err.count("further frames are skipped") == 1
+
+
+def test_a_killed_run_keeps_what_was_flushed(tmp_path):
+    code = f"""
+import os, signal, time
+from vidimit.viewer import make_viewer
+v = make_viewer("save", {str(tmp_path)!r})
+for s in range(300):
+    v.reward_estimated(s, 0.1)
+v._rec.flush()
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == -signal.SIGKILL
+    s = read_rrd_summary(tmp_path / "run.rrd")
+    assert s.rows("reward/estimated") == 300 and not s.has_footer
+
+
+# ---- vidimit inspect -------------------------------------------------------------------------------------------
+
+
+def _vidimit(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "vidimit.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=_env())
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    v = make_viewer("save", d)
+    want = _log_everything(v)
+    v.close()
+    want.pop("_misses")
+    return d, want
+
+
+def test_inspect_summary_lists_entities_rows_and_ranges(run_dir):
+    d, want = run_dir
+    r = _vidimit("inspect", str(d), "--summary")
+    assert r.returncode == 0, r.stderr
+    rows = {ln.split()[0]: ln.split() for ln in r.stdout.splitlines() if ln.strip().startswith("/")}
+    for path, n in want.items():
+        assert int(rows[f"/{path}"][1]) == n, path
+    assert "frame 0..23" in " ".join(rows["/video/frame"]) and "blueprint: " in r.stdout
+    j = json.loads(_vidimit("inspect", str(d / "run.rrd"), "--summary", "--json").stdout)
+    assert j[0]["entities"]["/policy/loss"]["rows"] == want["policy/loss"]
+    assert j[0]["entities"]["/reward/estimated"]["timelines"] == {"step": [0, 39]}
+
+
+@pytest.mark.parametrize("content", [None, b"", b"not an rrd file at all", "cut"])
+def test_inspect_missing_or_corrupt_is_one_line_exit_2(tmp_path, run_dir, content):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    if content == "cut":
+        full = (run_dir[0] / "run.rrd").read_bytes()
+        (bad / "run.rrd").write_bytes(full[: len(full) // 3])
+    elif content is not None:
+        (bad / "run.rrd").write_bytes(content)
+    for args in (["--summary"], []):
+        r = _vidimit("inspect", str(bad), *args)
+        assert r.returncode == 2, (content, args, r.stdout, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_inspect_without_display_serves_the_web_viewer(run_dir):
+    d, _ = run_dir
+    proc = subprocess.Popen([sys.executable, "-m", "vidimit.cli", "inspect", str(d), "--port", str(_closed_port())],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=_env())
+    try:
+        line = proc.stdout.readline()
+        assert "serving" in line and "http://127.0.0.1:" in line, (line, proc.stderr.read() if proc.poll() else "")
+        url = line.split(" at ")[1].split()[0]
+        port = int(url.split(":")[2].split("/")[0])
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                html = urllib.request.urlopen(url, timeout=5).read()
+                break
+            except OSError:
+                assert proc.poll() is None and time.monotonic() < deadline, "web viewer never answered"
+                time.sleep(0.2)
+        assert b"<html" in html.lower()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+    assert proc.returncode == 0
+    time.sleep(0.3)
+    assert not port_open("127.0.0.1", port, 0.3)  # the server went down with inspect
