@@ -306,15 +306,25 @@ def test_two_viewers_in_one_process_do_not_collide(tmp_path):
     assert sa.recording_ids != sb.recording_ids
 
 
-def test_image_budget_stops_frames_but_not_scalars(tmp_path, capfd):
-    v = make_viewer("save", tmp_path, config=ViewerConfig(image_budget_mb=0.05))  # ~ a few frames
-    for t in range(30):
-        v.video_frame(0, t, _frame(t))
-        v.predictor_next_phi(0, t, (1.0, 2.0), 0.5)
+def test_image_budget_thins_frames_to_the_end_but_never_scalars(tmp_path, capfd):
+    from rerun.chunk import RrdReader
+
+    one = len(__import__("cv2").imencode(".jpg", _frame(0)[..., ::-1], [1, 75])[1])  # ~ one frame's JPEG bytes
+    share = 40 * one  # the explorer's 25% share holds about 40 frames
+    cfg = ViewerConfig(explorer_frame_every=1, image_budget_mb=4 * share / 1e6)
+    v = make_viewer("save", tmp_path, config=cfg)
+    for s in range(1000):
+        v.explorer_frame(s, _frame(s % 40))
+        v.explorer_td_loss(s, 0.5)
     v.close()
     s = read_rrd_summary(tmp_path / "run.rrd")
-    assert 0 < s.rows("video/frame") < 30 and s.rows("predictor/error") == 30
-    assert capfd.readouterr().err.count("further frames are skipped") == 1
+    assert s.rows("explorer/td_loss") == 1000
+    assert 20 < s.rows("explorer/frame") < 60  # thinned ...
+    assert s.entities["/explorer/frame"].timelines["step"][1] >= 300  # ... yet still coming late in the run
+    total = sum(sum(len(b[0]) for b in c.to_record_batch().column("EncodedImage:blob").to_pylist())
+                for c in RrdReader(tmp_path / "run.rrd").stream() if c.entity_path == "/explorer/frame")
+    assert total <= share * 1.1
+    assert capfd.readouterr().err.count("of frames logged, half its") == 1
 
 
 def test_a_killed_run_keeps_what_was_flushed(tmp_path):

@@ -99,8 +99,10 @@ class ViewerConfig:
     explorer_frame_every: log every k-th explorer frame (the explorer sees many more frames than the videos hold)
     eval_frame_every:     log evaluation step s's frame when s % k == 0
     jpeg_quality:         JPEG quality of every logged frame (75: small, artefacts hardly visible at 288x512)
-    image_budget_mb:      once this many MB of JPEG have been logged, further frames are skipped (one warning;
-                          scalars and overlays still go in), so no run can make an unbounded file
+    image_budget_mb:      total JPEG MB allowed, shared video 50% / explorer 25% / eval 25%. Each stream
+                          quarters its frame rate whenever it has used half of what is left of its share, so
+                          frames keep coming to the end of any run while the total stays under the budget
+                          (one warning line per stream when thinning starts; scalars and overlays are never thinned)
     """
 
     video_frame_every: int = 1
@@ -278,6 +280,30 @@ def _check_writable(run_dir: Path) -> None:
         raise InputError(f"{run_dir} is not writable ({e.strerror}); choose another --out or --rerun off") from None
 
 
+class _FrameBudget:
+    """Thinning for a stream of unknown length under a byte budget: each time the stream has used half of what is
+    left of its share, its stride is multiplied by 4. Phase k then spends budget/2^(k+1) bytes at stride 4^k, so
+    it covers twice as many steps as phase k-1: frames keep coming to the end of any run (density ~ 1/steps)
+    while an endless stream sums to at most `budget` (plus a frame)."""
+
+    def __init__(self, budget_bytes: float):
+        self.budget = budget_bytes
+        self.used = 0
+        self.thin = 1
+        self.warned = False
+        self._next = budget_bytes / 2
+
+    def add(self, n_bytes: int) -> bool:
+        """Count a logged frame; True when the frame rate was just halved."""
+        self.used += n_bytes
+        halved = False
+        while self.used > self._next and self._next < self.budget:
+            self.thin *= 4
+            self._next += (self.budget - self._next) / 2
+            halved = True
+        return halved
+
+
 def _as_pos(pos_px: Any) -> np.ndarray | None:
     """(x, y) as float32 [2], or None for a miss (None, NaN, wrong shape)."""
     if pos_px is None:
@@ -372,8 +398,9 @@ class RerunViewer(Viewer):
         self._episode_last: dict[int, int] = {}
         self._eval_end = 0
         self._explorer_calls = 0
-        self._image_bytes = 0
-        self._budget_warned = False
+        budget = float(self.cfg.image_budget_mb) * 1e6
+        self._streams = {VIDEO_FRAME: _FrameBudget(0.5 * budget), EXPLORER_FRAME: _FrameBudget(0.25 * budget),
+                         EVAL_FRAME: _FrameBudget(0.25 * budget)}
         self.n_logged: dict[str, int] = {}  # temporal rows per entity path, for tests and the closing line
 
         self._rec = rr.RecordingStream(APP_ID, send_properties=True)
@@ -516,10 +543,12 @@ class RerunViewer(Viewer):
     def _scalar(self, path: str, value: Any) -> None:
         self._log(path, self._rr.Scalars(_as_values(value)))
 
+    def _admit(self, path: str, index: int, every: int) -> bool:
+        """Log frame `index` of stream `path`? Its base stride times the budget's thinning factor."""
+        return int(index) % (every * self._streams[path].thin) == 0
+
     def _image(self, path: str, frame_rgb: np.ndarray) -> None:
         """JPEG with OpenCV (about 2.5x faster than rerun's PIL-based `Image.compress`)."""
-        if self._budget_warned:
-            return
         import cv2
 
         img = np.asarray(frame_rgb)
@@ -531,13 +560,13 @@ class RerunViewer(Viewer):
         if not ok:  # pragma: no cover - imencode of a valid uint8 array does not fail
             raise ValueError(f"{path}: JPEG encoding failed for a {img.shape} frame")
         data = buf.tobytes()
-        if self._image_bytes + len(data) > self.cfg.image_budget_mb * 1e6:
-            self._budget_warned = True
-            _warn(f"{self.cfg.image_budget_mb:g} MB of frames logged; further frames are skipped (scalars are "
-                  "still logged). Raise --rerun-frame-every to spread them over the run.")
-            return
-        self._image_bytes += len(data)
         self._log(path, self._rr.EncodedImage(contents=data, media_type="image/jpeg"))
+        stream = self._streams[path]
+        if stream.add(len(data)) and not stream.warned:
+            stream.warned = True
+            _warn(f"{path}: {stream.used / 1e6:.1f} MB of frames logged, half its {stream.budget / 1e6:.1f} MB "
+                  f"share; from now on 1 in {stream.thin} of the frames due, thinning further as the share fills "
+                  "(set --rerun-frame-every, or ViewerConfig.image_budget_mb, to change this)")
 
     # ---- the entity paths ----------------------------------------------------------------------------------
     def video_start(self, video_idx: int, n_frames: int, name: str = "") -> None:
@@ -550,7 +579,7 @@ class RerunViewer(Viewer):
             self._log("video/source", self._rr.TextLog(f"video {vi}: {name} ({int(n_frames)} frames)"))
 
     def video_frame(self, video_idx: int, frame: int, frame_rgb: np.ndarray) -> None:
-        if int(frame) % self.cfg.video_frame_every:
+        if not self._admit(VIDEO_FRAME, frame, self.cfg.video_frame_every):
             return
         self._frame_time(video_idx, frame)
         self._image(VIDEO_FRAME, frame_rgb)
@@ -586,7 +615,7 @@ class RerunViewer(Viewer):
     def explorer_frame(self, step: int, frame_rgb: np.ndarray) -> None:
         n = self._explorer_calls
         self._explorer_calls += 1
-        if n % self.cfg.explorer_frame_every:
+        if not self._admit(EXPLORER_FRAME, n, self.cfg.explorer_frame_every):
             return
         self._step_time(step)
         self._image(EXPLORER_FRAME, frame_rgb)
@@ -619,7 +648,7 @@ class RerunViewer(Viewer):
         self.scalar(POLICY_BALANCED_ACCURACY, step, acc)
 
     def eval_frame(self, episode: int, step: int, frame_rgb: np.ndarray) -> None:
-        if int(step) % self.cfg.eval_frame_every:
+        if not self._admit(EVAL_FRAME, step, self.cfg.eval_frame_every):
             self._eval_index(episode, step)  # still extends the episode's span on the axis
             return
         self._eval_time(episode, step)
