@@ -206,6 +206,36 @@ v.close()
     assert read_rrd_summary(tmp_path / "run.rrd").rows("reward/estimated") == 25
 
 
+def test_spawn_with_a_broken_display_falls_back_to_save(tmp_path):
+    code = f"""
+from vidimit.viewer import make_viewer
+v = make_viewer("spawn", {str(tmp_path)!r})
+assert v.mode == "save", v.mode
+v.dynamics_loss(0, 1.0)
+v.close()
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT,
+                       env=_env(DISPLAY=":97"))  # an X display nobody serves: the viewer exits at once
+    assert r.returncode == 0, r.stderr
+    assert "did not start" in r.stderr and "saving to" in r.stderr
+    assert read_rrd_summary(tmp_path / "run.rrd").rows("dynamics/loss") == 1
+
+
+def test_frame_strides_do_not_compound_with_a_caller_that_already_thins(tmp_path):
+    v = make_viewer("save", tmp_path, config=ViewerConfig(explorer_frame_every=10, eval_frame_every=3))
+    for s in range(0, 1000, 50):  # the explorer logs one frame per 50 steps itself: keep them all
+        v.explorer_frame(s, _frame(s))
+    for s in range(100):  # per step: one per 10 steps
+        v.explorer_frame(1000 + s, _frame(s))
+    for ep in range(2):
+        for s in range(7):
+            v.eval_frame(ep, s, _frame(s))  # steps 0, 3, 6 of each episode
+    v.close()
+    s = read_rrd_summary(tmp_path / "run.rrd")
+    assert s.rows("explorer/frame") == 20 + 10
+    assert s.rows("eval/frame") == 2 * 3
+
+
 def test_connect_to_nothing_warns_and_saves_quickly(tmp_path, capfd):
     url = f"rerun+http://127.0.0.1:{_closed_port()}/proxy"
     t0 = time.monotonic()

@@ -95,9 +95,9 @@ GREEN, RED, ORANGE = (40, 220, 60), (235, 40, 40), (255, 150, 0)
 class ViewerConfig:
     """How much of a run goes into the recording. The defaults keep the demo run's .rrd well under 100 MB.
 
-    video_frame_every:    log expert frame t when t % k == 0 (overlays and scalars are logged on every frame)
-    explorer_frame_every: log every k-th explorer frame (the explorer sees many more frames than the videos hold)
-    eval_frame_every:     log evaluation step s's frame when s % k == 0
+    video_frame_every:    keep one expert frame per k frames of a video (overlays and scalars: every frame)
+    explorer_frame_every: keep one explorer frame per k steps (the explorer sees many more frames than the videos)
+    eval_frame_every:     keep one evaluation frame per k steps of an episode
     jpeg_quality:         JPEG quality of every logged frame (75: small, artefacts hardly visible at 288x512)
     image_budget_mb:      total JPEG MB allowed, shared video 50% / explorer 25% / eval 25%. Each stream
                           quarters its frame rate whenever it has used half of what is left of its share, so
@@ -146,7 +146,8 @@ class Viewer:
         """The heuristic reward of explorer step `step`."""
 
     def explorer_frame(self, step: int, frame_rgb: np.ndarray) -> None:
-        """The explorer's rendered frame at step `step` (every `explorer_frame_every`-th call is kept)."""
+        """The explorer's rendered frame at step `step`; call it every step (or every k-th): the viewer keeps one
+        frame per `explorer_frame_every` steps."""
 
     def explorer_return(self, step: int, ret: float) -> None:
         """The estimated return of the explorer episode that ended at step `step`."""
@@ -169,7 +170,7 @@ class Viewer:
         """The policy's class-balanced accuracy on the inferred actions at step `step`."""
 
     def eval_frame(self, episode: int, step: int, frame_rgb: np.ndarray) -> None:
-        """Frame `step` of evaluation episode `episode` (kept where step % eval_frame_every == 0)."""
+        """Frame `step` of evaluation episode `episode` (one per `eval_frame_every` steps is kept)."""
 
     def eval_action(self, episode: int, step: int, action: Any) -> None:
         """The policy's action at step `step` of evaluation episode `episode`."""
@@ -397,7 +398,7 @@ class RerunViewer(Viewer):
         self._episode_offset: dict[int, int] = {}
         self._episode_last: dict[int, int] = {}
         self._eval_end = 0
-        self._explorer_calls = 0
+        self._last_kept: dict[tuple[str, int], int] = {}  # (stream, video / episode) -> index of the last frame kept
         budget = float(self.cfg.image_budget_mb) * 1e6
         self._streams = {VIDEO_FRAME: _FrameBudget(0.5 * budget), EXPLORER_FRAME: _FrameBudget(0.25 * budget),
                          EVAL_FRAME: _FrameBudget(0.25 * budget)}
@@ -543,9 +544,17 @@ class RerunViewer(Viewer):
     def _scalar(self, path: str, value: Any) -> None:
         self._log(path, self._rr.Scalars(_as_values(value)))
 
-    def _admit(self, path: str, index: int, every: int) -> bool:
-        """Log frame `index` of stream `path`? Its base stride times the budget's thinning factor."""
-        return int(index) % (every * self._streams[path].thin) == 0
+    def _admit(self, path: str, key: int, index: int, every: int) -> bool:
+        """Keep frame `index` of stream `path` (per video / episode `key`)? Yes for the first, then once at least
+        `every` (times the budget's thinning factor) indices have passed since the last one kept. A gap rule,
+        not `index % every`, so a caller that already logs only every 50th step loses nothing more."""
+        k = (path, int(key))
+        last = self._last_kept.get(k)
+        i = int(index)
+        if last is not None and 0 <= i - last < every * self._streams[path].thin:
+            return False
+        self._last_kept[k] = i
+        return True
 
     def _image(self, path: str, frame_rgb: np.ndarray) -> None:
         """JPEG with OpenCV (about 2.5x faster than rerun's PIL-based `Image.compress`)."""
@@ -579,7 +588,7 @@ class RerunViewer(Viewer):
             self._log("video/source", self._rr.TextLog(f"video {vi}: {name} ({int(n_frames)} frames)"))
 
     def video_frame(self, video_idx: int, frame: int, frame_rgb: np.ndarray) -> None:
-        if not self._admit(VIDEO_FRAME, frame, self.cfg.video_frame_every):
+        if not self._admit(VIDEO_FRAME, video_idx, frame, self.cfg.video_frame_every):
             return
         self._frame_time(video_idx, frame)
         self._image(VIDEO_FRAME, frame_rgb)
@@ -613,9 +622,7 @@ class RerunViewer(Viewer):
         self.scalar(REWARD_ESTIMATED, step, r)
 
     def explorer_frame(self, step: int, frame_rgb: np.ndarray) -> None:
-        n = self._explorer_calls
-        self._explorer_calls += 1
-        if not self._admit(EXPLORER_FRAME, n, self.cfg.explorer_frame_every):
+        if not self._admit(EXPLORER_FRAME, 0, step, self.cfg.explorer_frame_every):
             return
         self._step_time(step)
         self._image(EXPLORER_FRAME, frame_rgb)
@@ -648,7 +655,7 @@ class RerunViewer(Viewer):
         self.scalar(POLICY_BALANCED_ACCURACY, step, acc)
 
     def eval_frame(self, episode: int, step: int, frame_rgb: np.ndarray) -> None:
-        if not self._admit(EVAL_FRAME, step, self.cfg.eval_frame_every):
+        if not self._admit(EVAL_FRAME, episode, step, self.cfg.eval_frame_every):
             self._eval_index(episode, step)  # still extends the episode's span on the axis
             return
         self._eval_time(episode, step)

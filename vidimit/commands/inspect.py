@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 DESCRIPTION = """\
-Open RUN/run.rrd (and RUN/eval.rrd, if a standalone `vidimit evaluate` wrote one) in the rerun viewer: the native
+Open RUN/run.rrd (and RUN/eval.rrd or RUN/eval/run.rrd, if a standalone `vidimit evaluate` wrote one) in the
+rerun viewer: the native
 viewer where a display exists, else a web viewer served on localhost whose URL is printed (open it in a browser;
 Ctrl-C stops it). RUN may also be an .rrd file. --summary prints the entities, their row counts and time ranges
 without starting any viewer. A missing or corrupt recording: one line, exit code 2."""
@@ -25,12 +26,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def recordings_of(target: str) -> list[Path]:
-    """RUN -> [RUN/run.rrd, RUN/eval.rrd (if any)]; an .rrd path -> [it]."""
+    """RUN -> [RUN/run.rrd, and a standalone evaluate's RUN/eval.rrd or RUN/eval/run.rrd]; an .rrd path -> [it]."""
     from vidimit.errors import InputError
 
     p = Path(target)
     if p.is_dir():
-        files = [f for f in (p / "run.rrd", p / "eval.rrd") if f.is_file()]
+        files = [f for f in (p / "run.rrd", p / "eval.rrd", p / "eval" / "run.rrd") if f.is_file()]
         if not files:
             raise InputError(f"{p}/run.rrd: no such recording (the run was made with --rerun off, or is not a run "
                              "folder); `vidimit learn ... --rerun save` writes one")
