@@ -44,17 +44,17 @@ class PolicyConfig:
 
     channels: tuple[int, int, int] = (16, 32, 32)  # Nature-DQN shape (8x8/4, 4x4/2, 3x3/1), narrower
     hidden: int = 256  # fully connected layer after the convolutions
-    dropout: float = 0.2  # before the output layer
-    epochs: int = 12  # passes over the training samples
+    dropout: float = 0.0  # before the output layer
+    epochs: int = 10  # passes over the training samples
     batch_size: int = 64
     lr: float = 1e-3  # Adam
     weight_decay: float = 1e-5
     label_smoothing: float = 0.0
     class_balance: float = 1.0  # class weight = (N / (K n_c)) ** class_balance; 0 = unweighted, 1 = balanced
     calibrate: bool = True  # bias the logits so predicted action frequencies match the labels' (training frames)
-    shift_px: int = 4  # max random shift (80x80 px) of a stack, vertically and horizontally; 0 = off
+    shift_px: int = 0  # max random shift (80x80 px) of a stack, vertically and horizontally; 0 = off
     shift_y_px: int | None = None  # vertical max shift if different from shift_px
-    brightness: float = 0.1  # random contrast factor in [1-b, 1+b] and offset in [-b, b] * 255; 0 = off
+    brightness: float = 0.0  # random contrast factor in [1-b, 1+b] and offset in [-b, b] * 255; 0 = off
     val_fraction: float = 0.1  # fraction of videos held out for early stopping (at least one if >= 2 videos)
     evals_per_epoch: int = 2  # held-out evaluations per epoch; the best one (balanced accuracy) is kept
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
@@ -79,7 +79,12 @@ class TrainStats:
 
 
 class CnnPolicy(nn.Module):
-    """[B, 4, 80, 80] uint8 frame stacks -> logits [B, n_actions]."""
+    """[B, 4, 80, 80] uint8 frame stacks -> logits [B, n_actions].
+
+    The input is standardised with the training frames' mean and std (kept as buffers, so they travel
+    with the checkpoint): game frames are low in contrast (std ~30 of 255), and on raw x/255 the net
+    did not learn at all in 8 epochs, while standardised it fit within one.
+    """
 
     def __init__(self, n_actions: int, channels: Sequence[int] = (16, 32, 32), hidden: int = 256,
                  dropout: float = 0.0):
@@ -97,10 +102,18 @@ class CnnPolicy(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(n_flat, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, self.n_actions)
         )
+        self.register_buffer("in_mean", torch.tensor(0.5))  # of x / 255 over the training frames
+        self.register_buffer("in_std", torch.tensor(0.25))
+
+    def set_input_stats(self, frames_u8: np.ndarray) -> None:
+        x = np.asarray(frames_u8, np.float64) / 255.0
+        self.in_mean.fill_(float(x.mean()))
+        self.in_std.fill_(max(float(x.std()), 1e-3))
 
     def forward(self, stacks: torch.Tensor) -> torch.Tensor:
+        """uint8 stacks, or float stacks already divided by 255 (augmented batches)."""
         x = stacks.float() / 255.0 if stacks.dtype == torch.uint8 else stacks
-        return self.head(self.features(x))
+        return self.head(self.features((x - self.in_mean) / self.in_std))
 
 
 class TrainedPolicy:
@@ -259,6 +272,7 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+    model.set_input_stats(samples.frames[::7])  # a subsample is plenty for two numbers
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights), label_smoothing=cfg.label_smoothing)
     bs = int(cfg.batch_size)
