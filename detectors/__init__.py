@@ -1,0 +1,169 @@
+"""Position detectors behind one small protocol (`base.Detector`), chosen by a spec string.
+
+Specs:
+    flapper[:THEME]              the default for the built-in Flapper env (the template detector on its own sprites)
+    template:PATH[,PATH...]      sprite image(s), alpha = mask, one per animation frame (or a folder of PNGs)
+
+`detect_video` streams a video through a detector into a `vidimit.types.Track`; `save_track` /
+`load_track` are its file format (what `vidimit detect --out` writes).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from vidimit.detectors.base import NOT_FOUND, Detection, Detector, pygame_rotated_size
+from vidimit.errors import InputError
+from vidimit.types import Track
+
+__all__ = [
+    "NOT_FOUND",
+    "SPEC_HELP",
+    "Detection",
+    "Detector",
+    "detect_video",
+    "load_track",
+    "make_detector",
+    "pygame_rotated_size",
+    "save_track",
+]
+
+SPEC_HELP = "flapper[:THEME] | template:PATH[,PATH...]"
+_FLAPPER_IDS = ("flapper", "vidimit/Flapper-v0", "vidimit.envs:vidimit/Flapper-v0")
+
+
+def make_detector(spec: str | None, env_id: str | None = None) -> Detector:
+    """Build a detector from its spec; no spec means the env's default (`flapper` for the Flapper env)."""
+    if spec is None or not str(spec).strip() or str(spec).strip() == "auto":
+        if env_id is None or env_id in _FLAPPER_IDS or "Flapper" in str(env_id):
+            spec = "flapper"
+        else:
+            raise InputError(f"no default detector for env {env_id!r}; pass --detector {SPEC_HELP}")
+    spec = str(spec).strip()
+    kind, sep, arg = spec.partition(":")
+    kind = kind.strip().lower()
+    if kind == "flapper":
+        from vidimit.detectors.flapper import make_flapper_detector
+
+        return make_flapper_detector(arg.strip() if sep else "")
+    if kind == "template":
+        from vidimit.detectors.template import make_template_detector
+
+        return make_template_detector(arg)
+    raise InputError(f"bad detector spec {spec!r}: expected {SPEC_HELP}")
+
+
+def detect_video(path_or_reader: str | os.PathLike[str] | object, detector: Detector, progress: bool = True,
+                 preview: object | None = None) -> Track:
+    """Run `detector` over every frame of a video (streamed; memory does not grow with its length).
+
+    path_or_reader: a path, or a `vidimit.video.VideoReader` (open it with allow_partial=True to accept a
+    truncated file). preview: an open `vidimit.video.VideoWriter` that receives each frame with the
+    detection drawn on it, or None.
+    """
+    from vidimit.video import VideoReader, open_video
+
+    reader = path_or_reader if isinstance(path_or_reader, VideoReader) else open_video(path_or_reader)
+    n_hint = max(reader.info.n_frames_announced, 0)
+    cap = max(n_hint + 2, 16)
+    pos = np.full((cap, 2), np.nan, np.float32)
+    tl = np.full((cap, 2), np.nan, np.float32)
+    found = np.zeros(cap, bool)
+    angle = np.zeros(cap, np.float32)
+    sprite = np.full(cap, -1, np.int16)
+    score = np.zeros(cap, np.float32)
+    detector.reset()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_hint or None, desc=f"detect {Path(reader.path).name}", unit="frame", leave=False,
+                   mininterval=0.5)
+    t = 0
+    try:
+        for frame in reader:
+            if t >= cap:  # the container announced fewer frames than it holds
+                cap *= 2
+                pos, tl = _grow(pos, cap, np.nan), _grow(tl, cap, np.nan)
+                found, angle = _grow(found, cap, False), _grow(angle, cap, 0)
+                sprite, score = _grow(sprite, cap, -1), _grow(score, cap, 0)
+            d = detector.detect(frame)
+            if d.found:
+                pos[t] = (d.x, d.y)
+                tl[t] = (d.x_tl, d.y_tl)
+                found[t] = True
+                angle[t] = d.angle_deg
+                sprite[t] = d.sprite
+                score[t] = d.score
+            if preview is not None:
+                preview.write(draw_detection(frame, d))  # type: ignore[attr-defined]
+            t += 1
+            if bar is not None and t % 256 == 0:
+                bar.update(256)
+    finally:
+        if bar is not None:
+            bar.close()
+    has_tl = bool(np.isfinite(tl[:t][found[:t]]).all()) and bool(found[:t].any())
+    return Track(pos_px=pos[:t].copy(), found=found[:t].copy(), angle_deg=angle[:t].copy(), sprite=sprite[:t].copy(),
+                 score=score[:t].copy(), source=str(reader.path), detector=getattr(detector, "name", ""),
+                 pos_tl_px=tl[:t].copy() if has_tl else None)
+
+
+def _grow(a: np.ndarray, n: int, fill: float | bool | int) -> np.ndarray:
+    out = np.full((n, *a.shape[1:]), fill, a.dtype)
+    out[:len(a)] = a
+    return out
+
+
+def draw_detection(frame_rgb: np.ndarray, d: Detection) -> np.ndarray:
+    """A copy of the frame with the detection drawn: a cross at the centre, the matched angle as a line."""
+    import cv2
+
+    out = frame_rgb.copy()
+    if not d.found:
+        cv2.putText(out, "not found", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 0, 0), 1, cv2.LINE_AA)
+        return out
+    x, y = round(d.x), round(d.y)
+    cv2.drawMarker(out, (x, y), (255, 0, 255), cv2.MARKER_CROSS, 12, 1)
+    a = np.radians(d.angle_deg)
+    cv2.line(out, (x, y), (round(d.x + 16 * np.cos(a)), round(d.y - 16 * np.sin(a))), (255, 0, 255), 1)
+    if np.isfinite(d.x_tl):
+        cv2.circle(out, (round(d.x_tl), round(d.y_tl)), 2, (0, 255, 255), -1)
+    return out
+
+
+def save_track(path: str | os.PathLike[str], track: Track, **extra: np.ndarray | float | int | str) -> None:
+    """Write a track as .npz (atomic): pos_px [T,2] float32 (NaN where not found), found, angle_deg, sprite,
+    score, pos_tl_px (when the detector knows it), source, detector, plus any `extra` arrays/values."""
+    from vidimit.runs import atomic_save_npz
+
+    arrays: dict[str, np.ndarray] = {
+        "pos_px": track.pos_px.astype(np.float32), "found": track.found, "angle_deg": track.angle_deg,
+        "sprite": track.sprite, "score": track.score, "source": np.array(track.source),
+        "detector": np.array(track.detector),
+    }
+    if track.pos_tl_px is not None:
+        arrays["pos_tl_px"] = track.pos_tl_px.astype(np.float32)
+    for k, v in extra.items():
+        arrays[k] = np.asarray(v)
+    atomic_save_npz(path, **arrays)
+
+
+def load_track(path: str | os.PathLike[str]) -> Track:
+    """Read a track written by `save_track` (InputError for a missing, corrupt or incomplete file)."""
+    from vidimit.runs import load_npz
+
+    z = load_npz(path, required=("pos_px", "found"))
+    T = len(z["found"])
+    try:
+        return Track(pos_px=z["pos_px"].astype(np.float32), found=z["found"].astype(bool),
+                     angle_deg=z.get("angle_deg", np.zeros(T, np.float32)).astype(np.float32),
+                     sprite=z.get("sprite", np.full(T, -1, np.int16)).astype(np.int16),
+                     score=z.get("score", z["found"].astype(np.float32)).astype(np.float32),
+                     source=str(z.get("source", "")), detector=str(z.get("detector", "")),
+                     pos_tl_px=z["pos_tl_px"].astype(np.float32) if "pos_tl_px" in z else None)
+    except ValueError as e:
+        raise InputError(f"{path}: not a valid track ({e})") from None

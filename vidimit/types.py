@@ -45,6 +45,8 @@ class Track:
     angle_deg: [T] float32, rotation the sprite was matched at (0 where unknown / not found)
     sprite:    [T] int16, index of the matched animation frame (-1 where unknown / not found)
     score:     [T] float32, detector confidence in [0, 1] (0 where not found)
+    pos_tl_px: optional [T, 2] float32, top-left of the rotated sprite's bounding box (pygame's rotate size), for
+               games that place the rotated surface by its corner (classic FlapPyBird); vidimit.phi may choose it
     """
 
     pos_px: np.ndarray
@@ -54,6 +56,7 @@ class Track:
     score: np.ndarray
     source: str = ""
     detector: str = ""
+    pos_tl_px: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         T = len(self.found)
@@ -63,6 +66,9 @@ class Track:
             _check(arr.shape == (T,), f"Track.{name} must be [T] with T={T}, got {arr.shape}")
         _check(self.found.dtype == np.bool_, "Track.found must be bool")
         _check(bool(np.all(np.isfinite(self.pos_px[self.found]))), "Track.pos_px is NaN where found is True")
+        if self.pos_tl_px is not None:
+            _check(self.pos_tl_px.shape == (T, 2), f"Track.pos_tl_px must be [T, 2] with T={T}")
+            _check(bool(np.all(np.isfinite(self.pos_tl_px[self.found]))), "Track.pos_tl_px is NaN where found")
 
     def __len__(self) -> int:
         return len(self.found)
