@@ -1,0 +1,42 @@
+"""`vidimit record`: expert videos (with truth kept aside) from a scripted expert."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "record",
+        help="record expert episodes as videos, with the true actions and positions in DIR/truth/",
+        description="Play the env's scripted expert for N episodes (seeds S, S+1, ...) and write DIR/<stem>.mp4 "
+                    "(T+1 frames, frame t shown before action t), DIR/truth/<stem>.npz and DIR/manifest.json.",
+    )
+    p.add_argument("--env", default="vidimit/Flapper-v0", help="gymnasium env id, module:EnvId, or 'flapper'")
+    p.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i (default 0)")
+    p.add_argument("--out", required=True, help="output folder (must be empty or new, unless --force)")
+    p.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many steps (default: env limit)")
+    p.add_argument("--env-kwarg", action="append", metavar="K=V", default=[],
+                   help="keyword argument for the env, e.g. theme=night (repeatable)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty folder (replaces earlier recordings)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vidimit.record import RecordConfig, record
+    from vidimit.runs import parse_kv
+
+    cfg = RecordConfig(env_id=args.env, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,
+                       env_kwargs=dict(parse_kv(args.env_kwarg)))
+    command = "vidimit " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vidimit") else None
+    manifest = record(args.out, cfg, force=args.force, progress=not args.quiet, command=command)
+    s = manifest["summary"]
+    print(f"{'stem':<16} {'seed':>5} {'length':>7} {'return':>8} {'score':>6}  end")
+    for e in manifest["episodes"]:
+        end = "crash" if e["terminated"] else "time limit"
+        print(f"{e['stem']:<16} {e['seed']:>5} {e['length']:>7} {e['return']:>8.1f} {e['score']:>6}  {end}")
+    print(f"{s['episodes']} episodes, {s['survived']} survived, mean return {s['mean_return']:.2f} -> {args.out}")
+    return 0
