@@ -336,25 +336,41 @@ def test_two_viewers_in_one_process_do_not_collide(tmp_path):
     assert sa.recording_ids != sb.recording_ids
 
 
+def test_frame_budget_bounds_an_endless_stream_and_keeps_frames_coming():
+    from vidimit.viewer import _FrameBudget
+
+    budget, frame = _FrameBudget(1000.0 * 100), 100  # room for 1000 frames of 100 bytes
+    kept, last_kept = 0, None
+    for step in range(100_000):  # 100x more frames than fit
+        if last_kept is not None and step - last_kept < budget.thin:
+            continue
+        last_kept = step
+        kept += 1
+        budget.add(frame)
+    assert budget.used <= budget.budget + frame
+    assert 700 < kept <= 1001  # full rate until 70% of the share, then thinned
+    assert last_kept > 50_000  # still a frame in the second half of the run
+
+
 def test_image_budget_thins_frames_to_the_end_but_never_scalars(tmp_path, capfd):
     from rerun.chunk import RrdReader
 
     one = len(__import__("cv2").imencode(".jpg", _frame(0)[..., ::-1], [1, 75])[1])  # ~ one frame's JPEG bytes
-    share = 40 * one  # the explorer's 25% share holds about 40 frames
+    share = 150 * one  # the explorer's 25% share holds about 150 frames
     cfg = ViewerConfig(explorer_frame_every=1, image_budget_mb=4 * share / 1e6)
     v = make_viewer("save", tmp_path, config=cfg)
-    for s in range(1000):
+    for s in range(4000):
         v.explorer_frame(s, _frame(s % 40))
         v.explorer_td_loss(s, 0.5)
     v.close()
     s = read_rrd_summary(tmp_path / "run.rrd")
-    assert s.rows("explorer/td_loss") == 1000
-    assert 20 < s.rows("explorer/frame") < 60  # thinned ...
-    assert s.entities["/explorer/frame"].timelines["step"][1] >= 300  # ... yet still coming late in the run
+    assert s.rows("explorer/td_loss") == 4000
+    assert 105 < s.rows("explorer/frame") < 250  # thinned ...
+    assert s.entities["/explorer/frame"].timelines["step"][1] >= 1500  # ... yet still coming late in the run
     total = sum(sum(len(b[0]) for b in c.to_record_batch().column("EncodedImage:blob").to_pylist())
                 for c in RrdReader(tmp_path / "run.rrd").stream() if c.entity_path == "/explorer/frame")
-    assert total <= share * 1.1
-    assert capfd.readouterr().err.count("of frames logged, half its") == 1
+    assert total <= share + 33 * one  # the budget, give or take the encoder's queue of 32 frames
+    assert capfd.readouterr().err.count("70% of their") == 1
 
 
 def test_a_killed_run_keeps_what_was_flushed(tmp_path):
@@ -371,6 +387,20 @@ os.kill(os.getpid(), signal.SIGKILL)
     assert r.returncode == -signal.SIGKILL
     s = read_rrd_summary(tmp_path / "run.rrd")
     assert s.rows("reward/estimated") == 300 and not s.has_footer
+
+
+def test_a_run_that_forgets_close_still_gets_its_frames_and_footer(tmp_path):
+    code = f"""
+import numpy as np
+from vidimit.viewer import make_viewer
+v = make_viewer("save", {str(tmp_path)!r})
+for t in range(12):
+    v.video_frame(0, t, np.full((64, 48, 3), 20 * t % 255, np.uint8))
+"""  # no close(): the interpreter exits with frames still queued for the encoder
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    s = read_rrd_summary(tmp_path / "run.rrd")
+    assert s.rows("video/frame") == 12 and s.has_footer
 
 
 # ---- vidimit inspect -------------------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ and `connect` with nothing listening print one warning line and fall back to `sa
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import os
 import socket
@@ -99,9 +100,10 @@ class ViewerConfig:
     explorer_frame_every: keep one explorer frame per k steps (the explorer sees many more frames than the videos)
     eval_frame_every:     keep one evaluation frame per k steps of an episode
     jpeg_quality:         JPEG quality of every logged frame (75: small, artefacts hardly visible at 288x512)
-    image_budget_mb:      total JPEG MB allowed, shared video 50% / explorer 25% / eval 25%. Each stream
-                          quarters its frame rate whenever it has used half of what is left of its share, so
-                          frames keep coming to the end of any run while the total stays under the budget
+    image_budget_mb:      MB the frames may add to the file, shared video 50% / explorer 25% / eval 25%. Each stream
+                          keeps every frame due until it has used 70% of its share, then quarters its frame rate
+                          each time it has used half of what is left, so frames keep coming to the end of any
+                          run while the total stays under the budget
                           (one warning line per stream when thinning starts; scalars and overlays are never thinned)
     """
 
@@ -282,27 +284,30 @@ def _check_writable(run_dir: Path) -> None:
 
 
 class _FrameBudget:
-    """Thinning for a stream of unknown length under a byte budget: each time the stream has used half of what is
-    left of its share, its stride is multiplied by 4. Phase k then spends budget/2^(k+1) bytes at stride 4^k, so
-    it covers twice as many steps as phase k-1: frames keep coming to the end of any run (density ~ 1/steps)
-    while an endless stream sums to at most `budget` (plus a frame)."""
+    """Thinning for a stream of unknown length under a byte budget: full rate until the stream has used 70% of
+    its share, then its stride is multiplied by 4 each time it has used half of what is left. Phase k >= 1 spends
+    0.3 * budget / 2^k bytes at stride 4^k, twice the steps of phase k-1: frames keep coming to the end of any
+    run (density ~ 1/steps) while an endless stream sums to at most `budget` (plus a frame)."""
 
     def __init__(self, budget_bytes: float):
         self.budget = budget_bytes
-        self.used = 0
+        self.raw = 0
+        self.used = 0.0
         self.thin = 1
         self.warned = False
-        self._next = budget_bytes / 2
+        self._next = 0.7 * budget_bytes
 
-    def add(self, n_bytes: int) -> bool:
-        """Count a logged frame; True when the frame rate was just halved."""
-        self.used += n_bytes
-        halved = False
+    def add(self, n_bytes: int, file_ratio: float = 1.0) -> bool:
+        """Count a logged frame's JPEG bytes; `file_ratio` (file bytes per JPEG byte, as measured so far) turns
+        them into what the stream has added to the file. True when the frame rate was just lowered."""
+        self.raw += n_bytes
+        self.used = self.raw * file_ratio
+        lowered = False
         while self.used > self._next and self._next < self.budget:
             self.thin *= 4
             self._next += (self.budget - self._next) / 2
-            halved = True
-        return halved
+            lowered = True
+        return lowered
 
 
 def _as_pos(pos_px: Any) -> np.ndarray | None:
@@ -398,6 +403,10 @@ class RerunViewer(Viewer):
         self._episode_offset: dict[int, int] = {}
         self._episode_last: dict[int, int] = {}
         self._eval_end = 0
+        self._raw_image_bytes = 0
+        self._encoder: Any = None  # the JPEG thread, started with the first frame
+        self._queue: Any = None
+        self._encoder_failed = False
         self._last_kept: dict[tuple[str, int], int] = {}  # (stream, video / episode) -> index of the last frame kept
         budget = float(self.cfg.image_budget_mb) * 1e6
         self._streams = {VIDEO_FRAME: _FrameBudget(0.5 * budget), EXPLORER_FRAME: _FrameBudget(0.25 * budget),
@@ -410,6 +419,7 @@ class RerunViewer(Viewer):
         if recording_name:
             self._rec.send_recording_name(recording_name)
         self._log_styles()
+        atexit.register(self.close)  # a run that forgets close() still gets its queued frames and its footer
 
     # ---- sinks ---------------------------------------------------------------------------------------------
     def _open_sinks(self, mode: str, url: str | None) -> list[Any]:
@@ -504,20 +514,16 @@ class RerunViewer(Viewer):
             rec.log(path, rr.SeriesPoints(names=label, colors=colour, marker_sizes=2.0), static=True)
 
     # ---- time ----------------------------------------------------------------------------------------------
-    def _frame_time(self, video_idx: int, frame: int) -> None:
+    # rerun's time is per thread: each log sets exactly the timelines it belongs to (reset, then set), so a
+    # training scalar never inherits a stale `frame`. The times are plain tuples so the encoder thread can set
+    # them on its side too.
+    def _frame_times(self, video_idx: int, frame: int) -> tuple[tuple[str, int], ...]:
         vi, f = int(video_idx), int(frame)
         off = self._video_offset.get(vi)
         if off is None:
             off = self._video_offset[vi] = self._frame_end
         self._frame_end = max(self._frame_end, off + f + 1)
-        rec = self._rec
-        rec.reset_time()
-        rec.set_time("frame", sequence=off + f)
-        rec.set_time("video", sequence=vi)
-
-    def _step_time(self, step: int) -> None:
-        self._rec.reset_time()
-        self._rec.set_time("step", sequence=int(step))
+        return (("frame", off + f), ("video", vi))
 
     def _eval_index(self, episode: int, step: int) -> int:
         """Place (episode, step) on the one `eval_step` axis; episodes are laid end to end as first seen."""
@@ -529,12 +535,14 @@ class RerunViewer(Viewer):
         self._episode_last[ep] = max(self._episode_last.get(ep, off), off + s)
         return off + s
 
-    def _eval_time(self, episode: int, step: int) -> None:
-        i = self._eval_index(episode, step)
+    def _eval_times(self, episode: int, step: int) -> tuple[tuple[str, int], ...]:
+        return (("eval_step", self._eval_index(episode, step)), ("episode", int(episode)))
+
+    def _set(self, times: tuple[tuple[str, int], ...]) -> None:
         rec = self._rec
         rec.reset_time()
-        rec.set_time("eval_step", sequence=i)
-        rec.set_time("episode", sequence=int(episode))
+        for name, value in times:
+            rec.set_time(name, sequence=value)
 
     # ---- logging primitives --------------------------------------------------------------------------------
     def _log(self, path: str, archetype: Any) -> None:
@@ -556,26 +564,68 @@ class RerunViewer(Viewer):
         self._last_kept[k] = i
         return True
 
-    def _image(self, path: str, frame_rgb: np.ndarray) -> None:
-        """JPEG with OpenCV (about 2.5x faster than rerun's PIL-based `Image.compress`)."""
-        import cv2
-
+    def _image(self, path: str, frame_rgb: np.ndarray, times: tuple[tuple[str, int], ...]) -> None:
+        """Hand a frame to the encoder thread. JPEG encoding is most of the viewer's cost, and OpenCV releases
+        the GIL while it encodes, so on a second core it overlaps the training instead of adding to it. The
+        frame is copied (a renderer may reuse its buffer); the queue is bounded, so memory is too."""
         img = np.asarray(frame_rgb)
         if img.dtype != np.uint8 or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3))):
             raise ValueError(f"{path}: frames must be RGB uint8 [H, W, 3] or grey [H, W], got {img.shape} {img.dtype}")
+        if self._encoder is None:
+            import queue
+            import threading
+
+            self._queue = queue.Queue(maxsize=32)
+            self._encoder = threading.Thread(target=self._encode_loop, name="vidimit-viewer-jpeg", daemon=True)
+            self._encoder.start()
+        self._queue.put((path, np.array(img, copy=True), times))
+
+    def _encode_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                self._encode_and_log(*item)
+            except Exception as e:  # a viewer failure must never cost the run: say so once, keep going
+                if not self._encoder_failed:
+                    self._encoder_failed = True
+                    _warn(f"frame logging failed ({type(e).__name__}: {e}); further frame errors are silent")
+            finally:
+                self._queue.task_done()
+
+    def _encode_and_log(self, path: str, img: np.ndarray, times: tuple[tuple[str, int], ...]) -> None:
+        """JPEG with OpenCV (about 2.5x faster than rerun's PIL-based `Image.compress`). Runs on the encoder thread."""
+        import cv2
+
         if img.ndim == 3 and img.shape[2] == 3:
-            img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(self.cfg.jpeg_quality)])
         if not ok:  # pragma: no cover - imencode of a valid uint8 array does not fail
             raise ValueError(f"{path}: JPEG encoding failed for a {img.shape} frame")
         data = buf.tobytes()
+        self._set(times)  # this thread's time
         self._log(path, self._rr.EncodedImage(contents=data, media_type="image/jpeg"))
         stream = self._streams[path]
-        if stream.add(len(data)) and not stream.warned:
+        if stream.add(len(data), self._file_ratio(len(data))) and not stream.warned:
             stream.warned = True
-            _warn(f"{path}: {stream.used / 1e6:.1f} MB of frames logged, half its {stream.budget / 1e6:.1f} MB "
-                  f"share; from now on 1 in {stream.thin} of the frames due, thinning further as the share fills "
-                  "(set --rerun-frame-every, or ViewerConfig.image_budget_mb, to change this)")
+            _warn(f"{path}: frames have added {stream.used / 1e6:.1f} MB to the file, 70% of their "
+                  f"{stream.budget / 1e6:.1f} MB share; from now on 1 in {stream.thin} of the frames due, "
+                  "thinning further as the share fills (see --rerun-frame-every, ViewerConfig.image_budget_mb)")
+
+    def _file_ratio(self, n_bytes: int) -> float:
+        """Bytes on disk per JPEG byte logged. rerun compresses its chunks, and similar frames share much of their
+        JPEG stream (about 0.5 for Flapper frames), so the budget counts what the file actually grows by: the
+        file's size (+1 MB for the batch not yet flushed) over the JPEG bytes logged so far; 1 until 8 MB are
+        logged or without a file."""
+        self._raw_image_bytes += n_bytes
+        if self.rrd_path is None or self._raw_image_bytes < 8e6:
+            return 1.0
+        try:
+            on_disk = self.rrd_path.stat().st_size + 1e6
+        except OSError:
+            return 1.0
+        return float(min(1.0, max(0.25, on_disk / self._raw_image_bytes)))
 
     # ---- the entity paths ----------------------------------------------------------------------------------
     def video_start(self, video_idx: int, n_frames: int, name: str = "") -> None:
@@ -584,18 +634,17 @@ class RerunViewer(Viewer):
             self._video_offset[vi] = self._frame_end
             self._frame_end += int(n_frames)
         if name:
-            self._frame_time(vi, 0)
+            self._set(self._frame_times(vi, 0))
             self._log("video/source", self._rr.TextLog(f"video {vi}: {name} ({int(n_frames)} frames)"))
 
     def video_frame(self, video_idx: int, frame: int, frame_rgb: np.ndarray) -> None:
         if not self._admit(VIDEO_FRAME, video_idx, frame, self.cfg.video_frame_every):
             return
-        self._frame_time(video_idx, frame)
-        self._image(VIDEO_FRAME, frame_rgb)
+        self._image(VIDEO_FRAME, frame_rgb, self._frame_times(video_idx, frame))
 
     def video_phi(self, video_idx: int, frame: int, pos_px: Any, label: str = "agent") -> None:
         rr = self._rr
-        self._frame_time(video_idx, frame)
+        self._set(self._frame_times(video_idx, frame))
         pos = _as_pos(pos_px)
         if pos is not None:
             self._log(VIDEO_PHI, rr.Points2D([pos], radii=4.0, colors=[GREEN], labels=[label]))
@@ -610,7 +659,7 @@ class RerunViewer(Viewer):
 
     def predictor_next_phi(self, video_idx: int, frame: int, pred_pos_px: Any, error_px: float) -> None:
         rr = self._rr
-        self._frame_time(video_idx, frame)
+        self._set(self._frame_times(video_idx, frame))
         pos = _as_pos(pred_pos_px)
         if pos is not None:
             self._log(PREDICTOR_NEXT_PHI, rr.Points2D([pos], radii=3.0, colors=[ORANGE], labels=["predicted"]))
@@ -624,8 +673,7 @@ class RerunViewer(Viewer):
     def explorer_frame(self, step: int, frame_rgb: np.ndarray) -> None:
         if not self._admit(EXPLORER_FRAME, 0, step, self.cfg.explorer_frame_every):
             return
-        self._step_time(step)
-        self._image(EXPLORER_FRAME, frame_rgb)
+        self._image(EXPLORER_FRAME, frame_rgb, (("step", int(step)),))
 
     def explorer_return(self, step: int, ret: float) -> None:
         self.scalar(EXPLORER_RETURN, step, ret)
@@ -638,7 +686,7 @@ class RerunViewer(Viewer):
 
     def inference_action(self, video_idx: int, frame: int, action: Any, confidence: float,
                          true_action: Any = None) -> None:
-        self._frame_time(video_idx, frame)
+        self._set(self._frame_times(video_idx, frame))
         a = _as_values(action)
         self._scalar(INFERENCE_ACTION, a)
         self._scalar(INFERENCE_CONFIDENCE, confidence)
@@ -658,11 +706,10 @@ class RerunViewer(Viewer):
         if not self._admit(EVAL_FRAME, episode, step, self.cfg.eval_frame_every):
             self._eval_index(episode, step)  # still extends the episode's span on the axis
             return
-        self._eval_time(episode, step)
-        self._image(EVAL_FRAME, frame_rgb)
+        self._image(EVAL_FRAME, frame_rgb, self._eval_times(episode, step))
 
     def eval_action(self, episode: int, step: int, action: Any) -> None:
-        self._eval_time(episode, step)
+        self._set(self._eval_times(episode, step))
         self._scalar(EVAL_ACTION, action)
 
     def eval_return(self, episode: int, ret: float) -> None:
@@ -678,13 +725,17 @@ class RerunViewer(Viewer):
     def scalar(self, metric: str, step: int, value: float) -> None:
         if "/" not in metric or metric.startswith("/"):
             raise ValueError(f"metric names are 'stage/metric', got {metric!r}")
-        self._step_time(step)
+        self._set((("step", int(step)),))
         self._scalar(metric, value)
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        atexit.unregister(self.close)
+        if self._encoder is not None:
+            self._queue.put(None)  # after every frame already queued
+            self._encoder.join(timeout=300)
         with contextlib.suppress(Exception):
             self._rec.flush(timeout_sec=30.0)
         self._rec.disconnect()  # finalises the file sink (footer) and stops a served gRPC server
@@ -692,9 +743,6 @@ class RerunViewer(Viewer):
             _warn(f"the web viewer stopped with the run; replay it with: vidimit inspect {self.rrd_path.parent}"
                   if self.rrd_path else "the web viewer stopped with the run")
 
-    def __del__(self) -> None:  # a run that forgets close() still gets its footer
-        with contextlib.suppress(Exception):
-            self.close()
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -734,8 +782,9 @@ def add_rerun_args(parser: argparse.ArgumentParser, default: str = "save") -> No
     g.add_argument("--rerun-url", default=None, metavar="URL",
                    help=f"viewer address for --rerun connect (default {DEFAULT_URL}; a port number also works)")
     g.add_argument("--rerun-frame-every", type=int, default=None, metavar="K",
-                   help=f"log every K-th explorer and evaluation frame (default {ViewerConfig.explorer_frame_every} "
-                        f"and {ViewerConfig.eval_frame_every}); expert video frames are all logged")
+                   help=f"keep one explorer / eval frame per K steps (default {ViewerConfig.explorer_frame_every} "
+                        f"and {ViewerConfig.eval_frame_every}); expert video frames are all kept while the image "
+                        f"budget ({ViewerConfig.image_budget_mb:g} MB) lasts, then thinned")
 
 
 def make_viewer_from_args(args: argparse.Namespace, run_dir: str | os.PathLike[str] | None, *, name: str = "run",
