@@ -449,10 +449,12 @@ def test_inspect_missing_or_corrupt_is_one_line_exit_2(tmp_path, run_dir, conten
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 
 
-def test_inspect_without_display_serves_the_web_viewer(run_dir):
+@pytest.mark.parametrize("display", [None, ":97"])  # none, or one nobody serves (the native viewer exits 1)
+def test_inspect_without_a_usable_display_serves_the_web_viewer(run_dir, display):
     d, _ = run_dir
+    env = _env(DISPLAY=display) if display else _env()
     proc = subprocess.Popen([sys.executable, "-m", "vidimit.cli", "inspect", str(d), "--port", str(_closed_port())],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=_env())
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     try:
         line = proc.stdout.readline()
         assert "serving" in line and "http://127.0.0.1:" in line, (line, proc.stderr.read() if proc.poll() else "")
@@ -471,5 +473,7 @@ def test_inspect_without_display_serves_the_web_viewer(run_dir):
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=20)
     assert proc.returncode == 0
+    if display:
+        assert "native viewer exited" in proc.stderr.read()
     time.sleep(0.3)
     assert not port_open("127.0.0.1", port, 0.3)  # the server went down with inspect

@@ -450,6 +450,8 @@ class RerunViewer(Viewer):
             grpc_port = free_port(9876)
             server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port)
             web_port = free_port(9090)
+            while web_port == grpc_port:  # the gRPC server binds only in set_sinks, so free_port may offer it
+                web_port = free_port()
             rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
             self.url = server.uri
             self.web_url = web_viewer_url(web_port, server.uri)
