@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
 from vidimit.envs import FLAPPER_ID, resolve_env_id
 from vidimit.envs import flapper as F  # noqa: N812  (F.CONSTANT reads like the spec)
-
 from vidimit.errors import InputError
 
 

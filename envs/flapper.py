@@ -491,6 +491,10 @@ class FlapperEnv(gym.Env):
 
     # -- rendering -------------------------------------------------------------------------------
     def _compose(self) -> np.ndarray:
+        return self._draw_bird(self._compose_scene())
+
+    def _compose_scene(self) -> np.ndarray:
+        """Everything but the bird: background copy, pipe columns by slicing, the ground strip at its scroll."""
         art = self._art
         frame = art.background.copy()
         for x, gap_top in self._pipes:
@@ -502,7 +506,11 @@ class FlapperEnv(gym.Env):
             gb = gap_top + PIPE_GAP
             frame[gb:BASE_Y, c0:c1] = art.pipe_down[:BASE_Y - gb, pc]
         frame[BASE_Y:] = art.ground[:, self._ground_off:self._ground_off + SCREEN_W]
-        # the bird, rotated about its centre, alpha-blended into its small region
+        return frame
+
+    def _draw_bird(self, frame: np.ndarray) -> np.ndarray:
+        """The pre-rotated sprite, centred on the bird centre, alpha-blended into its 45 x 45 region (clipped)."""
+        art = self._art
         k = min(self._rot, ROT_SHOWN_MAX) - ROT_MIN
         w = WING_CYCLE[self._wing_i]
         half = ROT_CANVAS // 2

@@ -1,0 +1,87 @@
+"""The scripted Flapper expert: it survives, it is stateless, and its rule does what it says."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from vidimit.envs import FLAPPER_ID
+from vidimit.envs.experts import FlapperExpert, get_expert
+from vidimit.errors import InputError
+
+
+def _play(expert: FlapperExpert, seed: int, steps: int = 1000) -> tuple[bool, float, float]:
+    env = gym.make(FLAPPER_ID)
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    ret, flaps = 0.0, 0
+    for _ in range(steps):
+        a = expert.act(obs, info)
+        flaps += a
+        obs, r, term, _, info = env.step(a)
+        ret += r
+        if term:
+            return False, ret, flaps / steps
+    return True, ret, flaps / steps
+
+
+@pytest.mark.parametrize("seed", [100, 101, 102])
+def test_expert_survives_1000_steps(seed):
+    alive, ret, flap_rate = _play(FlapperExpert(), seed)
+    assert alive
+    assert ret >= 120  # 0.1 x 1000 steps + one point per pipe (about 25 in 1000 steps)
+    assert 0.03 < flap_rate < 0.15  # flaps now and then, not every step
+
+
+def test_get_expert():
+    assert isinstance(get_expert(FLAPPER_ID), FlapperExpert)
+    assert isinstance(get_expert("flapper"), FlapperExpert)
+    with pytest.raises(InputError, match="no scripted expert"):
+        get_expert("CartPole-v1", gym.make("CartPole-v1"))
+
+
+def _info(y: float, vy: float, pipes: list[tuple[float, float]]) -> dict:
+    return {"bird_y": y, "bird_vy": vy,
+            "pipes": np.array([[x, g, g + 100] for x, g in pipes], np.float32).reshape(-1, 3)}
+
+
+def test_rule_before_any_pipe_holds_a_fixed_height():
+    ex = FlapperExpert(lookahead_steps=0)
+    far = [(488, 100), (632, 200)]  # not yet in view: the gaps must not matter
+    assert ex.target_y(_info(200, 0, far)) == ex.idle_target_px
+    # the rule compares next step's height without a flap, y + (vy + 1), with the target
+    assert ex.act(None, _info(228, 1, far)) == 0  # next step 230: not below the target
+    assert ex.act(None, _info(228, 2, far)) == 1  # next step 231: below
+    assert ex.act(None, _info(260, -9, far)) == 1  # rising, but next step (252) is still below: flap again
+
+
+def test_rule_follows_the_visible_gap():
+    ex = FlapperExpert(lookahead_steps=0)
+    pipes = [(200, 150)]  # in view, gap rows 150..249
+    floor = ex.target_y(_info(0, 0, pipes))
+    assert floor == 250 - 13 - ex.gap_margin_px
+    assert ex.act(None, _info(floor - 5, 4, pipes)) == 0
+    assert ex.act(None, _info(floor - 5, 5, pipes)) == 1
+    # inside a pipe, the floor moves toward the next gap (here a higher one) as far as this gap allows
+    inside = [(60, 200), (204, 90)]
+    assert ex.target_y(_info(0, 0, inside)) == 200 + ex.band_top_px
+
+
+def test_expert_is_stateless_and_deterministic():
+    ex = FlapperExpert()
+    info = _info(230, 3, [(150, 120), (294, 200)])
+    first = [ex.act(None, info) for _ in range(3)]
+    ex.reset()
+    assert [ex.act(None, info) for _ in range(3)] == first
+
+
+def test_lookahead_only_overrides_a_doomed_rule():
+    rule = FlapperExpert(lookahead_steps=0)
+    ex = FlapperExpert()
+    # falling fast toward a pipe whose gap is far above: no action can save it, so the rule stands
+    doomed = _info(300, 10, [(95, 90)])
+    assert ex.act(None, doomed) == rule.act(None, doomed)
+    # free flight, rule safe: identical
+    easy = _info(200, 0, [(250, 150)])
+    assert ex.act(None, easy) == rule.act(None, easy)
