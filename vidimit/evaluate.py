@@ -17,7 +17,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -121,13 +121,15 @@ def default_viewer() -> Any:
 def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> Any:
     """`gymnasium.make(env_id, render_mode="rgb_array", **env_kwargs)` with one-line InputErrors.
 
-    `env_id` may be `module:Id` (gymnasium imports the module first). vidimit's own envs are registered
-    on import of vidimit.envs.
+    `env_id` may be `module:Id` (gymnasium imports the module first) or a short name of vidimit.envs
+    ("flapper"). vidimit's own envs are registered on import of vidimit.envs.
     """
     import gymnasium as gym
 
     with contextlib.suppress(ImportError):
-        import vidimit.envs  # noqa: F401  (registers vidimit/Flapper-v0 and friends)
+        import vidimit.envs  # (registers vidimit/Flapper-v0 and friends)
+
+        env_id = vidimit.envs.resolve_env_id(env_id)  # short names such as "flapper"
     kwargs = dict(env_kwargs or {})
     try:
         env = gym.make(env_id, render_mode="rgb_array", **kwargs)
@@ -181,6 +183,31 @@ def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
     return policy, meta
 
 
+class Actor(Protocol):
+    """What `rollouts` drives: `reset()` at each episode start, then `act(stack_u8, obs, info) -> int` per step.
+
+    A learned policy uses only the frame stack; the scripted expert (a baseline) uses `info`.
+    """
+
+    def reset(self) -> None: ...
+
+    def act(self, stack_u8: np.ndarray, obs: Any, info: dict[str, Any]) -> int: ...
+
+
+class PolicyActor:
+    """A TrainedPolicy as an Actor: greedy on the calibrated logits of the frame stack."""
+
+    def __init__(self, policy: Any):
+        self.policy = policy
+        self.n_actions = int(policy.n_actions)
+
+    def reset(self) -> None:
+        """Stateless: the frame stack is all it sees."""
+
+    def act(self, stack_u8: np.ndarray, obs: Any, info: dict[str, Any]) -> int:
+        return int(self.policy.act(stack_u8))
+
+
 def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None,
              episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
              viewer: Any = None, progress: bool = True) -> EvalResult:
@@ -190,6 +217,22 @@ def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping
     `max_steps` caps an episode (on top of the env's own time limit); without either, 1000 steps.
     `video_path` writes every episode's rendered frames, one after another, to one video file.
     """
+    policy, meta = resolve_policy(policy_or_path)
+    if env_id is None:
+        env_id = meta.get("env_id") or DEFAULT_ENV_ID
+        if env_kwargs is None:
+            env_kwargs = meta.get("env_kwargs") or {}
+    return rollouts(PolicyActor(policy), int(policy.n_actions), env_id, env_kwargs, episodes=episodes, seed=seed,
+                    max_steps=max_steps, video_path=video_path, viewer=viewer, progress=progress)
+
+
+def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mapping[str, Any] | None = None,
+             episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
+             viewer: Any = None, progress: bool = True, desc: str = "evaluate") -> EvalResult:
+    """Play `episodes` episodes with `actor`, episode i in a fresh env seeded `seed + i` (see `evaluate`).
+
+    `n_actions`: what the actor was made for (InputError if the env's action space differs); None = any.
+    """
     from tqdm import tqdm
 
     from vidimit.frames import FrameStacker
@@ -198,25 +241,20 @@ def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping
         raise InputError(f"--episodes must be >= 1, got {episodes}")
     if max_steps is not None and max_steps < 1:
         raise InputError(f"--max-steps must be >= 1, got {max_steps}")
-    policy, meta = resolve_policy(policy_or_path)
-    if env_id is None:
-        env_id = meta.get("env_id") or DEFAULT_ENV_ID
-        if env_kwargs is None:
-            env_kwargs = meta.get("env_kwargs") or {}
     env_kwargs = dict(env_kwargs or {})
     viewer = viewer if viewer is not None else default_viewer()
 
-    returns, lengths, scores, truncs = [], [], [], []
-    has_score = True
-    counts = np.zeros(policy.n_actions, np.int64)
     probe = make_env(env_id, env_kwargs)  # fail on a bad id / kwargs / action space before anything starts
     n = int(probe.action_space.n)
     probe.close()
-    if n != policy.n_actions:
-        raise InputError(f"env {env_id!r} has {n} actions, the policy was trained for {policy.n_actions}")
+    if n_actions is not None and n != n_actions:
+        raise InputError(f"env {env_id!r} has {n} actions, the policy was trained for {n_actions}")
+    returns, lengths, scores, truncs = [], [], [], []
+    has_score = True
+    counts = np.zeros(n, np.int64)
     writer = None
     t0 = time.perf_counter()
-    bar = tqdm(range(episodes), desc="evaluate", unit="ep", disable=not progress, leave=False)
+    bar = tqdm(range(episodes), desc=desc, unit="ep", disable=not progress, leave=False)
     try:
         for i in bar:
             env = make_env(env_id, env_kwargs)
@@ -225,7 +263,8 @@ def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping
                 if limit is None:
                     spec_limit = getattr(env.spec, "max_episode_steps", None) if env.spec else None
                     limit = spec_limit or DEFAULT_MAX_STEPS
-                _, info = env.reset(seed=seed + i)
+                obs, info = env.reset(seed=seed + i)
+                actor.reset()
                 frame = _render_rgb(env, env_id)
                 stacker = FrameStacker()
                 stack = stacker.reset(frame)
@@ -239,13 +278,13 @@ def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping
                     if writer is not None:
                         writer.write(frame)
                     viewer.eval_frame(i, steps, frame)
-                    action = policy.act(stack)
+                    action = int(actor.act(stack, obs, info))
                     viewer.eval_action(i, steps, action)
                     counts[action] += 1
-                    _, reward, term, trunc, info = env.step(action)
+                    obs, reward, term, trunc, info = env.step(action)
                     ret += float(reward)
                     steps += 1
-                    frame = _render_rgb(env, env_id)
+                    frame = _render_rgb(env, env_id)  # frame t+1, what action t led to
                     stack = stacker.push(frame)
                     if term or trunc or steps >= limit:
                         truncated = bool(trunc or (steps >= limit and not term))

@@ -57,6 +57,9 @@ class PolicyConfig:
     brightness: float = 0.0  # random contrast factor in [1-b, 1+b] and offset in [-b, b] * 255; 0 = off
     val_fraction: float = 0.1  # fraction of videos held out for early stopping (at least one if >= 2 videos)
     evals_per_epoch: int = 2  # held-out evaluations per epoch; the best one (balanced accuracy) is kept
+    early_stop: bool = True  # keep the model at the best held-out evaluation (else the last one)
+    ema: float = 0.0  # Polyak averaging of the weights per step (e.g. 0.995); the average is what is kept; 0 = off
+    cosine: bool = False  # cosine decay of the learning rate to 0 over the run
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
 
@@ -274,6 +277,7 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     model = CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout)
     model.set_input_stats(samples.frames[::7])  # a subsample is plenty for two numbers
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
     loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights), label_smoothing=cfg.label_smoothing)
     bs = int(cfg.batch_size)
     steps_per_epoch = max(1, math.ceil(len(train_sel) / bs))
@@ -291,22 +295,31 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
         sel = order[pos:pos + bs]
         pos += bs
         model.train()
+        if cfg.cosine:
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total))
         x = _augment(samples.stacks(sel), cfg, rng)
         loss = loss_fn(model(x), labels_t[sel])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         step += 1
+        if ema_model is not None:
+            with torch.no_grad():
+                for pe, pm in zip(ema_model.parameters(), model.parameters(), strict=True):
+                    pe.mul_(cfg.ema).add_(pm, alpha=1 - cfg.ema)
+        kept = ema_model if ema_model is not None else model
         if log is not None and (step % 20 == 0 or step == total):
             log("policy/loss", step, loss.item())
         if len(val_sel) and (step % eval_every == 0 or step == total):
-            pred = _predict_logits(model, samples, val_sel).argmax(axis=1)
+            pred = _predict_logits(kept, samples, val_sel).argmax(axis=1)
             acc = balanced_accuracy(pred, samples.labels[val_sel], n_actions)
             if log is not None:
                 log("policy/balanced_accuracy", step, acc)
             if acc >= best_acc:  # on a tie the later (longer trained) model
-                best_state, best_step, best_acc = copy.deepcopy(model.state_dict()), step, acc
-    if best_state is not None and n_steps is None:
+                best_state, best_step, best_acc = copy.deepcopy(kept.state_dict()), step, acc
+    model = ema_model if ema_model is not None else model
+    if best_state is not None and n_steps is None and cfg.early_stop:
         model.load_state_dict(best_state)
     else:
         best_step = step
