@@ -182,6 +182,10 @@ class ObstaclesEnv(gym.Env):
     def close(self):
         self._surface = None
 
+    def expert(self) -> ObstaclesExpert:
+        """The hand-made expert (vidimit.envs.experts.get_expert finds it here)."""
+        return ObstaclesExpert(self)
+
 
 PHI_SLICE = (0, 1)  # phi = the agent's (x, y): the part of the state the action moves
 PHI_NAMES = ("x", "y")
@@ -261,7 +265,4 @@ class ObstaclesExpert:
         return heuristic(self.env, obs)
 
 
-OBSTACLES_ID = "vidimit/Obstacles-v0"
-if OBSTACLES_ID not in gym.registry:  # also registered from vidimit.envs; this makes "vidimit.envs.obstacles:..." work
-    gym.register(id=OBSTACLES_ID, entry_point="vidimit.envs.obstacles:ObstaclesEnv",
-                 max_episode_steps=MAX_EPISODE_STEPS)
+OBSTACLES_ID = "vidimit/Obstacles-v0"  # registered in vidimit/envs/__init__.py (max_episode_steps 200)

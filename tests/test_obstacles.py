@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from vidimit.envs.obstacles import (
     AGENT_RADIUS,
     MAX_STEP,
@@ -11,8 +12,6 @@ from vidimit.envs.obstacles import (
     ObstaclesExpert,
     heuristic,
 )
-
-import vidimit  # noqa: F401  (headless SDL before pygame)
 
 
 @pytest.mark.parametrize("n", [1, 2])

@@ -1,0 +1,180 @@
+"""Continuous actions from state demos: gradient inference, eq. 4 through the dynamics, the demos format, the CLI."""
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vidimit import continuous as C  # noqa: N812
+from vidimit.demos import StateDemos, learn_command, load_demo_files, load_demos, record_state_demos, save_demos
+from vidimit.envs.obstacles import MAX_STEP, PHI_NAMES, PHI_SLICE, heuristic
+from vidimit.errors import InputError
+
+OBST = "vidimit/Obstacles-v0"
+
+
+class KnownLinearDynamics:
+    """phi' = phi + B a + c, exactly: the known answer for inference (no parameters of its own)."""
+
+    def __init__(self, B: np.ndarray, c: np.ndarray):
+        import torch
+
+        self.B, self.c = torch.as_tensor(B, dtype=torch.float32), torch.as_tensor(c, dtype=torch.float32)
+        self.net = torch.nn.Sequential()
+        self.stats = {"delta_std": np.ones(B.shape[0], np.float32)}
+        self.action_dim = B.shape[1]
+
+    def torch_forward(self, phi, actions):
+        return phi + actions @ self.B.T + self.c
+
+
+def test_gradient_inference_recovers_known_actions_under_known_linear_dynamics():
+    rng = np.random.default_rng(0)
+    B = np.array([[0.3, 0.1], [-0.05, 0.2]])
+    dyn = KnownLinearDynamics(B, np.array([0.01, -0.02]))
+    phi = rng.uniform(-5, 5, size=(200, 2)).astype(np.float32)
+    a_true = rng.uniform(-0.9, 0.9, size=(200, 2)).astype(np.float32)
+    nxt = phi + a_true @ B.T + np.array([0.01, -0.02], np.float32)
+    a, res = C.infer_actions_gradient(dyn, phi, nxt, -np.ones(2), np.ones(2), steps=400, lr=0.1)
+    assert np.max(np.abs(a - a_true)) < 2e-3
+    assert np.max(res) < 1e-3
+
+
+def test_gradient_inference_through_a_learned_dynamics_model():
+    """The shared stage (vidimit.dynamics, continuous actions) fit on linear data, then inverted by gradient."""
+    from vidimit.dynamics import DynamicsConfig, train_dynamics
+    from vidimit.types import Transitions
+
+    rng = np.random.default_rng(1)
+    B = np.array([[0.25, 0.0], [0.0, 0.25]], np.float32)
+    phi = rng.uniform(0, 10, size=(3000, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(3000, 2)).astype(np.float32)
+    tr = Transitions(phi=phi, actions=act, next_phi=phi + act @ B.T, reward=np.ones(3000, np.float32))
+    dyn = train_dynamics(tr, DynamicsConfig(hidden=8, steps=1500), seed=0, names=("x", "y"))
+    a_true = rng.uniform(-0.8, 0.8, size=(100, 2)).astype(np.float32)
+    p = rng.uniform(1, 9, size=(100, 2)).astype(np.float32)
+    a, _ = C.infer_actions_gradient(dyn, p, p + a_true @ B.T, -np.ones(2), np.ones(2))
+    assert np.mean(np.abs(a - a_true)) < 0.05
+
+
+@pytest.fixture(scope="module")
+def demos1():
+    return record_state_demos(OBST, {"n_obstacles": 1}, heuristic, 40, 0, PHI_SLICE, PHI_NAMES)
+
+
+def test_eq4_policy_recovers_the_experts_actions(demos1):
+    """Eq. 4 with the obstacle env's exact dynamics (phi' = phi + MAX_STEP a): the policy learns the expert's
+    actions without ever seeing them."""
+    import torch
+
+    torch.manual_seed(0)
+    dyn = KnownLinearDynamics(MAX_STEP * np.eye(2), np.zeros(2))
+    dyn.stats = {"delta_std": np.full(2, 0.1, np.float32)}
+    s, p, n = C.expert_pairs(demos1.states, demos1.phi_slice)
+    mean, std = C.state_stats(demos1.states)
+    pol = C.make_policy(s.shape[1], 2, (64, 64), mean, std, -np.ones(2), np.ones(2), seed=0)
+    before = C.phi_error(pol, dyn, s, p, n)
+    C.model_based_update(pol, dyn, s, p, n, steps=800, batch=256, lr=2e-3, rng=np.random.default_rng(0))
+    after = C.phi_error(pol, dyn, s, p, n)
+    a_true = np.concatenate(demos1.actions)
+    with torch.no_grad():
+        a_pol = pol(torch.as_tensor(s)).numpy()
+    assert after < 0.25 * before
+    assert np.mean(np.abs(a_pol - a_true)) < 0.1
+
+
+def test_demos_round_trip_and_format(tmp_path, demos1):
+    path = tmp_path / "d.npz"
+    save_demos(path, demos1)
+    back = load_demos(path)
+    assert back.actions is None  # learning's view: no true actions unless asked
+    assert len(back.states) == 40 and back.state_dim == 12 and back.phi_names == ("x", "y")
+    np.testing.assert_array_equal(back.states[3], demos1.states[3])
+    np.testing.assert_array_equal(back.phis()[3], demos1.states[3][:, [0, 1]])
+    with_a = load_demos(path, with_actions=True)
+    np.testing.assert_array_equal(with_a.actions[5], demos1.actions[5])
+    assert back.env_id == OBST and back.env_kwargs == {"n_obstacles": 1}
+    # the episode_starts alternative
+    d = dict(np.load(path))
+    lengths = d.pop("episode_lengths")
+    d["episode_starts"] = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    np.savez(tmp_path / "starts.npz", **d)
+    np.testing.assert_array_equal(load_demos(tmp_path / "starts.npz").states[7], demos1.states[7])
+
+
+def _bad(tmp_path, name, **arrays):
+    p = tmp_path / name
+    np.savez(p, **arrays)
+    return p
+
+
+def test_bad_demos_are_input_errors(tmp_path, demos1):
+    good = tmp_path / "good.npz"
+    save_demos(good, demos1)
+    d = dict(np.load(good))
+    no_phi = {k: v for k, v in d.items() if k not in ("phi_slice", "phi_names")}
+    with pytest.raises(InputError, match="no phi declared"):
+        load_demos(_bad(tmp_path, "nophi.npz", **no_phi))
+    with pytest.raises(InputError, match="outside the 12 state columns"):
+        load_demos(_bad(tmp_path, "slice.npz", **{**d, "phi_slice": np.array([0, 12])}))
+    with pytest.raises(InputError, match="sum to"):
+        load_demos(_bad(tmp_path, "len.npz", **{**d, "episode_lengths": d["episode_lengths"][:-1]}))
+    other = record_state_demos(OBST, {"n_obstacles": 2}, heuristic, 3, 0, PHI_SLICE, PHI_NAMES)
+    save_demos(tmp_path / "two.npz", other)
+    with pytest.raises(InputError, match="columns"):
+        load_demo_files([good, tmp_path / "two.npz"])
+    with pytest.raises(InputError, match="no such file"):
+        load_demos(tmp_path / "missing.npz")
+
+
+def test_dynamics_checkpoint_for_another_phi_is_refused(tmp_path, demos1):
+    from vidimit.dynamics import DynamicsConfig, save_dynamics, train_dynamics
+    from vidimit.types import Transitions
+
+    rng = np.random.default_rng(0)
+    phi = rng.normal(size=(50, 2)).astype(np.float32)
+    act = rng.normal(size=(50, 2)).astype(np.float32)
+    dyn = train_dynamics(Transitions(phi=phi, actions=act, next_phi=phi + act, reward=np.ones(50, np.float32)),
+                         DynamicsConfig(hidden=8, steps=10), seed=0, names=("angle", "speed"))
+    save_dynamics(tmp_path / "dyn.pt", dyn)
+    save_demos(tmp_path / "d.npz", demos1)
+    cfg = C.preset("tiny", dynamics=str(tmp_path / "dyn.pt"))
+    with pytest.raises(InputError, match="phi"):
+        C.learn_from_demos([tmp_path / "d.npz"], tmp_path / "run", cfg, seed=0, progress=False)
+
+
+def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1):
+    """Algorithm 1 on one-obstacle demos through the CLI, then one-shot on two obstacles with its frozen f."""
+    d1, d2 = tmp_path / "one.npz", tmp_path / "two.npz"
+    save_demos(d1, demos1)
+    save_demos(d2, record_state_demos(OBST, {"n_obstacles": 2}, heuristic, 10, 500, PHI_SLICE, PHI_NAMES))
+    run1, run2 = tmp_path / "run1", tmp_path / "run2"
+    cmd = [sys.executable, "-m", "vidimit.cli", "learn", str(d1), "--out", str(run1), "--preset", "tiny",
+           "--rerun", "off", "--quiet", "--seed", "0"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for f in ("policy.pt", "dynamics.pt", "predictor.pt", "summary.json", "metrics.jsonl", "config.json"):
+        assert (run1 / f).is_file(), f
+    # one-shot: frozen dynamics from run1, no exploration (the CLI's --dynamics lands in learn_command)
+    args = argparse.Namespace(inputs=[str(d2)], out=str(run2), force_new=False, seed=0, steps=None, device=None,
+                              preset="tiny", resume=None, quiet=True, rerun="off", rerun_url=None,
+                              rerun_frame_every=None, env=None, env_kwargs=None, dynamics=str(run1 / "dynamics.pt"))
+    assert learn_command(args) == 0
+    import json
+
+    s = json.loads((run2 / "summary.json").read_text())
+    assert s["mode"] == "one-shot" and s["explorer_episodes"] == 0 and s["env_kwargs"] == {"n_obstacles": 2}
+    assert not (run2 / "dynamics.pt").exists()  # the frozen model stays where it was
+    pol, meta = C.load_mlp_policy(run2 / "policy.pt")
+    assert meta["state_dim"] == 16 and pol.act(np.zeros(16, np.float32)).shape == (2,)
+    # a demos file with the wrong phi for that checkpoint: one line, exit 2, through the CLI
+    bad = StateDemos(states=demos1.states, phi_slice=np.array([2, 3]), phi_names=("tx", "ty"), env_id=OBST,
+                     env_kwargs={"n_obstacles": 1})
+    save_demos(tmp_path / "bad.npz", bad)
+    args.inputs, args.out = [str(tmp_path / "bad.npz")], str(tmp_path / "run3")
+    with pytest.raises(InputError, match="phi"):
+        learn_command(args)
+    assert not Path(tmp_path / "run3").exists()

@@ -1,0 +1,646 @@
+"""Continuous actions from state demonstrations (paper 2.2, eq. 4; experiments 3.1 and 3.2).
+
+The discrete pipeline infers one action per expert pair by trying every action through the dynamics model.
+With continuous actions the policy itself is the encoder: its action for s_t goes through the FROZEN dynamics
+f and the policy is trained to make f(phi_t, pi(s_t)) land on the expert's phi_{t+1} (eq. 4, first term),
+by back-propagating through f. Algorithm 1 alternates this with fits of f on what a model-free explorer (DDPG,
+stable-baselines3) met in the env, `switching_frequency` explorer episodes apart. The policy and the DDPG
+actor are ONE network: the model-based update writes into the actor, as in the paper (3.2: "the same policy
+network for both model-based and model-free policy").
+
+Shared stages (not forked): vidimit.dynamics (f, one hidden layer), vidimit.predictor (LSTM, context="state"),
+vidimit.reward (eq. 1), vidimit.replay (reward-prioritised buffer). One-shot transfer (`dynamics=RUN/dynamics.pt`):
+f is loaded, frozen, and only eq. 4 runs: no predictor, no exploration.
+
+Entry point for `vidimit learn DEMOS.npz`: `learn_from_demos(demo_paths, out_dir, cfg, seed, device, resume, viewer)`.
+Run folder: config.json, policy.pt (an MLP checkpoint, `load_mlp_policy`), dynamics.pt, predictor.pt (when
+explored with the estimated reward), metrics.jsonl, curve.json (eval return against explorer episodes),
+summary.json.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vidimit.demos import StateDemos, load_demo_files
+from vidimit.errors import InputError
+
+POLICY_FORMAT = "vidimit-mlp-1"
+EVAL_SEED = 10_000  # evaluation episodes use reset seeds EVAL_SEED + i: never a demo's seed (demos start at 0)
+
+
+@dataclass(frozen=True)
+class ContinuousConfig:
+    """Algorithm 1 for continuous actions. Defaults: the paper's obstacle-avoider settings (3.2).
+
+    policy_hidden: MLP widths, shared by the model-based policy and the DDPG actor (and the critic).
+    dynamics_hidden: units of f's one hidden layer (paper: 8). dynamics_steps: Adam steps per fit (warm start).
+    cycles: Algorithm 1 iterations k; switching_frequency: explorer episodes per cycle (paper: 5).
+    mb_steps/mb_batch/mb_lr: eq. 4 updates per cycle (one-shot: `oneshot_steps` in total).
+    reward: "estimated" (eq. 1 from the predictor) or "true" (the env's reward, reacher experiment 3.1).
+    reward_sigma: eq. 1's sigma in phi units; None = half the expert's median per-step phi change.
+    mb_updates: False = DDPG alone (the baseline of Figure 3b), same loop otherwise.
+    dynamics: path of a frozen dynamics checkpoint -> one-shot transfer (no predictor, no exploration).
+    val_fraction: demo episodes held out (paper: 800 / 200) for the reported errors.
+    eval_episodes: test episodes after each cycle (the curve) and `final_eval_episodes` at the end.
+    max_episode_steps: explorer / evaluation episode length (None: the env's own).
+    env_id, env_kwargs: override the env stored in the demos file (None: the demos' own).
+    """
+
+    policy_hidden: tuple[int, ...] = (64, 64)
+    dynamics_hidden: int = 8
+    dynamics_steps: int = 600
+    dynamics_first_steps: int = 2000
+    cycles: int = 40
+    switching_frequency: int = 5
+    mb_steps: int = 200
+    mb_batch: int = 256
+    mb_lr: float = 1e-3
+    oneshot_steps: int = 6000
+    reward: str = "estimated"
+    reward_k: float = 1.0
+    reward_sigma: float | None = None
+    mb_updates: bool = True
+    predictor_steps: int = 600
+    ddpg_lr: float = 1e-3
+    ddpg_noise: float = 0.2
+    ddpg_batch: int = 256
+    ddpg_learning_starts: int = 200
+    ddpg_gamma: float = 0.98
+    replay_alpha: float = 0.6
+    dynamics: str | None = None
+    val_fraction: float = 0.2
+    eval_episodes: int = 5
+    final_eval_episodes: int = 50
+    max_episode_steps: int | None = None
+    env_id: str | None = None
+    env_kwargs: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.reward not in ("estimated", "true"):
+            raise InputError(f"reward must be 'estimated' or 'true', got {self.reward!r}")
+        if self.switching_frequency < 1 or self.cycles < 0:
+            raise InputError("switching_frequency must be >= 1 and cycles >= 0")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    # a few minutes on 2 cores
+    "quick": {"cycles": 10, "dynamics_first_steps": 1000, "dynamics_steps": 300, "mb_steps": 150,
+              "oneshot_steps": 2000, "predictor_steps": 200, "final_eval_episodes": 20},
+    # seconds: tests
+    "tiny": {"cycles": 2, "switching_frequency": 2, "dynamics_first_steps": 200, "dynamics_steps": 50,
+             "mb_steps": 30, "oneshot_steps": 150, "predictor_steps": 20, "eval_episodes": 1,
+             "final_eval_episodes": 3, "ddpg_learning_starts": 20, "max_episode_steps": 60},
+}
+
+
+def preset(name: str = "default", **overrides: Any) -> ContinuousConfig:
+    """A named preset ("default", "quick", "tiny") with field overrides (e.g. from `--set K=V`)."""
+    if name not in PRESETS:
+        raise InputError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    fields = set(ContinuousConfig.__dataclass_fields__)
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise InputError(f"unknown continuous setting(s) {', '.join(bad)}; known: {', '.join(sorted(fields))}")
+    kw = {**PRESETS[name], **overrides}
+    if "policy_hidden" in kw:
+        kw["policy_hidden"] = tuple(int(h) for h in kw["policy_hidden"])
+    return ContinuousConfig(**kw)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The policy: an MLP on the standardised state, tanh-bounded actions
+# ----------------------------------------------------------------------------------------------------------------
+def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int):
+    """Linear-ReLU-...-Linear-Tanh: the same layout as stable-baselines3's DDPG actor `mu`, so weights copy 1:1."""
+    import torch.nn as nn
+
+    layers: list[nn.Module] = []
+    d = in_dim
+    for h in hidden:
+        layers += [nn.Linear(d, h), nn.ReLU()]
+        d = h
+    layers += [nn.Linear(d, out_dim), nn.Tanh()]
+    return nn.Sequential(*layers)
+
+
+def _make_policy_cls():
+    import torch
+    import torch.nn as nn
+
+    class MlpPolicy(nn.Module):
+        """pi(s) = low + (high - low) * (mu((s - mean) / std) + 1) / 2: states [B, S] (raw) -> actions [B, A]."""
+
+        def __init__(self, state_dim: int, action_dim: int, hidden: Sequence[int], state_mean: np.ndarray,
+                     state_std: np.ndarray, action_low: np.ndarray, action_high: np.ndarray):
+            super().__init__()
+            self.hidden = tuple(int(h) for h in hidden)
+            self.mu = _mlp(state_dim, self.hidden, action_dim)
+            self.register_buffer("state_mean", torch.as_tensor(np.asarray(state_mean, np.float32)))
+            self.register_buffer("state_std", torch.as_tensor(np.asarray(state_std, np.float32)))
+            self.register_buffer("action_low", torch.as_tensor(np.asarray(action_low, np.float32)))
+            self.register_buffer("action_high", torch.as_tensor(np.asarray(action_high, np.float32)))
+
+        def normalise(self, states):
+            return (states - self.state_mean) / self.state_std
+
+        def forward(self, states):
+            u = self.mu(self.normalise(states))
+            return self.action_low + (self.action_high - self.action_low) * (u + 1.0) / 2.0
+
+        def act(self, state: np.ndarray) -> np.ndarray:
+            """One raw state [S] -> action [A] (numpy), deterministic."""
+            with torch.no_grad():
+                return self(torch.as_tensor(np.asarray(state, np.float32))[None])[0].numpy()
+
+    return MlpPolicy
+
+
+def make_policy(state_dim: int, action_dim: int, hidden: Sequence[int], state_mean: np.ndarray,
+                state_std: np.ndarray, action_low: np.ndarray, action_high: np.ndarray, seed: int):
+    import torch
+
+    torch.manual_seed(seed)
+    return _make_policy_cls()(state_dim, action_dim, hidden, state_mean, state_std, action_low, action_high)
+
+
+def state_stats(states: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of the demo states; constant columns (an obstacle that never moves...) get std 1."""
+    allst = np.concatenate(states).astype(np.float64)
+    std = allst.std(0)
+    return allst.mean(0).astype(np.float32), np.where(std > 1e-6, std, 1.0).astype(np.float32)
+
+
+def save_mlp_policy(path: str | Path, policy, meta: dict[str, Any]) -> None:
+    from vidimit.runs import atomic_torch_save
+
+    atomic_torch_save(path, {"format": POLICY_FORMAT, "hidden": list(policy.hidden),
+                             "state_dim": int(policy.state_mean.shape[0]),
+                             "action_dim": int(policy.action_low.shape[0]),
+                             "state_dict": policy.state_dict(), "meta": meta})
+
+
+def load_mlp_policy(path: str | Path):
+    """(policy, meta) from `save_mlp_policy`; InputError for a missing file or another kind of checkpoint."""
+    import torch
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such policy checkpoint")
+    try:
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise InputError(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict) or ck.get("format") != POLICY_FORMAT:
+        raise InputError(f"{p}: not a vidimit continuous (MLP) policy checkpoint")
+    S, A = ck["state_dim"], ck["action_dim"]
+    pol = _make_policy_cls()(S, A, ck["hidden"], np.zeros(S), np.ones(S), -np.ones(A), np.ones(A))
+    pol.load_state_dict(ck["state_dict"])
+    pol.eval()
+    return pol, dict(ck["meta"])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Gradient-based action inference and the eq. 4 policy update
+# ----------------------------------------------------------------------------------------------------------------
+def infer_actions_gradient(dynamics, phi: np.ndarray, next_phi: np.ndarray, action_low: np.ndarray,
+                           action_high: np.ndarray, steps: int = 300, lr: float = 0.1,
+                           seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """argmin_a |f(phi, a) - next_phi|^2 for each expert pair, by gradient descent through f.
+
+    The action is parametrised as low + (high - low) * sigmoid(z), so it stays inside the bounds f was fit on.
+    dynamics: anything with a differentiable `torch_forward(phi [N, D], actions [N, A]) -> [N, D]`.
+    Returns (actions [N, A], residual [N] = |f(phi, a) - next_phi|).
+    """
+    import torch
+
+    torch.manual_seed(seed)
+    phi_t = torch.as_tensor(np.asarray(phi, np.float32))
+    nxt = torch.as_tensor(np.asarray(next_phi, np.float32))
+    lo = torch.as_tensor(np.asarray(action_low, np.float32))
+    hi = torch.as_tensor(np.asarray(action_high, np.float32))
+    z = torch.zeros(len(phi_t), len(lo), requires_grad=True)  # starts at the middle of the box
+    opt = torch.optim.Adam([z], lr=lr)
+    for _ in range(steps):
+        a = lo + (hi - lo) * torch.sigmoid(z)
+        loss = ((dynamics.torch_forward(phi_t, a) - nxt) ** 2).sum(1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        a = lo + (hi - lo) * torch.sigmoid(z)
+        res = torch.linalg.norm(dynamics.torch_forward(phi_t, a) - nxt, dim=1)
+    return a.numpy(), res.numpy()
+
+
+def expert_pairs(states: Sequence[np.ndarray], phi_slice: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s_t [N, S], phi_t [N, D], phi_{t+1} [N, D]) over all steps of all episodes."""
+    s = np.concatenate([ep[:-1] for ep in states]).astype(np.float32)
+    p = np.concatenate([ep[:-1, phi_slice] for ep in states]).astype(np.float32)
+    n = np.concatenate([ep[1:, phi_slice] for ep in states]).astype(np.float32)
+    return s, p, n
+
+
+def _phi_scale(dynamics) -> np.ndarray:
+    # residuals in units of the typical per-step change of each phi component, so cos/sin and velocities
+    # (reacher) weigh alike
+    return np.asarray(dynamics.stats["delta_std"], np.float32)
+
+
+def model_based_update(policy, dynamics, states: np.ndarray, phi: np.ndarray, next_phi: np.ndarray, steps: int,
+                       batch: int, lr: float, rng: np.random.Generator, optimizer=None,
+                       log: Callable[[str, int, float], None] | None = None, step0: int = 0) -> float:
+    """Eq. 4, first term: `steps` Adam steps on mean |(f(phi_t, pi(s_t)) - phi_{t+1}) / scale|^2 with f frozen.
+
+    Only the policy's parameters move (f's are excluded from the optimiser and get no gradient).
+    Returns the mean loss of the last 10% of steps.
+    """
+    import torch
+
+    for p in dynamics.net.parameters():
+        p.requires_grad_(False)
+    opt = optimizer or torch.optim.Adam(policy.parameters(), lr=lr)
+    s_t, p_t, n_t = (torch.as_tensor(x) for x in (states, phi, next_phi))
+    scale = torch.as_tensor(_phi_scale(dynamics))
+    losses = []
+    for k in range(steps):
+        idx = torch.as_tensor(rng.integers(0, len(s_t), size=min(batch, len(s_t))))
+        pred = dynamics.torch_forward(p_t[idx], policy(s_t[idx]))
+        loss = (((pred - n_t[idx]) / scale) ** 2).sum(1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+        if log is not None and (k % max(steps // 10, 1) == 0 or k == steps - 1):
+            log("policy/mb_loss", step0 + k, loss.item())
+    for p in dynamics.net.parameters():
+        p.requires_grad_(True)
+    tail = losses[-max(len(losses) // 10, 1):] if losses else [float("nan")]
+    return float(np.mean(tail))
+
+
+def phi_error(policy, dynamics, states: np.ndarray, phi: np.ndarray, next_phi: np.ndarray) -> float:
+    """RMS of |f(phi_t, pi(s_t)) - phi_{t+1}| in phi units (the eq. 4 residual, unscaled)."""
+    import torch
+
+    with torch.no_grad():
+        pred = dynamics.torch_forward(torch.as_tensor(phi), policy(torch.as_tensor(states))).numpy()
+    return float(np.sqrt(np.mean(np.sum((pred - next_phi) ** 2, axis=1))))
+
+
+def train_bc(policy, states: np.ndarray, actions: np.ndarray, steps: int, batch: int, lr: float, seed: int) -> float:
+    """Behaviour cloning from TRUE actions (the baseline): MSE between pi(s_t) and a_t, same network and budget."""
+    import torch
+
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    s_t, a_t = torch.as_tensor(states), torch.as_tensor(actions)
+    loss = torch.tensor(float("nan"))
+    for _ in range(steps):
+        idx = torch.as_tensor(rng.integers(0, len(s_t), size=min(batch, len(s_t))))
+        loss = ((policy(s_t[idx]) - a_t[idx]) ** 2).sum(1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(loss.item())
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Evaluation
+# ----------------------------------------------------------------------------------------------------------------
+def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None, max_episode_steps: int | None = None,
+             render_mode: str | None = None):
+    """gymnasium.make with vidimit's envs registered; unknown ids -> InputError."""
+    import gymnasium as gym
+
+    import vidimit.envs  # noqa: F401
+    # (registers vidimit/Flapper-v0, vidimit/Obstacles-v0)
+
+    kw = dict(env_kwargs or {})
+    if max_episode_steps is not None:
+        kw["max_episode_steps"] = int(max_episode_steps)
+    try:
+        return gym.make(env_id, render_mode=render_mode, **kw)
+    except gym.error.Error as e:
+        raise InputError(f"unknown env {env_id!r} ({e})") from None
+    except (ModuleNotFoundError, ImportError) as e:
+        raise InputError(f"env {env_id!r} cannot be made: {e}") from None
+    except TypeError as e:
+        raise InputError(f"env {env_id!r}: bad env arguments {kw} ({e})") from None
+
+
+def rollout_returns(act: Callable[[Any, np.ndarray], np.ndarray], env_id: str, env_kwargs: dict[str, Any] | None,
+                    episodes: int, seed: int = EVAL_SEED, max_episode_steps: int | None = None,
+                    viewer=None) -> dict[str, Any]:
+    """Play `act(env, obs) -> action` for `episodes` episodes (reset seeds seed + i); the true returns.
+
+    Works for the expert (`heuristic`), a policy (`lambda env, o: policy.act(o)`) or anything alike, so the
+    table's three rows are measured by the same code on the same seeds.
+    """
+    env = make_env(env_id, env_kwargs, max_episode_steps)
+    returns, lengths, collisions, arrivals = [], [], 0, 0
+    for i in range(episodes):
+        obs, info = env.reset(seed=seed + i)
+        ret, n = 0.0, 0
+        while True:
+            obs, r, term, trunc, info = env.step(act(env, obs))
+            ret += float(r)
+            n += 1
+            if term or trunc:
+                break
+        returns.append(ret)
+        lengths.append(n)
+        collisions += int(bool(info.get("collided", False)))
+        arrivals += int(bool(info.get("arrived", False)))
+        if viewer is not None:
+            viewer.eval_return(i, ret)
+    env.close()
+    return {"mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
+            "returns": [float(r) for r in returns], "mean_length": float(np.mean(lengths)),
+            "collisions": collisions, "arrivals": arrivals, "episodes": episodes}
+
+
+def policy_actor(policy) -> Callable[[Any, np.ndarray], np.ndarray]:
+    return lambda env, obs: policy.act(obs)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The explorer side: an env wrapper that records (phi, a, phi') and gives DDPG its reward
+# ----------------------------------------------------------------------------------------------------------------
+def _make_explorer_wrapper_cls():
+    import gymnasium as gym
+
+    class ExplorerEnv(gym.Wrapper):
+        """What DDPG plays: observations standardised with the demo statistics (the shared policy's input),
+        the reward replaced by eq. 1 (or kept, reward="true"), and every transition's phi added to `buffer`.
+
+        The true returns of finished episodes are kept in `episode_returns` for the curve.
+        """
+
+        def __init__(self, env, phi_slice, mean, std, buffer, predictor=None, reward_cfg=None, reward_idx=None):
+            super().__init__(env)
+            self.phi_slice, self.mean, self.std = np.asarray(phi_slice), mean, std
+            self.buffer, self.predictor = buffer, predictor
+            self.reward_cfg, self.reward_idx = reward_cfg, reward_idx
+            S = env.observation_space.shape[0]
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(S,), dtype=np.float32)
+            self.episode_returns: list[float] = []
+            self.estimated_returns: list[float] = []
+            self._raw = None
+            self._pred = None
+            self._ret = self._est = 0.0
+
+        def _norm(self, obs):
+            return ((np.asarray(obs, np.float32) - self.mean) / self.std).astype(np.float32)
+
+        def reset(self, **kw):
+            obs, info = self.env.reset(**kw)
+            self._raw = np.asarray(obs, np.float32)
+            self._ret = self._est = 0.0
+            if self.predictor is not None:
+                self.predictor.reset()
+                self._pred = self.predictor.step(self._raw[self.phi_slice], self._raw)
+            return self._norm(obs), info
+
+        def step(self, action):
+            from vidimit.reward import heuristic_reward
+
+            obs, r_true, term, trunc, info = self.env.step(action)
+            raw = np.asarray(obs, np.float32)
+            phi, nphi = self._raw[self.phi_slice], raw[self.phi_slice]
+            if self.predictor is not None:
+                r_est = float(heuristic_reward(self._pred[self.reward_idx], nphi[self.reward_idx], self.reward_cfg))
+                self._pred = self.predictor.step(nphi, raw)
+            else:
+                r_est = float(r_true)
+            self.buffer.add(phi, np.asarray(action, np.float32), nphi, r_est if self.predictor is not None else 0.0)
+            self._raw = raw
+            self._ret += float(r_true)
+            self._est += r_est
+            if term or trunc:
+                self.episode_returns.append(self._ret)
+                self.estimated_returns.append(self._est)
+            reward = r_est if self.predictor is not None else float(r_true)
+            return self._norm(obs), reward, term, trunc, info
+
+    return ExplorerEnv
+
+
+def _copy_actor_into(policy, ddpg) -> None:
+    """policy.mu <- DDPG actor (after DDPG's own updates)."""
+    policy.mu.load_state_dict(ddpg.actor.mu.state_dict())
+
+
+def _copy_policy_into_actor(policy, ddpg) -> None:
+    """DDPG actor and its target <- policy.mu (after a model-based update): one network, two learners."""
+    ddpg.actor.mu.load_state_dict(policy.mu.state_dict())
+    ddpg.actor_target.mu.load_state_dict(policy.mu.state_dict())
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Algorithm 1 and one-shot transfer
+# ----------------------------------------------------------------------------------------------------------------
+def _auto_sigma(phis: Sequence[np.ndarray]) -> float:
+    steps = np.concatenate([np.linalg.norm(np.diff(p, axis=0), axis=1) for p in phis])
+    return float(max(0.5 * np.median(steps), 1e-3))
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Episode indices (train, validation), shuffled by seed; validation gets round(val_fraction * n) (>= 1 if n>1)."""
+    perm = np.random.default_rng(seed).permutation(n)
+    n_val = min(max(round(val_fraction * n), 1 if n > 1 else 0), n - 1)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: Callable[[str, int, float], None],
+                   viewer=None, dynamics=None, progress: bool = False) -> dict[str, Any]:
+    """Algorithm 1 with DDPG: predictor (if reward="estimated"), then `cycles` x [explore `switching_frequency`
+    episodes, fit f on the replay buffer, eq. 4 update of the shared actor], evaluating after each cycle.
+
+    `dynamics` given: frozen, one-shot transfer (eq. 4 only). Returns a dict with policy, dynamics, predictor,
+    curve ([(explorer episodes, eval mean return)]) and figures.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from vidimit.dynamics import DynamicsConfig, train_dynamics
+    from vidimit.replay import ReplayBuffer, ReplayConfig
+
+    rng = np.random.default_rng(seed)
+    tr_idx, val_idx = split_episodes(len(demos.states), cfg.val_fraction, seed)
+    train, val = demos.subset(tr_idx), demos.subset(val_idx)
+    s_tr, p_tr, n_tr = expert_pairs(train.states, demos.phi_slice)
+    s_va, p_va, n_va = expert_pairs(val.states, demos.phi_slice)
+    env = make_env(demos.env_id, demos.env_kwargs, cfg.max_episode_steps)
+    if env.observation_space.shape != (demos.state_dim,):
+        raise InputError(f"{demos.source}: states have {demos.state_dim} columns, but env {demos.env_id} "
+                         f"{demos.env_kwargs} observes {env.observation_space.shape}")
+    A = int(env.action_space.shape[0])
+    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    mean, std = state_stats(train.states)
+    policy = make_policy(demos.state_dim, A, cfg.policy_hidden, mean, std, low, high, seed)
+    out: dict[str, Any] = {"policy": policy, "predictor": None, "curve": [], "train_episodes": len(tr_idx),
+                           "val_episodes": len(val_idx)}
+
+    if dynamics is not None:  # one-shot transfer: f frozen, no exploration
+        if dynamics.action_dim != A:
+            raise InputError(f"dynamics checkpoint takes {dynamics.action_dim}-D actions; env has {A}-D actions")
+        loss = model_based_update(policy, dynamics, s_tr, p_tr, n_tr, cfg.oneshot_steps, cfg.mb_batch, cfg.mb_lr,
+                                  rng, log=log)
+        out.update(dynamics=dynamics, mb_loss=loss, val_phi_rmse=phi_error(policy, dynamics, s_va, p_va, n_va))
+        log("policy/val_phi_rmse", cfg.oneshot_steps, out["val_phi_rmse"])
+        env.close()
+        return out
+
+    from stable_baselines3 import DDPG
+    from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    predictor, reward_cfg, reward_idx = None, None, None
+    if cfg.reward == "estimated":
+        from vidimit.predictor import PredictorConfig, train_predictor
+        from vidimit.reward import RewardConfig
+
+        pcfg = PredictorConfig(context="state", steps=cfg.predictor_steps, error_dims=None,
+                               eval_every=max(cfg.predictor_steps // 5, 1), val_fraction=cfg.val_fraction)
+        # the predictor's own 80/20 split is by trajectory too; it sees all demos and validates on its 20%
+        predictor = train_predictor(demos.phis(), [s.astype(np.float32) for s in demos.states], pcfg, seed,
+                                    names=demos.phi_names, log=log, progress=progress)
+        sigma = cfg.reward_sigma if cfg.reward_sigma is not None else _auto_sigma(demos.phis())
+        reward_cfg = RewardConfig(k=cfg.reward_k, sigma=sigma, dims=None)
+        reward_idx = np.arange(len(demos.phi_names))
+        out["predictor"], out["reward_sigma"] = predictor, sigma
+
+    buffer = ReplayBuffer(ReplayConfig(alpha=cfg.replay_alpha if predictor is not None else 0.0))
+    wrapped = _make_explorer_wrapper_cls()(env, demos.phi_slice, mean, std, buffer, predictor, reward_cfg, reward_idx)
+    noise = NormalActionNoise(np.zeros(A), cfg.ddpg_noise * (high - low) / 2.0)
+    ddpg = DDPG("MlpPolicy", wrapped, learning_rate=cfg.ddpg_lr, batch_size=cfg.ddpg_batch, gamma=cfg.ddpg_gamma,
+                learning_starts=cfg.ddpg_learning_starts, action_noise=noise, seed=seed, device="cpu", verbose=0,
+                policy_kwargs={"net_arch": {"pi": list(cfg.policy_hidden), "qf": list(cfg.policy_hidden)}})
+    # the shared network starts as the DDPG actor's initial weights (identical layout; the state is
+    # standardised by the wrapper for DDPG and inside the policy for everyone else)
+    _copy_actor_into(policy, ddpg)
+    mb_opt = torch.optim.Adam(policy.parameters(), lr=cfg.mb_lr)
+    dcfg = DynamicsConfig(hidden=cfg.dynamics_hidden, steps=cfg.dynamics_first_steps)
+    dyn = None
+    for k in tqdm(range(cfg.cycles), desc="cycles", disable=not progress):
+        # 4: explore (DDPG learns from its reward as it goes)
+        ddpg.learn(total_timesteps=10**9, reset_num_timesteps=False,
+                   callback=StopTrainingOnMaxEpisodes(cfg.switching_frequency))
+        n_eps = len(wrapped.episode_returns)
+        for j, (ret, est) in enumerate(zip(wrapped.episode_returns[-cfg.switching_frequency:],
+                                           wrapped.estimated_returns[-cfg.switching_frequency:], strict=True)):
+            ep = n_eps - cfg.switching_frequency + j
+            log("explorer/true_return", ep, ret)
+            log("explorer/estimated_return", ep, est)
+            if viewer is not None:
+                viewer.explorer_return(ep, ret)
+        _copy_actor_into(policy, ddpg)
+        if cfg.mb_updates:
+            # 5: fit f on the replay buffer (warm start after the first fit; prioritised by estimated reward)
+            tr = buffer.as_transitions()
+            dyn = train_dynamics(tr, dcfg if dyn is None else replace(dcfg, steps=cfg.dynamics_steps), seed + k,
+                                 model=dyn, names=demos.phi_names, sample_p=buffer.probabilities(), log=log,
+                                 step0=k * 10_000)
+            # 6: eq. 4 on the expert pairs, f frozen; written back into the DDPG actor
+            loss = model_based_update(policy, dyn, s_tr, p_tr, n_tr, cfg.mb_steps, cfg.mb_batch, cfg.mb_lr, rng,
+                                      optimizer=mb_opt, log=log, step0=k * cfg.mb_steps)
+            _copy_policy_into_actor(policy, ddpg)
+            val_err = phi_error(policy, dyn, s_va, p_va, n_va)
+            log("policy/val_phi_rmse", n_eps, val_err)
+            if viewer is not None:
+                viewer.policy_loss(k, loss)
+        ev = rollout_returns(policy_actor(policy), demos.env_id, demos.env_kwargs, cfg.eval_episodes, EVAL_SEED,
+                             cfg.max_episode_steps)
+        out["curve"].append((n_eps, ev["mean_return"]))
+        log("eval/return", n_eps, ev["mean_return"])
+        if viewer is not None:
+            viewer.scalar("eval/return", n_eps, ev["mean_return"])
+    if dyn is None and len(buffer) >= 2:  # DDPG alone still leaves an f of what it explored (for transfer)
+        dyn = train_dynamics(buffer.as_transitions(), dcfg, seed, names=demos.phi_names, log=log)
+    out.update(dynamics=dyn, explorer_episodes=len(wrapped.episode_returns), replay_size=len(buffer), ddpg=ddpg,
+               buffer=buffer)
+    if dyn is not None:
+        out["val_phi_rmse"] = phi_error(policy, dyn, s_va, p_va, n_va)
+    env.close()
+    return out
+
+
+def learn_from_demos(demo_paths: Sequence[str | Path], out_dir: str | Path, cfg: ContinuousConfig | None = None,
+                     seed: int = 0, device: str = "cpu", resume: bool = False, viewer=None,
+                     progress: bool = True) -> dict[str, Any]:
+    """`vidimit learn DEMOS.npz ...`: Algorithm 1 on state demos, or one-shot transfer with `cfg.dynamics`.
+
+    out_dir must exist (the CLI's check_output_dir). device: only "cpu" (these nets are tiny). resume: a finished
+    run (summary.json present) is returned as it is; an unfinished one is started again from scratch.
+    Returns the summary dict (also written to out_dir/summary.json).
+    """
+    import torch
+
+    from vidimit.dynamics import load_dynamics, save_dynamics
+    from vidimit.runs import MetricsLog, atomic_write_json
+
+    cfg = cfg or ContinuousConfig()
+    run = Path(out_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    if resume and (run / "summary.json").is_file():
+        return json.loads((run / "summary.json").read_text())
+    if device != "cpu":
+        raise InputError(f"continuous learning runs on the CPU (tiny MLPs); got --device {device}")
+    demos = load_demo_files([str(p) for p in demo_paths]).without_actions()  # learning never sees the actions
+    if cfg.env_id is not None or cfg.env_kwargs is not None:
+        demos = replace(demos, env_id=cfg.env_id or demos.env_id,
+                        env_kwargs=cfg.env_kwargs if cfg.env_kwargs is not None else demos.env_kwargs)
+    if not demos.env_id:
+        raise InputError(f"{demos.source}: no env_id in the demos file; it is needed to explore and evaluate")
+    frozen = load_dynamics(cfg.dynamics, names=demos.phi_names) if cfg.dynamics else None
+    torch.manual_seed(seed)
+    atomic_write_json(run / "config.json", {"kind": "state_demos", "demos": [str(p) for p in demo_paths],
+                                            "env_id": demos.env_id, "env_kwargs": demos.env_kwargs,
+                                            "phi_names": list(demos.phi_names),
+                                            "phi_slice": demos.phi_slice.tolist(), "seed": seed,
+                                            "continuous": asdict(cfg)})
+    metrics = MetricsLog(run / "metrics.jsonl")
+
+    def log(metric: str, step: int, value: float) -> None:
+        metrics.log(metric, value, step)
+        if viewer is not None:
+            viewer.scalar(metric, step, value)
+
+    try:
+        res = run_algorithm1(demos, cfg, seed, log=log, viewer=viewer, dynamics=frozen, progress=progress)
+    finally:
+        metrics.close()
+    policy = res["policy"]
+    meta = {"env_id": demos.env_id, "env_kwargs": demos.env_kwargs, "phi_names": list(demos.phi_names),
+            "phi_slice": demos.phi_slice.tolist(), "state_dim": demos.state_dim}
+    save_mlp_policy(run / "policy.pt", policy, meta)
+    if res.get("dynamics") is not None and frozen is None:
+        save_dynamics(run / "dynamics.pt", res["dynamics"])
+    if res.get("predictor") is not None:
+        from vidimit.predictor import save_predictor
+
+        save_predictor(run / "predictor.pt", res["predictor"])
+    ev = rollout_returns(policy_actor(policy), demos.env_id, demos.env_kwargs, cfg.final_eval_episodes, EVAL_SEED,
+                         cfg.max_episode_steps, viewer=viewer)
+    summary = {
+        "kind": "state_demos", "mode": "one-shot" if frozen is not None else "algorithm1",
+        "env_id": demos.env_id, "env_kwargs": demos.env_kwargs, "demo_episodes": len(demos.states),
+        "train_episodes": res["train_episodes"], "val_episodes": res["val_episodes"],
+        "dynamics": cfg.dynamics, "explorer_episodes": res.get("explorer_episodes", 0),
+        "val_phi_rmse": res.get("val_phi_rmse"), "eval_mean_return": ev["mean_return"],
+        "eval_std_return": ev["std_return"], "eval_episodes": ev["episodes"], "eval_collisions": ev["collisions"],
+        "eval_arrivals": ev["arrivals"], "curve": res["curve"], "reward_sigma": res.get("reward_sigma"),
+        "seed": seed,
+    }
+    summary = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in summary.items()}
+    atomic_write_json(run / "summary.json", summary)
+    return summary
