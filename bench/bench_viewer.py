@@ -9,7 +9,7 @@ CPU time of the process (the JPEG encoder thread included). The learning itself 
 these are the viewer's absolute costs, to set against a learn run's wall time.
 
     .venv/bin/python bench/bench_viewer.py                 # ~1 min on 2 cores
-    .venv/bin/python bench/bench_viewer.py --videos 10 --frames 1000 --explorer-steps 20000
+    .venv/bin/python bench/bench_viewer.py --videos 20 --frames 1000 --explorer-steps 100000   # size bound
 """
 
 from __future__ import annotations
@@ -71,13 +71,13 @@ def workload(viewer, frames, pos, acts, args) -> dict[str, tuple[float, float, f
     n = len(frames)
     c.start()
     for k in range(args.videos):
-        for i in range(n):
+        for i in range(args.frames):
             f = frames[(i + 37 * k) % n]
             p = pos[(i + 37 * k) % n]
             viewer.video_frame(k, i, f)
             viewer.video_phi(k, i, p if i % 50 else None, "bird")
             viewer.predictor_next_phi(k, i, (p[0] + 0.5, p[1] - 1.0), 1.1)
-            viewer.inference_action(k, i, acts[i], 0.3, true_action=acts[i])
+            viewer.inference_action(k, i, acts[i % n], 0.3, true_action=acts[i % n])
     c.stop("videos")
     c.start()
     for s in range(args.explorer_steps):
@@ -97,9 +97,9 @@ def workload(viewer, frames, pos, acts, args) -> dict[str, tuple[float, float, f
     c.stop("train scalars")
     c.start()
     for ep in range(args.eval_episodes):
-        for s in range(n):
-            viewer.eval_frame(ep, s, frames[s])
-            viewer.eval_action(ep, s, acts[s])
+        for s in range(args.frames):
+            viewer.eval_frame(ep, s, frames[s % n])
+            viewer.eval_action(ep, s, acts[s % n])
         viewer.eval_return(ep, 10.0)
     c.stop("eval")
     c.start()
@@ -112,6 +112,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--videos", type=int, default=10)
     ap.add_argument("--frames", type=int, default=400, help="frames per video (and per eval episode)")
+    ap.add_argument("--distinct", type=int, default=400, help="distinct env frames rendered (then reused)")
     ap.add_argument("--explorer-steps", type=int, default=20000)
     ap.add_argument("--train-steps", type=int, default=2000, help="dynamics / policy training steps")
     ap.add_argument("--eval-episodes", type=int, default=5)
@@ -120,7 +121,7 @@ def main() -> None:
     from vidimit.viewer import NullViewer, make_viewer
 
     t0 = time.perf_counter()
-    frames, pos, acts = rollout_frames(args.frames, seed=0)
+    frames, pos, acts = rollout_frames(min(args.distinct, args.frames), seed=0)
     t_env = time.perf_counter() - t0
     print(f"env + expert: {len(frames)} frames in {t_env:.2f} s ({1e3 * t_env / len(frames):.2f} ms/frame; "
           f"a learn run renders every explorer step too: ~{t_env / len(frames) * args.explorer_steps:.1f} s "

@@ -117,10 +117,10 @@ def test_save_holds_every_entity_with_the_rows_logged(tmp_path):
     assert set(ENTITY_PATHS) <= set(want)
     for path, n in want.items():
         assert s.rows(path) == n, (path, s.rows(path), n)
-    # a miss is a red box on video/gap and a cleared point on video/phi, never a stale detection
+    # a miss is a red box on video/gap and no point on video/phi (an empty batch), never a stale detection
     phi, gap = s.entities["/video/phi"].components, s.entities["/video/gap"].components
-    assert gap["Boxes2D:centers"] == misses and phi["Clear:is_recursive"] == misses
-    assert phi["Points2D:positions"] == want["video/phi"] - misses
+    assert gap["Boxes2D:centers"] == misses and phi["Points2D:positions"] == want["video/phi"] - misses
+    assert s.entities["/video/phi"].static_rows == 1  # the style (colour, radius), logged once
     # the two videos are laid end to end on the one `frame` axis; episodes likewise on `eval_step`
     assert s.entities["/video/frame"].timelines["frame"] == (0, 23)
     assert s.entities["/video/frame"].timelines["video"] == (0, 1)

@@ -88,6 +88,8 @@ ENTITY_PATHS = (
     INFERENCE_AGREEMENT, POLICY_LOSS, POLICY_BALANCED_ACCURACY, EVAL_FRAME, EVAL_ACTION, EVAL_RETURN,
 )
 
+_NO_XY = np.zeros((0, 2), np.float32)  # an empty batch of positions: "nothing here at this time"
+
 # Colours (RGB) of the overlays on the expert frame.
 GREEN, RED, ORANGE = (40, 220, 60), (235, 40, 40), (255, 150, 0)
 
@@ -514,6 +516,10 @@ class RerunViewer(Viewer):
                   INFERENCE_AGREEMENT: ("agrees (1) / not (0)", RED), EVAL_ACTION: ("action", (60, 120, 255))}
         for path, (label, colour) in points.items():
             rec.log(path, rr.SeriesPoints(names=label, colors=colour, marker_sizes=2.0), static=True)
+        # overlay styles: static, so each frame logs only positions and labels (a third of the cost)
+        rec.log(VIDEO_PHI, rr.Points2D.from_fields(radii=4.0, colors=[GREEN]), static=True)
+        rec.log(PREDICTOR_NEXT_PHI, rr.Points2D.from_fields(radii=3.0, colors=[ORANGE]), static=True)
+        rec.log(VIDEO_GAP, rr.Boxes2D.from_fields(colors=[RED]), static=True)
 
     # ---- time ----------------------------------------------------------------------------------------------
     # rerun's time is per thread: each log sets exactly the timelines it belongs to (reset, then set), so a
@@ -648,25 +654,25 @@ class RerunViewer(Viewer):
         rr = self._rr
         self._set(self._frame_times(video_idx, frame))
         pos = _as_pos(pos_px)
+        # every frame sets both entities, an empty batch where there is nothing to draw, so scrubbing never shows
+        # a stale detection or gap (an empty batch, not rr.Clear, which would also clear the static styles)
         if pos is not None:
-            self._log(VIDEO_PHI, rr.Points2D([pos], radii=4.0, colors=[GREEN], labels=[label]))
-            self._log(VIDEO_GAP, rr.Clear(recursive=False))
+            self._log(VIDEO_PHI, rr.Points2D([pos], labels=[label]))
+            self._log(VIDEO_GAP, rr.Boxes2D(centers=_NO_XY, half_sizes=_NO_XY))
             self._last_pos[int(video_idx)] = pos
         else:
-            # a miss: clear the stale point and mark where the agent was last seen (or the frame's corner)
+            # a miss: mark where the agent was last seen (or the frame's corner)
             centre = self._last_pos.get(int(video_idx), np.array([20.0, 20.0], np.float32))
-            self._log(VIDEO_PHI, rr.Clear(recursive=False))
-            self._log(VIDEO_GAP, rr.Boxes2D(centers=[centre], half_sizes=[[18.0, 18.0]], colors=[RED],
+            self._log(VIDEO_PHI, rr.Points2D(_NO_XY))
+            self._log(VIDEO_GAP, rr.Boxes2D(centers=[centre], half_sizes=[[18.0, 18.0]],
                                             labels=[f"{label}: not detected"]))
 
     def predictor_next_phi(self, video_idx: int, frame: int, pred_pos_px: Any, error_px: float) -> None:
         rr = self._rr
         self._set(self._frame_times(video_idx, frame))
         pos = _as_pos(pred_pos_px)
-        if pos is not None:
-            self._log(PREDICTOR_NEXT_PHI, rr.Points2D([pos], radii=3.0, colors=[ORANGE], labels=["predicted"]))
-        else:
-            self._log(PREDICTOR_NEXT_PHI, rr.Clear(recursive=False))
+        self._log(PREDICTOR_NEXT_PHI, rr.Points2D([pos], labels=["predicted"]) if pos is not None
+                  else rr.Points2D(_NO_XY))
         self._scalar(PREDICTOR_ERROR, error_px)
 
     def reward_estimated(self, step: int, r: float) -> None:
@@ -810,7 +816,7 @@ class EntitySummary:
     rows: int = 0  # temporal rows
     static_rows: int = 0
     timelines: dict[str, tuple[int, int]] | None = None  # sequence timeline -> (first, last)
-    components: dict[str, int] | None = None  # component column ("Points2D:positions", "Clear:is_recursive") -> rows
+    components: dict[str, int] | None = None  # component ("Points2D:positions") -> rows with >= 1 instance
 
 
 @dataclass
@@ -836,6 +842,8 @@ def read_rrd_summary(path: str | os.PathLike[str]) -> RrdSummary:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no such recording (write one with `vidimit learn ... --rerun save`)")
+    import pyarrow as pa
+    import pyarrow.compute as pc
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings(record=True) as caught:
@@ -864,7 +872,11 @@ def read_rrd_summary(path: str | os.PathLike[str]) -> RrdSummary:
             for name in batch.schema.names:
                 if ":" in name and name not in chunk.timeline_names:
                     col = batch.column(name)
-                    e.components[name] = e.components.get(name, 0) + len(col) - col.null_count
+                    if pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+                        n = int(pc.sum(pc.greater(pc.list_value_length(col), 0)).as_py() or 0)
+                    else:
+                        n = len(col) - col.null_count
+                    e.components[name] = e.components.get(name, 0) + n
             for tl in chunk.timeline_names:
                 col = batch.column(tl)
                 if tl == "log_time":
