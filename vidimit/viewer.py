@@ -655,7 +655,8 @@ class RerunViewer(Viewer):
         self._set(self._frame_times(video_idx, frame))
         pos = _as_pos(pos_px)
         # every frame sets both entities, an empty batch where there is nothing to draw, so scrubbing never shows
-        # a stale detection or gap (an empty batch, not rr.Clear, which would also clear the static styles)
+        # a stale detection or gap (an empty batch, not rr.Clear, which "empties all the components of an entity",
+        # the static styles too as far as its docs say)
         if pos is not None:
             self._log(VIDEO_PHI, rr.Points2D([pos], labels=[label]))
             self._log(VIDEO_GAP, rr.Boxes2D(centers=_NO_XY, half_sizes=_NO_XY))
