@@ -203,3 +203,23 @@ def test_cli_bad_checkpoints_exit_2(tmp_path: Path, capsys: pytest.CaptureFixtur
         assert main(["evaluate", str(target), "--quiet"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and str(target.name) in err[0]
+
+
+def test_cli_compare_side_by_side(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for a in (0, 1):
+        save_policy(tmp_path / f"always{a}.pt", constant_policy(a), {"env_id": FLAPPER, "env_kwargs": {}})
+    args = ["compare", str(tmp_path / "always0.pt"), str(tmp_path / "always1.pt"), "--expert", "--episodes", "1",
+            "--max-steps", "200", "--json"]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    names = [m["name"] for m in out["methods"]]
+    assert names == ["expert", str(tmp_path / "always0.pt"), str(tmp_path / "always1.pt")]
+    expert, never, always = out["methods"]
+    assert expert["mean_length"] == 200 and expert["pct_of_expert"] == pytest.approx(100.0)
+    assert never["mean_length"] == never_flap_length(255)  # 31 steps from any start height in 247..263
+    assert never["pct_of_expert"] == pytest.approx(100 * never["mean_return"] / expert["mean_return"])
+    assert always["action_rates"] == [0.0, 1.0]
+    assert main(["compare", str(tmp_path / "always0.pt"), "--episodes", "1"]) == 0
+    table = capsys.readouterr().out
+    assert "method" in table and "always0.pt" in table
+    assert main(["compare"]) == 2

@@ -1,0 +1,98 @@
+"""Baselines that the learned policy is measured against (these MAY read truth/; learning never does).
+
+- `bc_from_true_actions`: the same network trained the same way (`vidimit.policy.train_policy`) on the
+  same video frames, but on the TRUE actions from `DIR/truth/<stem>.npz` instead of inferred ones. The
+  issue asks the learned policy to reach >= 95% of its return: this isolates what action inference costs.
+- `evaluate_expert`: the scripted expert that made the videos, played through the same rollout loop
+  (same fresh env per episode, same seeds), so "% of the expert" compares like with like.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vidimit.errors import InputError
+from vidimit.evaluate import EvalResult, rollouts
+from vidimit.policy import PolicyConfig, TrainedPolicy, train_policy
+
+
+def truth_path(video: str | Path) -> Path:
+    """DIR/video.mp4 -> DIR/truth/video.npz (vidimit record's layout)."""
+    v = Path(video)
+    return v.parent / "truth" / f"{v.stem}.npz"
+
+
+def load_true_actions(videos: Sequence[str | Path]) -> list[np.ndarray]:
+    """The true actions [T] int64 of each video, from its truth file; InputError if one is missing."""
+    from vidimit.runs import load_npz
+
+    out = []
+    for v in videos:
+        p = truth_path(v)
+        if not p.is_file():
+            raise InputError(f"{v}: no truth file {p}; BC from true actions needs videos made by `vidimit record`")
+        out.append(np.asarray(load_npz(p, required=("actions",))["actions"], np.int64))
+    return out
+
+
+def load_frames80(video: str | Path) -> np.ndarray:
+    """All frames of a video through the one preprocessing: [T+1, 80, 80] uint8."""
+    from vidimit.frames import preprocess
+    from vidimit.video import open_video
+
+    return np.stack([preprocess(f) for f in open_video(video)])
+
+
+def bc_from_true_actions(inputs: Sequence[str | Path], n_actions: int = 2, cfg: PolicyConfig | None = None,
+                         seed: int = 0, frames80: Sequence[np.ndarray] | None = None,
+                         log: Callable[[str, int, float], None] | None = None) -> TrainedPolicy:
+    """Behaviour cloning on the videos' frames with their TRUE actions (truth/), through `train_policy`.
+
+    `inputs`: video files or folders (as for `vidimit learn`). `frames80`: the videos' preprocessed frames
+    if the caller has them already (one array per video, in `list_videos(inputs)` order).
+    """
+    from vidimit.video import list_videos
+
+    videos = list_videos([str(i) for i in inputs])
+    if not videos:
+        raise InputError(f"no videos in {', '.join(map(str, inputs))}")
+    actions = load_true_actions(videos)
+    if frames80 is None:
+        frames80 = [load_frames80(v) for v in videos]
+    for v, f, a in zip(videos, frames80, actions, strict=True):
+        if len(f) not in (len(a), len(a) + 1):
+            raise InputError(f"{v}: {len(f)} frames but {len(a)} true actions in {truth_path(v)}")
+    return train_policy(list(frames80), actions, None, n_actions, cfg or PolicyConfig(), seed=seed, log=log)
+
+
+class ExpertActor:
+    """The env's scripted expert as a rollout Actor (it reads the true state in `info`)."""
+
+    def __init__(self, env_id: str, env: Any = None):
+        from vidimit.envs.experts import get_expert
+
+        self.expert = get_expert(env_id, env)
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def act(self, stack_u8: np.ndarray, obs: Any, info: dict[str, Any]) -> int:
+        return int(self.expert.act(obs, info))
+
+
+def evaluate_expert(env_id: str, env_kwargs: Mapping[str, Any] | None = None, episodes: int = 20, seed: int = 0,
+                    max_steps: int | None = None, progress: bool = True) -> EvalResult:
+    """The scripted expert's episode statistics on the same seeds and env setup that `evaluate` uses."""
+    from vidimit.evaluate import make_env
+
+    env = make_env(env_id, env_kwargs)
+    try:
+        actor = ExpertActor(env_id, env)
+    finally:
+        env.close()
+    return rollouts(actor, None, env_id, env_kwargs, episodes=episodes, seed=seed, max_steps=max_steps,
+                    progress=progress, desc="expert")
