@@ -216,7 +216,7 @@ def test_cli_compare_side_by_side(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert names == ["expert", str(tmp_path / "always0.pt"), str(tmp_path / "always1.pt")]
     expert, never, always = out["methods"]
     assert expert["mean_length"] == 200 and expert["pct_of_expert"] == pytest.approx(100.0)
-    assert never["mean_length"] == never_flap_length(255)  # 31 steps from any start height in 247..263
+    assert never["mean_length"] in {never_flap_length(y) for y in range(247, 264)}  # any start height: 30..32
     assert never["pct_of_expert"] == pytest.approx(100 * never["mean_return"] / expert["mean_return"])
     assert always["action_rates"] == [0.0, 1.0]
     assert main(["compare", str(tmp_path / "always0.pt"), "--episodes", "1"]) == 0
