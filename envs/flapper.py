@@ -155,8 +155,9 @@ class _Art:
     pipe_down: np.ndarray  # [BASE_Y, PIPE_W, 3] lower pipe, lip at the top: rows [:BASE_Y - gap_bottom] are drawn
     sprites: tuple[np.ndarray, ...]  # 3 x [BIRD_H, BIRD_W, 4] uint8 RGBA, unrotated wing frames
     hitmasks: tuple[np.ndarray, ...]  # 3 x [BIRD_H, BIRD_W] bool
-    rot_rgb: np.ndarray  # [3, len(ANGLES), C, C, 3] float32, premultiplied colour of the rotated sprite
-    rot_inv_alpha: np.ndarray  # [3, len(ANGLES), C, C, 1] float32, 1 - alpha
+    # fixed point (x 256) so the per-frame blend is integer arithmetic: out = (roi * inv + rgb + 128) >> 8
+    rot_rgb: np.ndarray  # [3, len(ANGLES), C, C, 3] uint16, 256 x premultiplied colour of the rotated sprite
+    rot_inv_alpha: np.ndarray  # [3, len(ANGLES), C, C, 1] uint16, 256 x (1 - alpha)
 
 
 def _surface_to_array(surf: Any, alpha: bool = False) -> np.ndarray:
@@ -307,8 +308,8 @@ def _art(theme: FlapperTheme) -> _Art:
         pipe_down=pipe_down,
         sprites=sprites,
         hitmasks=tuple(sp[..., 3] > 0 for sp in sprites),
-        rot_rgb=np.stack([np.stack([r[0] for r in row]) for row in rot]),
-        rot_inv_alpha=np.stack([np.stack([r[1] for r in row]) for row in rot]),
+        rot_rgb=np.rint(256 * np.stack([np.stack([r[0] for r in row]) for row in rot])).astype(np.uint16),
+        rot_inv_alpha=np.rint(256 * np.stack([np.stack([r[1] for r in row]) for row in rot])).astype(np.uint16),
     )
     for arr in (art.background, art.ground, art.pipe_up, art.pipe_down, art.rot_rgb, art.rot_inv_alpha, *sprites):
         arr.setflags(write=False)
@@ -519,7 +520,7 @@ class FlapperEnv(gym.Env):
         roi = frame[r0:r1, x0:x0 + ROT_CANVAS]
         rgb = art.rot_rgb[w, k, r0 - y0:r1 - y0]
         inv = art.rot_inv_alpha[w, k, r0 - y0:r1 - y0]
-        roi[...] = (roi * inv + rgb + 0.5).astype(np.uint8)
+        roi[...] = (roi * inv + rgb + 128) >> 8  # uint16: at most 255 * 256 + 129, no overflow
         return frame
 
     def render(self):
