@@ -10,6 +10,7 @@ env's physics overrides the rule only where the rule would lead into a crash.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -153,7 +154,12 @@ def _bird_extent() -> tuple[np.ndarray, np.ndarray]:
     return top, bottom
 
 
-EXPERTS: dict[str, type] = {FLAPPER_ID: FlapperExpert}
+EXPERTS: dict[str, Callable[[], Expert]] = {FLAPPER_ID: FlapperExpert}
+
+
+def register_expert(env_id: str, factory: Callable[[], Expert]) -> None:
+    """Make `get_expert(env_id)` (and so `vidimit record --env env_id`) use `factory()`; for envs defined elsewhere."""
+    EXPERTS[resolve_env_id(env_id)] = factory
 
 
 def get_expert(env_id: str, env: Any = None) -> Expert:

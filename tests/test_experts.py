@@ -41,6 +41,14 @@ def test_get_expert():
         get_expert("CartPole-v1", gym.make("CartPole-v1"))
 
 
+def test_register_expert_for_another_env(monkeypatch):
+    from vidimit.envs import experts
+
+    monkeypatch.setattr(experts, "EXPERTS", dict(experts.EXPERTS))
+    experts.register_expert("CartPole-v1", lambda: FlapperExpert(name="stand-in"))
+    assert get_expert("CartPole-v1").name == "stand-in"
+
+
 def _info(y: float, vy: float, pipes: list[tuple[float, float]]) -> dict:
     return {"bird_y": y, "bird_vy": vy,
             "pipes": np.array([[x, g, g + 100] for x, g in pipes], np.float32).reshape(-1, 3)}
