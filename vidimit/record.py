@@ -158,7 +158,12 @@ def record(out_dir: str | Path, cfg: RecordConfig, force: bool = False, progress
     from vidimit.video import VideoWriter
 
     env_id = resolve_env_id(cfg.env_id)
-    env = make_env(env_id, render_mode="rgb_array", **cfg.env_kwargs)
+    try:
+        env = make_env(env_id, render_mode="rgb_array", **cfg.env_kwargs)
+    except InputError:
+        raise
+    except ValueError as e:  # an env's own argument check, e.g. a bad Flapper theme
+        raise InputError(f"env {env_id!r}: {e}") from None
     try:
         expert = get_expert(env_id, env)
         out = Path(out_dir)
