@@ -81,7 +81,7 @@ def detect_video(path_or_reader: str | os.PathLike[str] | object, detector: Dete
         from tqdm import tqdm
 
         bar = tqdm(total=n_hint or None, desc=f"detect {Path(reader.path).name}", unit="frame", leave=False,
-                   mininterval=0.5)
+                   mininterval=0.5, disable=None)  # None: no bar when stderr is not a terminal
     t = 0
     try:
         for frame in reader:

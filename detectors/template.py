@@ -45,8 +45,13 @@ class TemplateConfig:
     max_nrms: float = 0.6  # RMS luma difference over the sprite interior, relative to the sprite's own luma spread,
     #                        above which the agent is "not found" (a random placement scores ~1.4)
     erode_px: int = 1  # mask erosion beyond the fully opaque pixels (edge pixels never count)
-    global_candidates: int = 4  # half-resolution hits refined at full resolution
+    global_candidates: int = 3  # half-resolution hits refined at full resolution
     global_retry_max: int = 16  # while lost, the whole-frame search runs at most every this many frames
+    fast: bool = True  # try a sparse-point match at the predicted pose first (see _fast)
+    fast_points: int = 64  # sample points per template (edges, mostly)
+    fast_radius_px: int = 2  # its window half-size
+    fast_nrms: float = 0.12  # its strict acceptance: the exact pose scores ~0.05-0.08 after mp4v, 1 degree off ~0.08,
+    #                          2 degrees off ~0.14; anything worse goes to the full search
 
 
 class _Tpl(NamedTuple):
@@ -56,6 +61,8 @@ class _Tpl(NamedTuple):
     w: int
     h: int
     std: float  # luma spread inside the mask: the scale a mismatch is judged against
+    bw: int  # the bounding box pygame.transform.rotate gives (the canvas may be a pixel larger, see _build)
+    bh: int
 
 
 class _Hit(NamedTuple):
@@ -67,6 +74,7 @@ class _Hit(NamedTuple):
     dx: float  # sub-pixel offset of the top-left
     dy: float
     on_border: bool
+    nrms: float  # rms / the template's luma spread
 
 
 def _luma(rgb: np.ndarray) -> np.ndarray:
@@ -123,6 +131,17 @@ class TemplateDetector:
         self._cache_half: dict[tuple[int, int], _Tpl | None] = {}
         diag = max(math.hypot(s.shape[0], s.shape[1]) for s in self.sprites)
         self._half_ext = math.ceil(diag / 2) + 2  # half-size of any rotated template, with margin
+        r = self.cfg.fast_radius_px
+        self._fast_e = self._half_ext + r + 1  # the fast path's window: a square of side _fast_rw around the pose
+        self._fast_rw = 2 * self._fast_e + 1
+        gy, gx = np.mgrid[-r:r + 1, -r:r + 1]
+        self._fast_grid = (gy * self._fast_rw + gx).ravel().astype(np.int64)
+        self._cache_sparse: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, float]] = {}
+        # poses the agent jumped to (angle index, velocity after the jump) -> count: a flap in Flappy always
+        # lands at the same angle and speed, so the fast path can try it before the expensive searches. Kept
+        # across reset(): it describes the game's motion, not one video's positions (it changes speed only).
+        self._jumps: dict[tuple[int, int, int], int] = {}
+        self._cache_batch: dict[tuple[int, tuple[int, ...]], tuple[np.ndarray, np.ndarray, np.ndarray, list]] = {}
         self.reset()
 
     # -- state --------------------------------------------------------------------------------------------
@@ -164,7 +183,10 @@ class TemplateDetector:
 
         rgba = self.sprites[s]
         h, w = rgba.shape[:2]
-        nw, nh = pygame_rotated_size(w, h, angle)
+        bw, bh = pygame_rotated_size(w, h, angle)
+        # the canvas keeps the sprite's parity so the rotation centre lands on the same sub-pixel phase as in
+        # the sprite (a whole pixel for odd sizes): a half-pixel phase shift alone costs a bilinear render ~0.3 nrms
+        nw, nh = bw + (bw - w) % 2, bh + (bh - h) % 2
         a = rgba[..., 3].astype(np.float32) / 255.0
         pm = cv2.cvtColor(np.ascontiguousarray(rgba[..., :3]), cv2.COLOR_RGB2GRAY).astype(np.float32) * a
         M = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), float(angle), 1.0)
@@ -182,7 +204,8 @@ class TemplateDetector:
                 mask = eroded
         g8 = np.clip(gray + 0.5, 0, 255).astype(np.uint8)
         std = float(g8[mask > 0].std()) if mask.any() else 0.0
-        return _Tpl(gray=g8, mask=mask.astype(np.float32), n=int(mask.sum()), w=nw, h=nh, std=max(std, 8.0))
+        return _Tpl(gray=g8, mask=mask.astype(np.float32), n=int(mask.sum()), w=nw, h=nh, std=max(std, 8.0),
+                    bw=bw, bh=bh)
 
     def _tpl_half(self, s: int, ai: int) -> _Tpl | None:
         key = (s, ai)
@@ -197,7 +220,7 @@ class TemplateDetector:
                 g = cv2.resize(t.gray, (w2, h2), interpolation=cv2.INTER_AREA)
                 m = (cv2.resize(t.mask, (w2, h2), interpolation=cv2.INTER_AREA) > 0.99).astype(np.float32)
                 n = int(m.sum())
-                self._cache_half[key] = _Tpl(g, m, n, w2, h2, t.std) if n >= 6 else None
+                self._cache_half[key] = _Tpl(g, m, n, w2, h2, t.std, w2, h2) if n >= 6 else None
         return self._cache_half[key]
 
     # -- matching -------------------------------------------------------------------------------------
@@ -239,10 +262,10 @@ class TemplateDetector:
         on_border = (i == 0 and x0 > ox) or (i == rw - 1 and x1 < ox + gw - t.w) or \
                     (j == 0 and y0 > oy) or (j == rh - 1 and y1 < oy + gh - t.h)
         rms = math.sqrt(max(best, 0.0) / t.n)
-        return _Hit(rms, s, ai, x0 + i, y0 + j, dx, dy, bool(on_border and radius > 1))
+        return _Hit(rms, s, ai, x0 + i, y0 + j, dx, dy, bool(on_border and radius > 1), rms / t.std)
 
     def _nrms(self, h: _Hit) -> float:
-        return h.rms / self._tpl(h.sprite, h.ai).std
+        return h.nrms
 
     def _ok(self, h: _Hit) -> bool:
         return self._nrms(h) <= self.cfg.max_nrms
@@ -292,6 +315,131 @@ class TemplateDetector:
             self._gray = _luma(frame)
         return self._gray
 
+    # -- the fast path: one small unmasked match of an interior patch at the predicted pose ------------
+    def _sparse(self, s: int, ai: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """Template (s, ai) as K sample points for the fast path: (flat offsets in a row of width `_fast_rw`
+        from the template's top-left [K] int64, blurred luma there [K] float32, their spread)."""
+        key = (s, ai)
+        sp = self._cache_sparse.get(key)
+        if sp is None:
+            import cv2
+
+            t = self._tpl(s, ai)
+            g = t.gray.astype(np.float32)
+            grad = np.abs(cv2.Sobel(g, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(g, cv2.CV_32F, 0, 1))
+            ys, xs = np.nonzero(t.mask > 0)
+            # edges carry the position and the angle; a few flat pixels keep the overall brightness honest
+            order = np.argsort(-grad[ys, xs], kind="stable")
+            k = min(self.cfg.fast_points, len(order))
+            pick = np.concatenate([order[:k - k // 4], order[k - k // 4:][:: max(1, (len(order) - k) // (k // 4 + 1))]])
+            pick = np.unique(pick)[:k]
+            vals = g[ys[pick], xs[pick]]
+            sp = ((ys[pick] * self._fast_rw + xs[pick]).astype(np.int64), vals.astype(np.float32),
+                  max(float(vals.std()), 8.0))
+            self._cache_sparse[key] = sp
+        return sp
+
+    def _fast_batch(self, ai0: int, sprites: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                       list[tuple[int, int]]]:
+        """`sprites` at angles ai0-1, ai0, ai0+1 as one gather: (flat indices [C, (2r+1)^2, K] into the fast
+        window, luma values [C, 1, K], spreads [C], the (sprite, angle index) of each row). Cached."""
+        key = (ai0, sprites)
+        b = self._cache_batch.get(key)
+        if b is None:
+            rows, vals, stds, meta = [], [], [], []
+            k = self.cfg.fast_points
+            for s in sprites:
+                for ai in (ai0 - 1, ai0, ai0 + 1):
+                    if not 0 <= ai < len(self.angles_deg):
+                        continue
+                    t = self._tpl(s, ai)
+                    base, v, sd = self._sparse(s, ai)
+                    if len(base) < k:  # tiny sprites: repeat points so every row has K
+                        reps = -(-k // len(base))
+                        base, v = np.tile(base, reps)[:k], np.tile(v, reps)[:k]
+                    # the template's top-left when its centre sits on the window's centre pixel (E, E)
+                    tlx, tly = self._fast_e - (t.w - 1) // 2, self._fast_e - (t.h - 1) // 2
+                    rows.append(base + tly * self._fast_rw + tlx)
+                    vals.append(v)
+                    stds.append(sd)
+                    meta.append((s, ai))
+            idx = np.stack(rows)[:, None, :] + self._fast_grid[None, :, None]
+            b = (idx.astype(np.intp), np.stack(vals)[:, None, :], np.array(stds, np.float64), meta)
+            self._cache_batch[key] = b
+        return b
+
+    def _fast_try(self, frame: np.ndarray, px: float, py: float, ai0: int) -> tuple[_Hit, float] | None:
+        H, W = frame.shape[:2]
+        E, rw, r = self._fast_e, self._fast_rw, self.cfg.fast_radius_px
+        X0, Y0 = round(px) - E, round(py) - E
+        if X0 < 1 or Y0 < 1 or X0 + rw > W - 1 or Y0 + rw > H - 1:
+            return None  # near the frame's edge: the full path handles clipping
+        roi = _luma(frame[Y0 - 1:Y0 + rw + 1, X0 - 1:X0 + rw + 1])[1:-1, 1:-1].astype(np.float32).ravel()
+        # the last animation frame first; the others only when it does not fit (the wing moved)
+        for sprites in self._fast_sprite_sets():
+            idx, vals, stds, meta = self._fast_batch(ai0, sprites)
+            d = roi[idx] - vals
+            ssd = np.einsum("cok,cok->co", d, d)  # [C, (2r+1)^2]
+            best_o = ssd.min(axis=1)
+            nrms = np.sqrt(best_o / idx.shape[2]) / stds
+            c = int(nrms.argmin())
+            if nrms[c] <= self.cfg.fast_nrms:
+                break
+        else:
+            return None
+        n = 2 * r + 1
+        o = int(ssd[c].argmin())
+        j, i = divmod(o, n)
+        if i == 0 or j == 0 or i == n - 1 or j == n - 1:
+            return None  # the minimum is on the window's edge: the agent may lie beyond it
+        m = ssd[c]
+        b = float(m[o])
+        a, cc = float(m[o - 1]), float(m[o + 1])
+        den = a - 2 * b + cc
+        dx = max(-0.5, min(0.5, 0.5 * (a - cc) / den)) if den > 1e-9 else 0.0
+        a, cc = float(m[o - n]), float(m[o + n])
+        den = a - 2 * b + cc
+        dy = max(-0.5, min(0.5, 0.5 * (a - cc) / den)) if den > 1e-9 else 0.0
+        s, ai = meta[c]
+        t = self._tpl(s, ai)
+        rms = math.sqrt(max(b, 0.0) / idx.shape[2])
+        hit = _Hit(rms, s, ai, X0 + E - (t.w - 1) // 2 + i - r, Y0 + E - (t.h - 1) // 2 + j - r, dx, dy, False,
+                   float(nrms[c]))
+        angle = float(self.angles_deg[ai])
+        if 0 < c < len(meta) - 1 and meta[c - 1] == (s, ai - 1) and meta[c + 1] == (s, ai + 1):
+            lo, mid, hi = float(best_o[c - 1]), float(best_o[c]), float(best_o[c + 1])
+            den = lo - 2 * mid + hi
+            if den > 1e-9:  # sub-degree from the bracketing angles
+                angle += max(-0.5, min(0.5, 0.5 * (lo - hi) / den)) * self.cfg.angle_step_deg
+        return hit, angle
+
+    def _fast_sprite_sets(self) -> tuple[tuple[int, ...], tuple[int, ...]] | tuple[tuple[int, ...]]:
+        others = tuple(s for s in self._sprites_near(self._sprite) if s != self._sprite)
+        return ((self._sprite,), others) if others else ((self._sprite,),)
+
+    def _fast(self, frame: np.ndarray) -> tuple[_Hit, float] | None:
+        """Sparse-point matches of every sprite at the predicted angle and its two neighbours (the error's minimum
+        over angle is too flat to trust one), at the predicted position; then at the poses the agent jumped to
+        before (a flap lands at the same angle and speed each time). None unless one is confidently right."""
+        lx, ly = self._last  # type: ignore[misc]
+        vx, vy = (lx - self._prev[0], ly - self._prev[1]) if self._prev is not None else (0.0, 0.0)
+        n_ai = len(self.angles_deg)
+        ai_pred = max(0, min(n_ai - 1, self._ai + self._dai))
+        res = self._fast_try(frame, lx + vx, ly + vy, ai_pred)
+        if res is None and self._dai != 0:  # the turn stopped (a clipped angle)
+            res = self._fast_try(frame, lx + vx, ly + vy, self._ai)
+        if res is None:
+            for (jai, jvx, jvy), _ in sorted(self._jumps.items(), key=lambda kv: -kv[1])[:3]:
+                res = self._fast_try(frame, lx + jvx, ly + jvy, jai)
+                if res is not None:
+                    break
+        if res is not None and res[0].ai != ai_pred and 0 < res[0].ai < n_ai - 1:
+            # not bracketed by the window: look one window further along (costs one more gather)
+            more = self._fast_try(frame, *self._centre(res[0]), res[0].ai)
+            if more is not None and more[0].rms < res[0].rms:
+                res = more
+        return res
+
     # -- the three searches ---------------------------------------------------------------------------
     def _track(self, frame: np.ndarray) -> tuple[_Hit, float] | None:
 
@@ -324,14 +472,17 @@ class TemplateDetector:
         return self._coarse_search(frame, (int(px) - r, int(py) - r, int(px) + r + 1, int(py) + r + 1), 2)
 
     def _refine(self, gray: np.ndarray, hit: _Hit) -> tuple[_Hit, float] | None:
+        """Full-resolution refinement of a coarse hit: every sprite, angles within one coarse stride (every 2nd
+        grid step: at half resolution the right angle may rank below a neighbour), then the angle window climb."""
         cx, cy = self._centre(hit)
         best = hit
+        n_ai = len(self.angles_deg)
         for s in self._sprites_near(hit.sprite):
-            h = self._match(gray, 0, 0, s, hit.ai, cx, cy, 3)
-            if h is not None and h.rms < best.rms:
-                best = h
-        # the coarse grid may have landed up to half a stride off: climb from there
-        best, angle = self._climb(gray, 0, 0, best, half_window=max(2, self._coarse // 2 + 1))
+            for ai in range(max(0, hit.ai - self._coarse), min(n_ai, hit.ai + self._coarse + 1), 3):
+                h = self._match(gray, 0, 0, s, ai, cx, cy, 3)
+                if h is not None and h.rms < best.rms:
+                    best = h
+        best, angle = self._climb(gray, 0, 0, best)
         return (best, angle) if self._ok(best) else None
 
     def _coarse_search(self, frame: np.ndarray, window: tuple[int, int, int, int] | None,
@@ -348,13 +499,23 @@ class TemplateDetector:
             return None
         region = gray[y0:y1, x0:x1]
         half = cv2.resize(region, ((x1 - x0) // 2, (y1 - y0) // 2), interpolation=cv2.INTER_AREA)
+        half_f = half.astype(np.float32)
+        half2 = half_f * half_f
         cands: list[tuple[float, int, int, float, float]] = []  # (mse, sprite, ai, cx, cy) full-res centre
-        for s in range(len(self.sprites)):
-            for ai in range(self._ai0 % self._coarse, len(self.angles_deg), self._coarse):
+        # the whole frame: the first sprite at a coarser angle stride (the refinement tries every sprite);
+        # a window: every sprite at the coarse stride
+        sprites = range(len(self.sprites)) if window is not None else range(1)
+        stride = self._coarse if window is not None else 3 * self._coarse // 2
+        for s in sprites:
+            for ai in range(self._ai0 % stride, len(self.angles_deg), stride):
                 t = self._tpl_half(s, ai)
                 if t is None or t.w > half.shape[1] or t.h > half.shape[0]:
                     continue
-                ssd = cv2.matchTemplate(half, t.gray, cv2.TM_SQDIFF, mask=t.mask)
+                # masked SSD as sum(m I^2) - 2 sum(m T I) + sum(m T^2): two unmasked correlations are ~3x
+                # cheaper than OpenCV's masked matching on a whole frame
+                tm = t.gray.astype(np.float32) * t.mask
+                ssd = cv2.matchTemplate(half2, t.mask, cv2.TM_CCORR) - 2 * cv2.matchTemplate(half_f, tm, cv2.TM_CCORR)
+                ssd += float((tm * t.gray).sum())
                 # a few best placements per template, not only the best one: the right one may be 2nd
                 flat = ssd.ravel()
                 k = min(3, flat.size)
@@ -384,7 +545,11 @@ class TemplateDetector:
         if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
             raise ValueError(f"expected an RGB uint8 frame [H, W, 3], got {frame_rgb.shape} {frame_rgb.dtype}")
         self._gray = None
-        res = self._track(frame_rgb) if self._last is not None else None
+        res = None
+        if self._last is not None and self.cfg.fast and self._lost == 0:
+            res = self._fast(frame_rgb)
+        if res is None and self._last is not None:
+            res = self._track(frame_rgb)
         if res is None:
             if self._global_wait > 0:
                 self._global_wait -= 1
@@ -402,12 +567,18 @@ class TemplateDetector:
             return NOT_FOUND
         hit, angle = res
         t = self._tpl(hit.sprite, hit.ai)
-        tlx, tly = hit.tlx + hit.dx, hit.tly + hit.dy
-        cx, cy = tlx + (t.w - 1) / 2, tly + (t.h - 1) / 2
+        cx, cy = hit.tlx + hit.dx + (t.w - 1) / 2, hit.tly + hit.dy + (t.h - 1) / 2
+        tlx, tly = cx - (t.bw - 1) / 2, cy - (t.bh - 1) / 2  # the corner of pygame's rotated bounding box
+        if self._prev is not None and self._lost == 0:  # remember jumps: a pose far from the prediction
+            pvx, pvy = self._last[0] - self._prev[0], self._last[1] - self._prev[1]
+            nvx, nvy = cx - self._last[0], cy - self._last[1]
+            if abs(hit.ai - (self._ai + self._dai)) > 1 or math.hypot(nvx - pvx, nvy - pvy) > 2:
+                key = (hit.ai, round(nvx), round(nvy))
+                self._jumps[key] = self._jumps.get(key, 0) + 1
         self._prev = self._last if self._lost == 0 else None
         self._last = (cx, cy)
         self._lost = 0
-        self._dai = int(np.clip(hit.ai - self._ai, -5, 5)) if self._prev is not None else 0
+        self._dai = max(-5, min(5, hit.ai - self._ai)) if self._prev is not None else 0
         self._ai, self._sprite = hit.ai, hit.sprite
         self._global_wait, self._global_backoff = 0, 1
         score = max(0.0, 1.0 - self._nrms(hit) / (2 * self.cfg.max_nrms))

@@ -1,0 +1,113 @@
+"""`vidimit detect VIDEO|DIR ... --out track.npz`: find the agent in every frame, write its track.
+
+Everything is checked before anything is written: the detector spec and its files, every video
+(missing, empty, not a video, truncated, a size or fps that differs within the dataset) and that the
+detector found the agent at all. A bad input is one line and exit code 2, and leaves no file behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "detect", help="find the agent in videos; write pos_px/found per frame (.npz)",
+        description="Find the agent in every frame of one video (--out is a .npz file) or of several videos / a "
+                    "folder (--out is a folder, one <stem>.npz per video). Prints the detection rate and speed.")
+    p.add_argument("inputs", nargs="+", metavar="VIDEO|DIR", help="video file(s) or folder(s) of videos")
+    p.add_argument("--detector", default=None, metavar="SPEC",
+                   help="flapper[:THEME] (default for the Flapper env) | template:PATH[,PATH...] (sprite PNGs, "
+                        "alpha = mask, one per animation frame, or a folder of PNGs)")
+    p.add_argument("--env", default=None, metavar="ID", help="env whose default detector to use (default: flapper)")
+    p.add_argument("--out", required=True, metavar="PATH", help="track.npz for one video; a folder for several")
+    p.add_argument("--preview", default=None, metavar="PATH",
+                   help="also write the video(s) with the detection drawn (a file for one video, else a folder)")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="accept a truncated video (fewer frames decode than the file announces)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty --out folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import shutil
+    import tempfile
+    import time
+    from pathlib import Path
+
+    from vidimit.detectors import detect_video, make_detector, save_track
+    from vidimit.errors import InputError
+    from vidimit.video import VideoWriter, list_videos, open_video, probe_dataset
+
+    paths = list_videos(args.inputs)
+    infos = probe_dataset(paths, allow_partial=args.allow_partial)
+    detector = make_detector(args.detector, args.env)
+    single = len(args.inputs) == 1 and not Path(args.inputs[0]).is_dir()
+    out = Path(args.out)
+    if single:
+        if out.is_dir():
+            raise InputError(f"--out {out} is a folder; give a file name for one video, e.g. {out / paths[0].stem}.npz")
+        if out.suffix.lower() != ".npz":
+            raise InputError(f"--out {out}: a track is an .npz file; e.g. --out {out.with_suffix('.npz')}")
+        targets = [out]
+    else:
+        if out.exists() and not out.is_dir():
+            raise InputError(f"--out {out} exists and is not a folder; several videos need a folder")
+        if out.is_dir() and any(out.iterdir()) and not args.force:
+            raise InputError(f"--out {out} is not empty; choose another folder or pass --force")
+        stems = [p.stem for p in paths]
+        dup = sorted({s for s in stems if stems.count(s) > 1})
+        if dup:
+            raise InputError(f"two videos share the name {dup[0]!r}; one track per name, so rename one")
+        targets = [out / f"{p.stem}.npz" for p in paths]
+    previews: list[Path] = []
+    if args.preview:
+        pv = Path(args.preview)
+        previews = [pv] if single else [pv / f"{p.stem}.mp4" for p in paths]
+        if single and pv.suffix.lower() not in (".mp4", ".avi", ".webm", ".mkv"):
+            raise InputError(f"--preview {pv}: give a video file name (.mp4, .avi, .webm, .mkv)")
+
+    staging = Path(tempfile.mkdtemp(prefix="vidimit-detect-"))
+    results = []
+    try:
+        for i, (path, info) in enumerate(zip(paths, infos, strict=True)):
+            reader = open_video(path, allow_partial=args.allow_partial)
+            writer = None
+            if previews:
+                writer = VideoWriter(staging / f"{i}{previews[i].suffix}", info.fps, (info.width, info.height))
+            t0 = time.perf_counter()
+            try:
+                track = detect_video(reader, detector, progress=not args.quiet, preview=writer)
+            except BaseException:
+                if writer is not None:
+                    writer.abort()
+                raise
+            seconds = time.perf_counter() - t0
+            if writer is not None:
+                writer.close()
+            if not track.found.any():
+                raise InputError(f"{path}: detector {detector.name!r} found the agent in none of its {len(track)} "
+                                 f"frames; pass another --detector (e.g. template:SPRITE.png)")
+            results.append((path, reader, track, seconds))
+        # all inputs were good: now write
+        for (_, reader, track, _), target in zip(results, targets, strict=True):
+            save_track(target, track, fps=reader.info.fps, width=reader.info.width, height=reader.info.height,
+                       n_frames_announced=reader.info.n_frames_announced, truncated=reader.truncated)
+        for i, target in enumerate(previews):
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(staging / f"{i}{target.suffix}"), str(target))
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+    width = max(len(p.name) for p, *_ in results)
+    print(f"{'video':<{width}}  frames  found    fps  (decode + detect, {detector.name})")
+    total_f = total_s = total_found = 0
+    for path, reader, track, seconds in results:
+        note = "  (truncated: partial)" if reader.truncated else ""
+        print(f"{path.name:<{width}}  {len(track):6d}  {track.found_fraction:6.1%}  {len(track) / seconds:5.0f}{note}")
+        total_f, total_s, total_found = total_f + len(track), total_s + seconds, total_found + int(track.found.sum())
+    if len(results) > 1:
+        print(f"{'all':<{width}}  {total_f:6d}  {total_found / total_f:6.1%}  {total_f / total_s:5.0f}")
+    print(f"wrote {targets[0] if single else out}" + (f" and previews in {args.preview}" if previews else ""))
+    return 0
