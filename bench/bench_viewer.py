@@ -70,6 +70,8 @@ def workload(viewer, frames, pos, acts, args) -> dict[str, tuple[float, float, f
     c = _Clock()
     n = len(frames)
     c.start()
+    for k in range(args.videos):  # as learn should: announce every video first, for an even frame stride
+        viewer.video_start(k, args.frames, name=f"expert_{k:04d}.mp4")
     for k in range(args.videos):
         for i in range(args.frames):
             f = frames[(i + 37 * k) % n]

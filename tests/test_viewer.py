@@ -357,7 +357,7 @@ def test_image_budget_thins_frames_to_the_end_but_never_scalars(tmp_path, capfd)
 
     one = len(__import__("cv2").imencode(".jpg", _frame(0)[..., ::-1], [1, 75])[1])  # ~ one frame's JPEG bytes
     share = 150 * one  # the explorer's 25% share holds about 150 frames
-    cfg = ViewerConfig(explorer_frame_every=1, image_budget_mb=4 * share / 1e6)
+    cfg = ViewerConfig(explorer_frame_every=1, image_budget_mb=4 * share / 1e6, expected_frame_kb=one / 1e3)
     v = make_viewer("save", tmp_path, config=cfg)
     for s in range(4000):
         v.explorer_frame(s, _frame(s % 40))
@@ -369,8 +369,24 @@ def test_image_budget_thins_frames_to_the_end_but_never_scalars(tmp_path, capfd)
     assert s.entities["/explorer/frame"].timelines["step"][1] >= 1500  # ... yet still coming late in the run
     total = sum(sum(len(b[0]) for b in c.to_record_batch().column("EncodedImage:blob").to_pylist())
                 for c in RrdReader(tmp_path / "run.rrd").stream() if c.entity_path == "/explorer/frame")
-    assert total <= share + 33 * one  # the budget, give or take the encoder's queue of 32 frames
+    assert total <= share * 1.15  # the budget, give or take the spread of frame sizes
     assert capfd.readouterr().err.count("70% of their") == 1
+
+
+def test_video_start_spreads_the_frame_budget_evenly_over_all_videos(tmp_path):
+    # 3 videos x 90 frames at an expected 10 kB: 2.7 MB, where the video share leaves room for 0.7 * 1.3 MB
+    cfg = ViewerConfig(image_budget_mb=2.6, expected_frame_kb=10.0)
+    v = make_viewer("save", tmp_path, config=cfg)
+    for k in range(3):
+        v.video_start(k, 90, name=f"episode_{k}.mp4")
+    for k in range(3):
+        for t in range(90):
+            v.video_frame(k, t, _frame(t))
+    v.close()
+    s = read_rrd_summary(tmp_path / "run.rrd")
+    assert s.rows("video/frame") == 3 * 30  # one in 3 for every video, not all of the first and few of the last
+    assert s.entities["/video/frame"].timelines["frame"] == (0, 3 * 90 - 3)
+    assert s.rows("video/source") == 3
 
 
 def test_a_killed_run_keeps_what_was_flushed(tmp_path):

@@ -9,6 +9,7 @@ Entity paths follow the data flow (video -> predictor -> reward -> explorer -> d
     video/frame          video_frame         expert frame (JPEG)                     timelines frame, video
     video/phi            video_phi           detected position, point + label        frame, video
     video/gap            video_phi           where the detector missed (red box)     frame, video
+    video/source         video_start         which file video k is (optional)        frame, video
     predictor/next_phi   predictor_next_phi  predicted position, drawn on the frame  frame, video
     predictor/error      predictor_next_phi  |predicted - detected| in px            frame, video
     reward/estimated     reward_estimated    heuristic reward per explorer step      step
@@ -65,6 +66,7 @@ SPAWN_WAIT_S = 10.0  # how long a freshly spawned native viewer may take to list
 VIDEO_FRAME = "video/frame"
 VIDEO_PHI = "video/phi"
 VIDEO_GAP = "video/gap"
+VIDEO_SOURCE = "video/source"
 PREDICTOR_NEXT_PHI = "predictor/next_phi"
 PREDICTOR_ERROR = "predictor/error"
 REWARD_ESTIMATED = "reward/estimated"
@@ -106,6 +108,8 @@ class ViewerConfig:
                           keeps every frame due until it has used 70% of its share, then quarters its frame rate
                           each time it has used half of what is left, so frames keep coming to the end of any
                           run while the total stays under the budget
+    expected_frame_kb:    file bytes one expert frame is expected to add (Flapper at quality 75: ~7 kB), used to
+                          choose one even video stride when `video_start` announces the videos' lengths
                           (one warning line per stream when thinning starts; scalars and overlays are never thinned)
     """
 
@@ -114,6 +118,7 @@ class ViewerConfig:
     eval_frame_every: int = 2
     jpeg_quality: int = 75
     image_budget_mb: float = 80.0
+    expected_frame_kb: float = 8.0
 
     def __post_init__(self) -> None:
         for name in ("video_frame_every", "explorer_frame_every", "eval_frame_every"):
@@ -134,7 +139,9 @@ class Viewer:
     rrd_path: Path | None = None
 
     def video_start(self, video_idx: int, n_frames: int, name: str = "") -> None:
-        """Optional: reserve video `video_idx`'s place on the `frame` axis exactly (else it is placed lazily)."""
+        """Optional, best called for every video before any frame: reserves video `video_idx`'s place on the
+        `frame` axis exactly (else it is placed lazily), names it, and lets the viewer spread the frame budget
+        evenly over all the declared frames (one frame in k for every video) instead of thinning the last ones."""
 
     def video_frame(self, video_idx: int, frame: int, frame_rgb: np.ndarray) -> None:
         """The expert's frame `frame` of video `video_idx`."""
@@ -293,15 +300,17 @@ class _FrameBudget:
 
     def __init__(self, budget_bytes: float):
         self.budget = budget_bytes
-        self.raw = 0
-        self.used = 0.0
+        self.raw = 0.0  # JPEG bytes of the frames admitted (estimated at admission)
+        self.used = 0.0  # their share of the file
         self.thin = 1
         self.warned = False
+        self.encoded_bytes = 0  # actual JPEG sizes, from the encoder thread
+        self.encoded_n = 0
         self._next = 0.7 * budget_bytes
 
-    def add(self, n_bytes: int, file_ratio: float = 1.0) -> bool:
-        """Count a logged frame's JPEG bytes; `file_ratio` (file bytes per JPEG byte, as measured so far) turns
-        them into what the stream has added to the file. True when the frame rate was just lowered."""
+    def add(self, n_bytes: float, file_ratio: float = 1.0) -> bool:
+        """Count an admitted frame's JPEG bytes; `file_ratio` (file bytes per JPEG byte, as measured so far) turns
+        them into what the stream adds to the file. True when the frame rate was just lowered."""
         self.raw += n_bytes
         self.used = self.raw * file_ratio
         lowered = False
@@ -345,6 +354,8 @@ def default_blueprint() -> Any:
         rrb.Vertical(
             rrb.TimeSeriesView(name="predictor error (px)", origin="/predictor", contents=f"/{PREDICTOR_ERROR}"),
             rrb.TimeSeriesView(name="inferred action vs confidence", origin="/inference"),
+            rrb.TextLogView(name="videos", origin=f"/{VIDEO_SOURCE}"),
+            row_shares=[2, 2, 1],
         ),
         column_shares=[2, 1],
         name="video (timeline: frame)",
@@ -406,6 +417,9 @@ class RerunViewer(Viewer):
         self._episode_last: dict[int, int] = {}
         self._eval_end = 0
         self._raw_image_bytes = 0
+        self._ratio = 1.0  # file bytes per JPEG byte, measured by the encoder thread
+        self._declared_frames = 0  # expert frames announced by video_start
+        self._video_every = self.cfg.video_frame_every
         self._encoder: Any = None  # the JPEG thread, started with the first frame
         self._queue: Any = None
         self._encoder_failed = False
@@ -563,13 +577,23 @@ class RerunViewer(Viewer):
     def _admit(self, path: str, key: int, index: int, every: int) -> bool:
         """Keep frame `index` of stream `path` (per video / episode `key`)? Yes for the first, then once at least
         `every` (times the budget's thinning factor) indices have passed since the last one kept. A gap rule,
-        not `index % every`, so a caller that already logs only every 50th step loses nothing more."""
+        not `index % every`, so a caller that already logs only every 50th step loses nothing more. The budget
+        is charged here, on the calling thread, with the stream's mean JPEG size so far: charging it when the
+        encoder thread catches up would let a slow encoder admit a queue-full of frames past every threshold."""
         k = (path, int(key))
         last = self._last_kept.get(k)
         i = int(index)
-        if last is not None and 0 <= i - last < every * self._streams[path].thin:
+        stream = self._streams[path]
+        if last is not None and 0 <= i - last < every * stream.thin:
             return False
         self._last_kept[k] = i
+        est = (stream.encoded_bytes / stream.encoded_n if stream.encoded_n
+               else self.cfg.expected_frame_kb * 1e3 / self._ratio)
+        if stream.add(est, self._ratio) and not stream.warned:
+            stream.warned = True
+            _warn(f"{path}: frames have added ~{stream.used / 1e6:.1f} MB to the file, 70% of their "
+                  f"{stream.budget / 1e6:.1f} MB share; from now on 1 in {stream.thin} of the frames due, "
+                  "thinning further as the share fills (see --rerun-frame-every, ViewerConfig.image_budget_mb)")
         return True
 
     def _image(self, path: str, frame_rgb: np.ndarray, times: tuple[tuple[str, int], ...]) -> None:
@@ -615,11 +639,9 @@ class RerunViewer(Viewer):
         self._set(times)  # this thread's time
         self._log(path, self._rr.EncodedImage(contents=data, media_type="image/jpeg"))
         stream = self._streams[path]
-        if stream.add(len(data), self._file_ratio(len(data))) and not stream.warned:
-            stream.warned = True
-            _warn(f"{path}: frames have added {stream.used / 1e6:.1f} MB to the file, 70% of their "
-                  f"{stream.budget / 1e6:.1f} MB share; from now on 1 in {stream.thin} of the frames due, "
-                  "thinning further as the share fills (see --rerun-frame-every, ViewerConfig.image_budget_mb)")
+        stream.encoded_bytes += len(data)
+        stream.encoded_n += 1
+        self._ratio = self._file_ratio(len(data))
 
     def _file_ratio(self, n_bytes: int) -> float:
         """Bytes on disk per JPEG byte logged. rerun compresses its chunks, and similar frames share much of their
@@ -641,12 +663,17 @@ class RerunViewer(Viewer):
         if vi not in self._video_offset:
             self._video_offset[vi] = self._frame_end
             self._frame_end += int(n_frames)
+            self._declared_frames += int(n_frames)
+            if not self.n_logged.get(VIDEO_FRAME):  # an even stride, decided before the first frame
+                need = self._declared_frames * self.cfg.expected_frame_kb * 1e3
+                room = 0.7 * self._streams[VIDEO_FRAME].budget
+                self._video_every = max(self.cfg.video_frame_every, -(-int(need) // int(room)))
         if name:
             self._set(self._frame_times(vi, 0))
-            self._log("video/source", self._rr.TextLog(f"video {vi}: {name} ({int(n_frames)} frames)"))
+            self._log(VIDEO_SOURCE, self._rr.TextLog(f"video {vi}: {name} ({int(n_frames)} frames)"))
 
     def video_frame(self, video_idx: int, frame: int, frame_rgb: np.ndarray) -> None:
-        if not self._admit(VIDEO_FRAME, video_idx, frame, self.cfg.video_frame_every):
+        if not self._admit(VIDEO_FRAME, video_idx, frame, self._video_every):
             return
         self._image(VIDEO_FRAME, frame_rgb, self._frame_times(video_idx, frame))
 
