@@ -122,13 +122,7 @@ def main() -> None:
 
     from vidimit.viewer import NullViewer, make_viewer
 
-    t0 = time.perf_counter()
     frames, pos, acts = rollout_frames(min(args.distinct, args.frames), seed=0)
-    t_env = time.perf_counter() - t0
-    print(f"env + expert: {len(frames)} frames in {t_env:.2f} s ({1e3 * t_env / len(frames):.2f} ms/frame; "
-          f"a learn run renders every explorer step too: ~{t_env / len(frames) * args.explorer_steps:.1f} s "
-          f"for {args.explorer_steps} steps)")
-
     off = workload(NullViewer(), frames, pos, acts, args)
     with tempfile.TemporaryDirectory() as d:
         v = make_viewer("save", Path(d))
@@ -148,11 +142,11 @@ def main() -> None:
     per = ", ".join(f"{p.split('/')[0]} {n_logged.get(p, 0)}" for p in ("video/frame", "explorer/frame", "eval/frame"))
     print(f"\nrows logged: {sum(n_logged.values())} ({frames_logged} JPEG frames: {per}; thinning {thin})")
     print(f"run.rrd: {size_mb:.1f} MB")
-    # the same workload's unavoidable work: rendering every explorer step and every expert/eval frame
-    base = t_env / len(frames) * (args.explorer_steps + args.videos * args.frames + args.eval_episodes * args.frames)
-    print(f"logging cost: {tot[0]:.2f} s wall, {tot[1]:.2f} s on the calling thread (the rest of the "
-          f"{tot[2]:.2f} s CPU runs on the encoder thread), vs {base:.1f} s just rendering those frames; "
-          "a learn run also trains the LSTM, DQN and CNN")
+    n_frames = args.videos * args.frames
+    print(f"logging cost: {tot[0]:.2f} s wall, {tot[1]:.2f} s on the calling thread (of {tot[2]:.2f} s CPU in all; "
+          f"the JPEG encoder thread has the rest): {1e3 * on['videos'][1] / n_frames:.2f} ms of calling thread per "
+          f"expert frame (frame + detection + prediction + inferred action), "
+          f"{1e6 * on['explorer'][1] / args.explorer_steps:.0f} us per explorer step")
 
 
 if __name__ == "__main__":
