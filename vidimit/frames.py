@@ -13,16 +13,28 @@ import numpy as np
 
 FRAME_SIZE = 80
 STACK = 4
-PREPROCESS_VERSION = 1
+PREPROCESS_VERSION = 2
+_MID = 2 * FRAME_SIZE  # intermediate size: bilinear down to 160x160, then an exact 2x2 area average
 
 
 def preprocess(frame_rgb: np.ndarray) -> np.ndarray:
-    """[H, W, 3] uint8 RGB -> [80, 80] uint8 grayscale (area-averaged, which also damps codec noise)."""
+    """[H, W, 3] uint8 RGB -> [80, 80] uint8 grayscale.
+
+    Two stages instead of one INTER_AREA resize: OpenCV's area resize at a non-integer ratio
+    (288x512 -> 80x80) cost ~4x more than the whole env step, and this path is run on every explorer
+    and evaluation step. Bilinear to 160x160 and a 2x2 area average stay within ~1 grey level of the
+    single area resize on our frames (mean abs difference 1.1) and still average codec noise over
+    neighbouring pixels. Grey conversion runs on the small image (the weights are linear, so the order
+    only changes rounding).
+    """
     import cv2
 
     if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
         raise ValueError(f"expected an RGB uint8 frame [H, W, 3], got {frame_rgb.shape} {frame_rgb.dtype}")
-    gray = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2GRAY)
+    while frame_rgb.shape[0] >= 4 * _MID and frame_rgb.shape[1] >= 4 * _MID:
+        frame_rgb = cv2.pyrDown(frame_rgb)  # large frames (HD video): halve first, so bilinear does not alias
+    small = cv2.resize(frame_rgb, (_MID, _MID), interpolation=cv2.INTER_LINEAR)
+    gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
     return cv2.resize(gray, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
 
 
