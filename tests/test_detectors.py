@@ -1,0 +1,252 @@
+"""Detectors on short videos recorded with the project's own env (truth from info), a re-coloured textured variant,
+a classic-FlapPyBird-style synthetic game (pygame-rotated sprite blitted by its corner), bad specs, and the CLI."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vidimit.detectors import detect_video, load_track, make_detector, save_track
+from vidimit.detectors.template import TemplateDetector
+from vidimit.errors import InputError
+from vidimit.video import VideoWriter
+
+ALT_THEME = dict(sky=(40, 40, 90), cloud=(90, 60, 120), city=(60, 90, 60), bush=(30, 80, 30), pipe=(180, 60, 60),
+                 pipe_light=(220, 120, 120), pipe_dark=(100, 30, 30), bird_body=(80, 160, 250),
+                 bird_belly=(190, 225, 255), bird_wing=(230, 240, 255), bird_beak=(250, 170, 30),
+                 background_texture="noise", texture_strength=0.5)
+
+
+def record(path: Path, seed: int, steps: int, theme=None):
+    """An expert episode of Flapper to `path`; returns truth (pos [T+1, 2], angle [T+1], sprite [T+1])."""
+    import vidimit.envs  # noqa: F401
+    from vidimit.envs import make_env
+    from vidimit.envs.experts import get_expert
+    from vidimit.record import run_episode
+
+    env = make_env("vidimit/Flapper-v0", theme=theme)
+    with VideoWriter(path, 30, (288, 512)) as w:
+        truth = run_episode(env, get_expert("vidimit/Flapper-v0", env), seed, steps, on_frame=w.write)
+    env.close()
+    pos = np.array([(i["bird_x"], i["bird_y"]) for i in truth.infos], np.float32)
+    return pos, np.array([i["bird_angle_deg"] for i in truth.infos]), np.array([i["bird_frame"] for i in truth.infos])
+
+
+def save_png(path: Path, rgba: np.ndarray) -> Path:
+    import cv2
+
+    cv2.imwrite(str(path), cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
+    return path
+
+
+@pytest.fixture(scope="module")
+def videos(tmp_path_factory):
+    from vidimit.envs.flapper import FlapperTheme, bird_sprites
+
+    d = tmp_path_factory.mktemp("det")
+    day = record(d / "day.mp4", seed=0, steps=240)
+    theme = FlapperTheme(**ALT_THEME)
+    alt = record(d / "alt.mp4", seed=1, steps=240, theme=theme)
+    pngs = [save_png(d / f"bird{i}.png", s) for i, s in enumerate(bird_sprites(theme))]
+    return {"dir": d, "day": day, "alt": alt, "pngs": pngs}
+
+
+def accuracy(track, pos):
+    err = np.linalg.norm(track.pos_px - pos, axis=1)
+    f = track.found
+    return f.mean(), np.mean(err[f] <= 2.0), np.median(err[f])
+
+
+def test_flapper_detector_meets_the_bar(videos):
+    pos, angle, sprite = videos["day"]
+    tr = detect_video(videos["dir"] / "day.mp4", make_detector(None, "vidimit/Flapper-v0"), progress=False)
+    assert len(tr) == len(pos)
+    found, within2, median = accuracy(tr, pos)
+    assert found >= 0.995 and within2 >= 0.995 and median <= 1.0
+    f = tr.found
+    assert np.median(np.abs(tr.angle_deg[f] - angle[f])) <= 1.0
+    assert np.mean(tr.sprite[f] == sprite[f]) >= 0.95
+    assert tr.pos_tl_px is not None and tr.detector == "flapper"
+
+
+def test_template_detector_on_recoloured_textured_variant(videos):
+    pos, angle, _ = videos["alt"]
+    det = make_detector("template:" + ",".join(str(p) for p in videos["pngs"]))
+    tr = detect_video(videos["dir"] / "alt.mp4", det, progress=False)
+    found, within2, median = accuracy(tr, pos)
+    assert found >= 0.995 and within2 >= 0.995 and median <= 1.0
+    assert np.median(np.abs(tr.angle_deg[tr.found] - angle[tr.found])) <= 1.0
+    # the default-theme sprites are the wrong colours here: a folder spec with the right ones works, same answer
+    tr2 = detect_video(videos["dir"] / "alt.mp4", make_detector(f"template:{videos['dir']}"), progress=False)
+    np.testing.assert_allclose(tr2.pos_px, tr.pos_px, atol=1e-4)
+
+
+def test_same_video_same_track(videos):
+    det = make_detector("flapper")
+    a = detect_video(videos["dir"] / "day.mp4", det, progress=False)
+    b = detect_video(videos["dir"] / "day.mp4", make_detector("flapper"), progress=False)
+    np.testing.assert_allclose(a.pos_px, b.pos_px, atol=1e-3)
+    assert (a.found == b.found).all()
+
+
+def classic_sprite(wing: int) -> np.ndarray:
+    """A 34x24 (even-sized, as FlapPyBird's) bird of our own drawing, in other colours than Flapper's."""
+    import pygame
+
+    s = pygame.Surface((34, 24), pygame.SRCALPHA)
+    s.fill((0, 0, 0, 0))
+    pygame.draw.ellipse(s, (30, 20, 20), (0, 1, 32, 22))
+    pygame.draw.ellipse(s, (220, 60, 60), (2, 3, 28, 18))
+    pygame.draw.circle(s, (255, 255, 255), (23, 8), 5)
+    pygame.draw.rect(s, (0, 0, 0), (24, 6, 2, 4))
+    pygame.draw.polygon(s, (250, 200, 30), [(27, 13), (33, 16), (27, 19)])
+    pygame.draw.ellipse(s, (250, 230, 230), (3, (4, 9, 13)[wing], 12, 7))
+    return np.frombuffer(pygame.image.tobytes(s, "RGBA"), np.uint8).reshape(24, 34, 4).copy()
+
+
+def test_template_classic_convention_rotation_and_scrolling_texture(tmp_path):
+    """Rotation -90..+45 drawn by pygame.transform.rotate and blitted by the rotated surface's top-left corner over
+    a scrolling textured background: the detector's corner anchor follows the blit position."""
+    import pygame
+
+    import vidimit  # noqa: F401
+
+    sprites = [classic_sprite(w) for w in range(3)]
+    rng = np.random.default_rng(0)
+    tex = np.repeat(np.repeat(rng.integers(0, 255, (70, 20, 3), np.uint8), 8, 0), 8, 1)  # 560 x 160 texture
+    T = 150
+    angles = np.concatenate([np.linspace(45, -90, 75), np.linspace(-90, 45, 75)]).round()
+    phys = np.stack([60 + 20 * np.sin(np.arange(T) / 15), 100 + 2.0 * np.arange(T)], 1).round()
+    corner, wings = [], []
+    with VideoWriter(tmp_path / "classic.mp4", 30, (160, 512)) as w:
+        for t in range(T):
+            bg = np.roll(tex, -3 * t, axis=0)[:512].copy()  # scrolls
+            surf = pygame.image.frombuffer(bg.tobytes(), (160, 512), "RGB").copy()
+            wing = (t // 3) % 3
+            sp = sprites[wing]
+            img = pygame.image.frombuffer(sp.tobytes(), (34, 24), "RGBA")
+            rot = pygame.transform.rotate(img, float(angles[t]))
+            surf.blit(rot, (int(phys[t, 0]), int(phys[t, 1])))
+            corner.append(phys[t])
+            wings.append(wing)
+            w.write(np.frombuffer(pygame.image.tobytes(surf, "RGB"), np.uint8).reshape(512, 160, 3))
+    tr = detect_video(tmp_path / "classic.mp4", TemplateDetector(sprites), progress=False)
+    assert tr.found.mean() >= 0.98
+    f = tr.found
+    err_tl = np.linalg.norm(tr.pos_tl_px[f] - np.array(corner)[f], axis=1)
+    assert np.median(err_tl) <= 1.0 and np.mean(err_tl <= 2) >= 0.97
+    assert np.median(np.abs(tr.angle_deg[f] - angles[f])) <= 2.0
+    assert np.mean(tr.sprite[f] == np.array(wings)[f]) >= 0.9
+
+
+def test_bad_specs_and_template_files(tmp_path):
+    with pytest.raises(InputError, match="bad detector spec 'blob'"):
+        make_detector("blob")
+    with pytest.raises(InputError, match="give the sprite image"):
+        make_detector("template:")
+    with pytest.raises(InputError, match=r"missing\.png: no such file"):
+        make_detector(f"template:{tmp_path / 'missing.png'}")
+    (tmp_path / "notes.png").write_text("not an image")
+    with pytest.raises(InputError, match=r"notes\.png: not an image"):
+        make_detector(f"template:{tmp_path / 'notes.png'}")
+    blank = np.zeros((10, 10, 4), np.uint8)
+    with pytest.raises(InputError, match="opaque"):
+        make_detector(f"template:{save_png(tmp_path / 'blank.png', blank)}")
+    with pytest.raises(InputError, match="unknown theme"):
+        make_detector("flapper:sunset")
+    with pytest.raises(InputError, match="no default detector"):
+        make_detector(None, "CartPole-v1")
+    assert make_detector("flapper:night").name == "flapper:night"
+
+
+def test_track_file_round_trip(tmp_path, videos):
+    tr = detect_video(videos["dir"] / "day.mp4", make_detector("flapper"), progress=False)
+    save_track(tmp_path / "t.npz", tr, fps=30.0)
+    back = load_track(tmp_path / "t.npz")
+    np.testing.assert_array_equal(back.pos_px, tr.pos_px)
+    np.testing.assert_array_equal(back.found, tr.found)
+    np.testing.assert_array_equal(back.pos_tl_px, tr.pos_tl_px)
+    assert back.detector == "flapper" and back.source == tr.source
+    (tmp_path / "bad.npz").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="not a readable"):
+        load_track(tmp_path / "bad.npz")
+
+
+# --- the CLI ------------------------------------------------------------------------------------------------
+def vidimit(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "vidimit.cli", "detect", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, timeout=120)
+
+
+def test_cli_one_video_with_preview(tmp_path, videos):
+    r = vidimit(videos["dir"] / "day.mp4", "--out", tmp_path / "t.npz", "--preview", tmp_path / "p.mp4")
+    assert r.returncode == 0, r.stderr
+    assert "100.0%" in r.stdout and "fps" in r.stdout
+    z = np.load(tmp_path / "t.npz")
+    T = len(videos["day"][0])
+    assert z["pos_px"].shape == (T, 2) and z["pos_px"].dtype == np.float32 and z["found"].dtype == bool
+    assert {"angle_deg", "sprite", "score", "pos_tl_px", "fps"} <= set(z.files)
+    from vidimit.video import open_video
+
+    assert sum(1 for _ in open_video(tmp_path / "p.mp4")) == T
+
+
+def test_cli_folder_gives_one_track_per_video(tmp_path, videos):
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in ("a.mp4", "b.mp4"):
+        (d / name).write_bytes((videos["dir"] / "day.mp4").read_bytes())
+    r = vidimit(d, "--out", tmp_path / "tracks")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / "tracks").iterdir()) == ["a.npz", "b.npz"]
+    assert "all" in r.stdout
+
+
+def test_cli_bad_inputs_one_line_exit_2_nothing_written(tmp_path, videos):
+    good = videos["dir"] / "day.mp4"
+    (tmp_path / "text.mp4").write_text("nope " * 50)
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    small = tmp_path / "sizes"
+    small.mkdir()
+    (small / "a.mp4").write_bytes(good.read_bytes())
+    with VideoWriter(small / "b.mp4", 30, (64, 48)) as w:
+        w.write(np.zeros((48, 64, 3), np.uint8))
+    from vidimit.video import open_video
+
+    with VideoWriter(tmp_path / "v.avi", 30, (288, 512)) as w:  # 60 frames of the bird, MJPG
+        for f in open_video(good).read_all(60):
+            w.write(f)
+    data = (tmp_path / "v.avi").read_bytes()
+    (tmp_path / "cut.avi").write_bytes(data[: len(data) // 2])
+    blank = tmp_path / "blank"  # a video without the bird: the detector finds nothing
+    blank.mkdir()
+    with VideoWriter(blank / "sky.mp4", 30, (288, 512)) as w:
+        for _ in range(20):
+            w.write(np.full((512, 288, 3), (78, 192, 202), np.uint8))
+    cases = {
+        "missing": ([tmp_path / "missing.mp4"], "no such file"),
+        "not a video": ([tmp_path / "text.mp4"], "not a video"),
+        "empty": ([tmp_path / "empty.mp4"], "empty file"),
+        "truncated": ([tmp_path / "cut.avi"], "truncated video"),
+        "sizes": ([small], "differs from"),
+        "bad spec": ([good, "--detector", "nonsense"], "bad detector spec"),
+        "missing template": ([good, "--detector", f"template:{tmp_path / 'nope.png'}"], "no such file"),
+        "non-image template": ([good, "--detector", f"template:{tmp_path / 'text.mp4'}"], "not an image"),
+        "finds nothing": ([blank / "sky.mp4"], "found the agent in none"),
+    }
+    for name, (args, msg) in cases.items():
+        out = tmp_path / f"out_{name.replace(' ', '_')}"
+        r = vidimit(*args, "--out", out / "t.npz" if len(args) == 1 and Path(args[0]).is_file() else out,
+                    "--preview", tmp_path / f"prev_{name.replace(' ', '_')}.mp4")
+        assert r.returncode == 2, (name, r.stdout, r.stderr)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and msg in lines[0], (name, r.stderr)
+        assert not out.exists(), name
+        assert not (tmp_path / f"prev_{name.replace(' ', '_')}.mp4").exists(), name
+    # the truncated one is accepted when asked, with the frames that decode
+    r = vidimit(tmp_path / "cut.avi", "--out", tmp_path / "partial.npz", "--allow-partial")
+    assert r.returncode == 0, r.stderr
+    z = np.load(tmp_path / "partial.npz")
+    assert 0 < len(z["found"]) < 60 and z["found"].all() and bool(z["truncated"])
