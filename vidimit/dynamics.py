@@ -221,7 +221,7 @@ def load_dynamics(path: str | Path, names: Sequence[str] | None = None) -> Dynam
         net.load_state_dict(ck["state_dict"])
         net.eval()
     except Exception as e:
-        raise InputError(f"{p}: not a readable dynamics checkpoint ({type(e).__name__}: {e})") from None
+        raise InputError(f"{p}: not a readable dynamics checkpoint ({type(e).__name__})") from None
     if names is not None and tuple(names) != tuple(ck["names"]):
         raise InputError(f"{p}: dynamics was fit on phi {tuple(ck['names'])}, but this data has phi {tuple(names)}")
     return Dynamics(net, ck["names"], ck["n_actions"], ck["action_dim"], stats, cfg)

@@ -327,7 +327,7 @@ def load_predictor(path: str | Path, names: Sequence[str] | None = None) -> Pred
         net.load_state_dict(ck["state_dict"])
         net.eval()
     except Exception as e:
-        raise InputError(f"{p}: not a readable predictor checkpoint ({type(e).__name__}: {e})") from None
+        raise InputError(f"{p}: not a readable predictor checkpoint ({type(e).__name__})") from None
     if names is not None and tuple(names) != tuple(ck["names"]):
         raise InputError(f"{p}: predictor was trained on phi {tuple(ck['names'])}, this data has {tuple(names)}")
     return Predictor(net, ck["names"], ck["stats"], cfg, int(ck["ctx_dim"]), ck["val_error_px"],

@@ -1,0 +1,179 @@
+"""`vidimit learn VIDEO|DIR ...`: Algorithm 1 from expert videos to a policy (see vidimit/learn.py)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+DESCRIPTION = """Learn a policy from expert videos that carry no actions: detect the agent, predict the expert's
+next position (LSTM), explore the env with DQN on the estimated reward, fit the dynamics, infer the expert's
+actions and clone them into a CNN policy. A DIR means the video files directly inside it (its truth/ is never
+read). Interrupt with Ctrl-C at any time; `--resume RUN` goes on from the last completed cycle."""
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("learn", help="learn a policy from expert videos (Algorithm 1)", description=DESCRIPTION)
+    p.add_argument("inputs", nargs="*", metavar="VIDEO|DIR",
+                   help="expert videos or folders of them (or one state-trajectory DEMOS.npz)")
+    p.add_argument("--env", default=None, metavar="ID",
+                   help="gymnasium env id, or module:ID (default vidimit/Flapper-v0)")
+    p.add_argument("--env-kwargs", nargs="*", default=None, metavar="K=V",
+                   help="extra env arguments; V is read as a Python literal where it is one")
+    p.add_argument("--detector", default=None, metavar="SPEC",
+                   help="flapper | template:PATH[,PATH...] | colour:R,G,B[,TOL] (default: the env's own)")
+    p.add_argument("--out", default=None, metavar="RUN", help="run folder to create (default runs/<timestamp>)")
+    p.add_argument("--force-new", action="store_true",
+                   help="replace an existing run folder given as --out (only one that holds a vidimit run)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    p.add_argument("--steps", type=int, default=None, metavar="N",
+                   help="explorer env-step budget (default: the preset's, 30000)")
+    p.add_argument("--device", default=None, choices=("cpu", "cuda"), help="torch device for the DQN and the policy")
+    p.add_argument("--preset", default=None, choices=("default", "tiny"),
+                   help="default (the benchmarked settings) or tiny (seconds; for tests)")
+    p.add_argument("--resume", default=None, metavar="RUN", help="continue RUN from its last completed cycle")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    from vidimit.viewer import add_rerun_args
+
+    add_rerun_args(p, default="save")
+    p.set_defaults(func=run)
+
+
+def _check_cuda(device: str | None) -> None:
+    from vidimit.errors import InputError
+
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise InputError("--device cuda: no CUDA device is available here; use --device cpu")
+
+
+def _new_run_dir(out: str | None, force_new: bool) -> Path:
+    import shutil
+
+    from vidimit.errors import InputError
+    from vidimit.runs import check_output_dir
+
+    run = Path(out) if out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    if run.exists() and not run.is_dir():
+        raise InputError(f"{run} exists and is not a folder; choose another --out")
+    if run.is_dir() and any(run.iterdir()):
+        if not force_new:
+            raise InputError(f"{run} already exists; pass --resume {run} to continue it, --force-new to replace it, "
+                             "or choose another --out")
+        if not (run / "config.json").is_file():
+            raise InputError(f"{run} is not a vidimit run folder (no config.json); --force-new will not delete it")
+        shutil.rmtree(run)
+    return check_output_dir(run)
+
+
+def _demos_hook(args: argparse.Namespace) -> int | None:
+    """`vidimit learn DEMOS.npz`: state trajectories go to engineer E's vidimit.demos, if this install has it."""
+    import importlib
+    import importlib.util
+
+    from vidimit.errors import InputError
+
+    if len(args.inputs) != 1 or not str(args.inputs[0]).endswith(".npz"):
+        return None
+    if importlib.util.find_spec("vidimit.demos") is None:
+        raise InputError(f"{args.inputs[0]}: state-trajectory demos need vidimit.demos, which this install lacks")
+    mod = importlib.import_module("vidimit.demos")
+    fn = getattr(mod, "learn_command", None)
+    if fn is None:
+        raise InputError(f"{args.inputs[0]}: vidimit.demos has no learn_command(args); cannot learn from .npz demos")
+    return int(fn(args) or 0)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from vidimit.errors import InputError
+    from vidimit.runs import parse_kv
+
+    hooked = _demos_hook(args)
+    if hooked is not None:
+        return hooked
+    import torch
+
+    from vidimit.learn import DEFAULT_ENV, config_from_dict, learn, preset
+    from vidimit.viewer import make_viewer_from_args
+
+    _check_cuda(args.device)
+    if args.resume:
+        clash = [f for f, v in (("VIDEO", args.inputs), ("--env", args.env), ("--env-kwargs", args.env_kwargs),
+                                ("--detector", args.detector), ("--out", args.out), ("--seed", args.seed),
+                                ("--steps", args.steps), ("--preset", args.preset)) if v]
+        if clash:
+            raise InputError(f"--resume continues the run with its own settings (RUN/config.json); drop "
+                             f"{', '.join(clash)}")
+        run_dir = Path(args.resume)
+        cfg_path = run_dir / "config.json"
+        if not cfg_path.is_file():
+            raise InputError(f"{run_dir}: not a vidimit run folder (no config.json) to resume")
+        try:
+            d = json.loads(cfg_path.read_text())
+            videos = d["videos"]
+            cfg = config_from_dict(d)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{cfg_path}: corrupt run config ({type(e).__name__}: {e})") from None
+        if args.device:
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, device=args.device)
+        viewer_name = "run-resumed"
+    else:
+        if not args.inputs:
+            raise InputError("no video given; pass expert videos or a folder of them (or --resume RUN)")
+        from vidimit.video import list_videos
+
+        videos = [str(p) for p in list_videos(args.inputs)]  # bad paths fail here, before a folder is made
+        env_id = args.env or DEFAULT_ENV
+        try:
+            from vidimit.envs import resolve_env_id
+
+            env_id = resolve_env_id(env_id)
+        except ImportError:
+            pass
+        overrides = {"env_id": env_id, "env_kwargs": dict(parse_kv(args.env_kwargs)), "detector": args.detector}
+        if args.seed is not None:
+            overrides["seed"] = args.seed
+        if args.device:
+            overrides["device"] = args.device
+        if args.steps is not None:
+            if args.steps < 1:
+                raise InputError(f"--steps must be >= 1, got {args.steps}")
+            overrides["budget_steps"] = args.steps
+        cfg = preset(args.preset or "default", **overrides)
+        _probe_env(cfg.env_id, cfg.env_kwargs)
+        run_dir = _new_run_dir(args.out, args.force_new)
+        viewer_name = "run"
+    torch.set_num_threads(max(1, cfg.threads))
+    viewer = make_viewer_from_args(args, run_dir, name=viewer_name)
+    try:
+        learn(videos, cfg, run_dir, resume=bool(args.resume), viewer=viewer, progress=not args.quiet)
+    except InputError:
+        viewer.close()
+        if not args.resume and not (run_dir / "state.json").exists():
+            import shutil
+
+            shutil.rmtree(run_dir, ignore_errors=True)  # a new run that failed on its input: leave no folder
+        raise
+    finally:
+        viewer.close()
+    return 0
+
+
+def _probe_env(env_id: str, env_kwargs: dict) -> None:
+    """Make the env once before the run folder exists: a bad --env / --env-kwargs leaves nothing behind."""
+    from vidimit.evaluate import make_env
+    from vidimit.explorer import check_env, render_rgb
+
+    env = make_env(env_id, env_kwargs)
+    try:
+        check_env(env, env_id)
+        env.reset(seed=0)
+        render_rgb(env, env_id)
+    finally:
+        env.close()

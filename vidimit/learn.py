@@ -1,0 +1,559 @@
+"""Algorithm 1 of the paper: imitation from expert videos that carry no actions, as ONE loop (`learn`).
+
+    1. detect the agent in every expert video -> Track -> phi (vidimit.detectors, vidimit.phi)
+    2. fit the next-phi predictor on the experts' (phi, frame) histories             (vidimit.predictor)
+    3. for cycle k = 1, 2, ...:
+         explore `steps_per_cycle` env steps with DQN on the estimated reward         (vidimit.explorer, .reward)
+             -> (phi, a, phi', r) into the prioritised replay buffer                  (vidimit.replay)
+         fit the dynamics f(phi, a) -> phi' on the buffer (warm start)                (vidimit.dynamics)
+         infer the experts' actions a*_t = argmin_a |phi_{t+1} - f(phi_t, a)|         (vidimit.inference)
+         train the CNN policy on (expert frames, a*) when it is time                   (vidimit.policy)
+       until the env-step budget is spent, or the inferred actions stop changing
+       (fewer than `converge_tol` of them changed for `converge_patience` cycles in a row).
+
+`steps_per_cycle` is the paper's switching frequency between the model-free and model-based parts. The policy
+does not feed back into exploration (the explorer is its own DQN, as in the paper), so training it every cycle
+would only cost time: by default (`policy_every = 0`) it is trained once, after the last cycle, on the final
+inferred actions; `policy_every = k` also trains it every k cycles.
+
+The run folder (see README): config.json (resolved), tracks/, predictor.pt, dynamics.pt, policy.pt,
+inferred/<stem>.npz, metrics.jsonl, plots/*.png, summary.json, run.rrd (viewer), and for --resume:
+state.json (the last completed stage / cycle; written last, atomically) and checkpoint/ (the replay buffer and
+the explorer of that cycle). Every file is written atomically, so a Ctrl-C at any point leaves the files of the
+last completed cycle; `learn(..., resume=True)` goes on from there. A resumed run is complete and valid, but
+not bit-identical to an uninterrupted one (the DQN's own frame replay and the env's episode restart).
+
+Learning never reads truth/ (nor the env's `info`): phi comes from the detector on frames only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vidimit.dynamics import DynamicsConfig
+from vidimit.errors import InputError
+from vidimit.explorer import ExplorerConfig
+from vidimit.predictor import PredictorConfig
+from vidimit.replay import ReplayConfig
+from vidimit.reward import RewardConfig
+
+DEFAULT_ENV = "vidimit/Flapper-v0"
+STATE_FILE = "state.json"
+LEARN_FORMAT = 1
+
+
+def _policy_config_cls():
+    from vidimit.policy import PolicyConfig
+
+    return PolicyConfig
+
+
+def _phi_config_cls():
+    from vidimit.phi import PhiConfig
+
+    return PhiConfig
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    """Everything `learn` does, resolved and written to RUN/config.json.
+
+    budget_steps: total explorer env steps (<= 50,000 by the issue; the default finishes in ~10 min on 2 cores).
+    steps_per_cycle: explorer steps between two model-based updates (the switching frequency).
+    policy_every: also train the policy every k cycles (0: only after the last cycle).
+    converge_tol / converge_patience / min_cycles: stop once the inferred actions change on fewer than
+    converge_tol of the steps for converge_patience consecutive cycles (and at least min_cycles ran).
+    min_confidence: inferred actions whose margin (phi units) is below this are left out of policy training.
+    threads: torch CPU threads (1 keeps results reproducible and leaves a core for the env and detector).
+    """
+
+    env_id: str = DEFAULT_ENV
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    detector: str | None = None
+    seed: int = 0
+    device: str = "cpu"
+    budget_steps: int = 30_000
+    steps_per_cycle: int = 5_000
+    policy_every: int = 0
+    converge_tol: float = 0.001
+    converge_patience: int = 2
+    min_cycles: int = 2
+    min_confidence: float = 0.0
+    threads: int = 1
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    explorer: ExplorerConfig = field(default_factory=ExplorerConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    policy: Any = field(default_factory=lambda: _policy_config_cls()())
+    phi: Any = field(default_factory=lambda: _phi_config_cls()())
+
+    def __post_init__(self) -> None:
+        if self.budget_steps < 1 or self.steps_per_cycle < 1:
+            raise InputError(f"--steps must be >= 1 (got budget {self.budget_steps}, cycle {self.steps_per_cycle})")
+
+
+PRESETS = ("default", "tiny")
+
+
+def preset(name: str, **overrides: Any) -> LearnConfig:
+    """`default` (the benchmark settings) or `tiny` (the whole loop in well under a minute, for tests)."""
+    if name == "default":
+        cfg = LearnConfig()
+    elif name == "tiny":
+        pc = _policy_config_cls()
+        policy_fields = {f.name for f in dataclasses.fields(pc)}
+        pkw = {k: v for k, v in {"epochs": 2, "evals_per_epoch": 1}.items() if k in policy_fields}
+        cfg = LearnConfig(
+            budget_steps=2_000, steps_per_cycle=1_000, min_cycles=2,
+            predictor=PredictorConfig(steps=40, eval_every=20, hidden=32),
+            explorer=ExplorerConfig(learning_starts=300, buffer_size=2_000, eps_decay_steps=1_500,
+                                    target_update_interval=250, train_freq=8),
+            dynamics=DynamicsConfig(steps=2_500),
+            policy=pc(**pkw),
+        )
+    else:
+        raise InputError(f"unknown --preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return dataclasses.replace(cfg, **overrides) if overrides else cfg
+
+
+def config_to_dict(cfg: LearnConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["format"] = LEARN_FORMAT
+    return d
+
+
+def _sub(cls: type, d: dict[str, Any] | None) -> Any:
+    """Rebuild a (frozen) config dataclass from its asdict form; lists back to tuples, unknown keys refused."""
+    d = dict(d or {})
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {sorted(unknown)}")
+    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+def config_from_dict(d: dict[str, Any]) -> LearnConfig:
+    """Inverse of `config_to_dict` (RUN/config.json -> LearnConfig), for --resume."""
+    d = dict(d)
+    d.pop("format", None)
+    d.pop("videos", None)
+    sub = {"predictor": PredictorConfig, "reward": RewardConfig, "explorer": ExplorerConfig, "replay": ReplayConfig,
+           "dynamics": DynamicsConfig, "policy": _policy_config_cls(), "phi": _phi_config_cls()}
+    for k, cls in sub.items():
+        if k in d:
+            d[k] = _sub(cls, d[k])
+    return _sub(LearnConfig, d)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Expert data: videos -> tracks -> phi, and the 80x80 frames the predictor and the policy see.
+
+
+@dataclass(frozen=True)
+class ExpertVideo:
+    """One expert video. frames80: [T+1, 80, 80] uint8 (vidimit.frames.preprocess); phi: T+1 steps."""
+
+    path: Path
+    stem: str
+    track: Any
+    phi: Any
+    frames80: np.ndarray
+
+
+def _stems(paths: Sequence[Path]) -> list[str]:
+    """Unique file stems (a clash gets the index appended): the names of tracks/ and inferred/ files."""
+    seen: dict[str, int] = {}
+    out = []
+    for i, p in enumerate(paths):
+        s = p.stem
+        out.append(s if s not in seen else f"{s}-{i}")
+        seen[s] = i
+    return out
+
+
+def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir: Path | None,
+                 progress: bool = True, viewer: Any = None) -> tuple[list[ExpertVideo], Any]:
+    """Detect (or reload RUN/tracks/<stem>.npz), compute phi and read the 80x80 frames of every video.
+
+    Returns the experts and the phi config resolved on the whole dataset (vidimit.phi.resolve_phi_config:
+    the anchor is chosen once, and the explorer's OnlinePhi must use the same). A video where the detector
+    fails is an InputError that names it. Nothing here reads a truth/ file.
+    """
+    from tqdm import tqdm
+
+    from vidimit.detectors import detect_video, load_track, save_track
+    from vidimit.frames import preprocess
+    from vidimit.phi import phi_from_track, resolve_phi_config
+    from vidimit.video import open_video
+
+    stems = _stems(paths)
+    tracks, frames = [], []
+    for i, (path, stem) in enumerate(tqdm(list(zip(paths, stems, strict=True)), desc="videos", unit="video",
+                                          disable=not progress, leave=False)):
+        cached = tracks_dir / f"{stem}.npz" if tracks_dir is not None else None
+        if cached is not None and cached.is_file():
+            track = load_track(cached)
+        else:
+            track = detect_video(path, detector, progress=progress)
+            if cached is not None:
+                save_track(cached, track)
+        f80 = []
+        for t, f in enumerate(open_video(path)):
+            f80.append(preprocess(f))
+            if viewer is not None:
+                viewer.video_frame(i, t, f)
+        if len(f80) != len(track):
+            raise InputError(f"{path}: decoded {len(f80)} frames but the track has {len(track)}")
+        if len(f80) < 3:
+            raise InputError(f"{path}: only {len(f80)} frames; an expert video needs at least 3")
+        tracks.append(track)
+        frames.append(np.stack(f80))
+    phi_cfg = resolve_phi_config(tracks, phi_cfg)
+    out = []
+    for path, stem, track, f80 in zip(paths, stems, tracks, frames, strict=True):
+        try:
+            phi = phi_from_track(track, phi_cfg)
+        except InputError as e:
+            raise InputError(f"{path}: {e}") from None
+        out.append(ExpertVideo(path=Path(path), stem=stem, track=track, phi=phi, frames80=f80))
+    return out, phi_cfg
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The loop.
+
+
+class _Log:
+    """metrics.jsonl + the viewer's scalar channel, as one `log(metric, step, value)` function."""
+
+    def __init__(self, metrics: Any, viewer: Any):
+        self.metrics, self.viewer = metrics, viewer
+
+    def __call__(self, metric: str, step: int, value: float) -> None:
+        self.metrics.log(metric, value, step)
+        v = self.viewer
+        if metric == "dynamics/loss":
+            v.dynamics_loss(step, value)
+        elif metric == "policy/loss":
+            v.policy_loss(step, value)
+        elif metric == "policy/balanced_accuracy":
+            v.policy_balanced_accuracy(step, value)
+        elif not metric.startswith("explorer/"):  # the explorer logs to the viewer itself
+            v.scalar(metric, step, value)
+
+
+def _read_state(run_dir: Path) -> dict[str, Any]:
+    p = run_dir / STATE_FILE
+    if not p.is_file():
+        return {}
+    try:
+        return json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"{p}: unreadable resume state ({e}); start a new run with another --out") from None
+
+
+def _write_state(run_dir: Path, **state: Any) -> None:
+    from vidimit.runs import atomic_write_json
+
+    atomic_write_json(run_dir / STATE_FILE, state)
+
+
+def _commit_checkpoint(run: Path, buffer: Any, explorer: Any, cycle_state: dict[str, Any]) -> None:
+    from vidimit.runs import atomic_write_json
+
+    ckpt, new, old = run / "checkpoint", run / "checkpoint.new", run / "checkpoint.old"
+    shutil.rmtree(new, ignore_errors=True)
+    new.mkdir()
+    buffer.save(new / "replay.npz")
+    explorer.save(new / "explorer.zip")
+    atomic_write_json(new / STATE_FILE, cycle_state)
+    shutil.rmtree(old, ignore_errors=True)
+    if ckpt.exists():
+        ckpt.rename(old)
+    new.rename(ckpt)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _resume_state(run: Path) -> dict[str, Any]:
+    """The last completed stage: the checkpoint's own state if a cycle completed, else RUN/state.json."""
+    ckpt, old = run / "checkpoint", run / "checkpoint.old"
+    if not ckpt.exists() and old.exists():  # interrupted between the two renames of a commit
+        old.rename(ckpt)
+    if (ckpt / STATE_FILE).is_file():
+        return _read_state(ckpt)
+    st = _read_state(run)
+    return {"stage": st.get("stage", "start"), "cycle": 0, "wall_seconds": st.get("wall_seconds", 0.0)} if st else {}
+
+
+def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *, resume: bool = False,
+          viewer: Any = None, progress: bool = True, out: Any = None) -> dict[str, Any]:
+    """Run Algorithm 1 on expert `videos` and fill `run_dir`; returns the summary (also RUN/summary.json).
+
+    resume: go on from RUN/state.json (cfg must be the run's own, see `config_from_dict`).
+    out: where the summary table is printed (default sys.stdout; progress bars go to stderr).
+    """
+    import torch
+
+    from vidimit.detectors import make_detector
+    from vidimit.dynamics import load_dynamics, save_dynamics, train_dynamics
+    from vidimit.evaluate import make_env
+    from vidimit.explorer import EstimatedRewardEnv, Explorer, check_env, render_rgb
+    from vidimit.inference import changed_fraction, infer_actions
+    from vidimit.phi import OnlinePhi
+    from vidimit.policy import save_policy, train_policy
+    from vidimit.predictor import load_predictor, save_predictor, train_predictor
+    from vidimit.replay import ReplayBuffer
+    from vidimit.runs import MetricsLog, atomic_save_npz, atomic_write_json
+    from vidimit.viewer import NullViewer
+
+    t_start = time.perf_counter()
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    viewer = viewer if viewer is not None else NullViewer()
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    state = _resume_state(run) if resume else {}
+    wall_before = float(state.get("wall_seconds", 0.0))
+    if not resume:
+        atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
+    metrics = MetricsLog(run / "metrics.jsonl")
+    log = _Log(metrics, viewer)
+    seed = cfg.seed
+
+    # The env first: a bad --env / --env-kwargs should fail before minutes of detection.
+    env = make_env(cfg.env_id, cfg.env_kwargs)
+    n_actions = check_env(env, cfg.env_id)
+    env.reset(seed=seed)
+    render_rgb(env, cfg.env_id)
+
+    # 1. Expert videos -> tracks -> phi (+ the 80x80 frames).
+    t0 = time.perf_counter()
+    from vidimit.video import list_videos
+
+    paths = list_videos([str(v) for v in videos])
+    experts, phi_cfg = load_experts(paths, make_detector(cfg.detector, cfg.env_id), cfg.phi, run / "tracks",
+                                    progress, viewer)
+    if phi_cfg != cfg.phi:  # config.json holds the resolved config (e.g. the anchor chosen on these videos)
+        cfg = dataclasses.replace(cfg, phi=phi_cfg)
+        atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
+    names = tuple(experts[0].phi.names)
+    if any(tuple(e.phi.names) != names for e in experts):
+        raise InputError("the videos gave phi with different components; use one detector for all of them")
+    log("detect/seconds", 0, time.perf_counter() - t0)
+    log("detect/found_fraction", 0, float(np.mean([e.track.found_fraction for e in experts])))
+    for i, e in enumerate(experts):
+        for t in range(len(e.phi)):
+            viewer.video_phi(i, t, e.track.pos_px[t] if e.track.found[t] else None, "agent")
+
+    # 2. The next-phi predictor (once).
+    t0 = time.perf_counter()
+    if (run / "predictor.pt").is_file() and resume:
+        predictor = load_predictor(run / "predictor.pt", names=names)
+    else:
+        predictor = train_predictor([e.phi.values for e in experts], [e.frames80 for e in experts], cfg.predictor,
+                                    seed, names=names, valid=[~e.phi.filled for e in experts], log=log,
+                                    progress=progress)
+        save_predictor(run / "predictor.pt", predictor)
+        log("predictor/seconds", 0, time.perf_counter() - t0)
+        for i, e in enumerate(experts):
+            pred = predictor.predict_sequence(e.phi.values, e.frames80)
+            err = np.linalg.norm(pred[:-1, :2] - e.phi.values[1:, :2], axis=1)
+            for t in range(len(err)):
+                viewer.predictor_next_phi(i, t + 1, pred[t, :2], float(err[t]))
+        _write_state(run, stage="predictor", cycle=0, env_steps=0, stable=0, done=False,
+                     wall_seconds=wall_before + time.perf_counter() - t_start)
+
+    # 3. The explorer in the env, with its prioritised replay buffer.
+    ckpt = run / "checkpoint"
+    cycle = int(state.get("cycle", 0)) if resume else 0
+    buffer = ReplayBuffer.load(ckpt / "replay.npz", cfg.replay) if cycle > 0 else ReplayBuffer(cfg.replay)
+    wrapped = EstimatedRewardEnv(env, make_detector(cfg.detector, cfg.env_id), OnlinePhi(cfg.phi), predictor,
+                                 cfg.reward, buffer, names, env_id=cfg.env_id, viewer=viewer, log=log,
+                                 frame_log_every=cfg.explorer.frame_log_every)
+    explorer = Explorer(wrapped, cfg.explorer, seed, cfg.device,
+                        model_path=(ckpt / "explorer.zip") if cycle > 0 else None)
+    dynamics = load_dynamics(run / "dynamics.pt", names=names) if cycle > 0 else None
+    prev_actions = [_load_inferred(run, e.stem)[0] for e in experts] if cycle > 0 else []
+    stable = int(state.get("stable", 0)) if resume else 0
+    done = bool(state.get("done", False)) if resume else False
+    policy_trained_at = int(state.get("policy_cycle", -1)) if resume else -1
+    inferred = None
+
+    # 4. The cycles.
+    while not done:
+        cycle += 1
+        t_cycle = time.perf_counter()
+        n = min(cfg.steps_per_cycle, cfg.budget_steps - explorer.steps)
+        if n > 0:
+            explorer.explore(n, log=log, viewer=viewer, progress=progress, desc=f"cycle {cycle}: explore")
+        if len(buffer) < 2:
+            raise InputError(f"the explorer recorded {len(buffer)} usable transitions in {explorer.steps} steps: "
+                             "the detector does not find the agent in the env's frames (check --detector/--env)")
+        t_dyn = time.perf_counter()
+        dynamics = train_dynamics(buffer.as_transitions(), cfg.dynamics, seed + cycle, model=dynamics, names=names,
+                                  n_actions=n_actions, sample_p=buffer.probabilities(), log=log,
+                                  step0=(cycle - 1) * cfg.dynamics.steps)
+        inferred = [infer_actions(e.phi, dynamics) for e in experts]
+        actions = [inf.actions for inf in inferred]
+        changed = changed_fraction(prev_actions, actions)
+        stable = stable + 1 if changed < cfg.converge_tol else 0
+        prev_actions = actions
+        budget_spent = explorer.steps >= cfg.budget_steps
+        converged = stable >= cfg.converge_patience and cycle >= cfg.min_cycles
+        done = budget_spent or converged
+        all_a = np.concatenate(actions)
+        all_c = np.concatenate([inf.confidence for inf in inferred])
+        log("inference/changed_fraction", cycle, changed)
+        log("inference/action1_rate", cycle, float(np.mean(all_a == 1)))
+        log("inference/mean_confidence", cycle, float(np.mean(all_c)))
+        log("inference/low_confidence_fraction", cycle, float(np.mean(all_c < 1.0)))
+        log("replay/size", cycle, len(buffer))
+        log("dynamics/seconds", cycle, time.perf_counter() - t_dyn)
+
+        # Write this cycle's outputs, then its checkpoint, then the state that points at them (last).
+        save_dynamics(run / "dynamics.pt", dynamics)
+        for e, inf in zip(experts, inferred, strict=True):
+            atomic_save_npz(run / "inferred" / f"{e.stem}.npz", actions=inf.actions, confidence=inf.confidence,
+                            valid=inf.valid)
+        if done or (cfg.policy_every and cycle % cfg.policy_every == 0):
+            t_pol = time.perf_counter()
+            policy = train_policy([e.frames80 for e in experts], actions,
+                                  [inf.valid & (inf.confidence >= cfg.min_confidence) for inf in inferred],
+                                  n_actions, cfg.policy, seed, device=cfg.device, log=log)
+            save_policy(run / "policy.pt", policy, {"env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs),
+                                                    "detector": cfg.detector, "source": "vidimit learn",
+                                                    "cycle": cycle})
+            policy_trained_at = cycle
+            log("policy/seconds", cycle, time.perf_counter() - t_pol)
+        # The checkpoint folder is committed by one rename; its own state.json is the source of truth for
+        # --resume, and RUN/state.json (written after it) is a copy for people and tools.
+        cycle_state = {"stage": "cycle", "cycle": cycle, "env_steps": explorer.steps, "stable": stable,
+                       "done": done, "policy_cycle": policy_trained_at, "converged": bool(converged),
+                       "wall_seconds": wall_before + time.perf_counter() - t_start}
+        _commit_checkpoint(run, buffer, explorer, cycle_state)
+        log("cycle/seconds", cycle, time.perf_counter() - t_cycle)
+        _write_state(run, **cycle_state)
+        if progress:
+            sys.stderr.write(f"cycle {cycle}: {explorer.steps} env steps, {len(buffer)} transitions, "
+                             f"inferred actions changed {100 * changed:.2f}%, action-1 rate "
+                             f"{100 * float(np.mean(all_a == 1)):.1f}%\n")
+
+    # 5. Summary (also after a resume of a finished run: it is rebuilt from the files).
+    if inferred is None:
+        inferred_arrays = [_load_inferred(run, e.stem) for e in experts]
+    else:
+        inferred_arrays = [(inf.actions, inf.confidence) for inf in inferred]
+    for i, (a, c) in enumerate(inferred_arrays):
+        for t in range(len(a)):
+            viewer.inference_action(i, t, int(a[t]), float(c[t]))
+    st = _resume_state(run)
+    all_a = np.concatenate([a for a, _ in inferred_arrays])
+    all_c = np.concatenate([c for _, c in inferred_arrays])
+    summary = {
+        "env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs), "detector": cfg.detector, "seed": seed,
+        "n_videos": len(experts), "n_frames": int(sum(len(e.phi) for e in experts)), "phi_names": list(names),
+        "detector_found_fraction": float(np.mean([e.track.found_fraction for e in experts])),
+        "env_steps": int(st.get("env_steps", explorer.steps)), "cycles": int(st.get("cycle", cycle)),
+        "converged": bool(st.get("converged", False)), "replay_size": len(buffer),
+        "predictor_val_error": predictor.val_error_px, "predictor_val_error_px": predictor.val_error_px,
+        "predictor_val_error_const_vel_px": predictor.val_error_const_vel_px,
+        "inferred_action_rates": [float(np.mean(all_a == k)) for k in range(n_actions)],
+        "inferred_flap_rate": float(np.mean(all_a == 1)),
+        "inferred_mean_confidence": float(np.mean(all_c)),
+        "inferred_low_confidence_fraction": float(np.mean(all_c < 1.0)),
+        "wall_seconds": float(st.get("wall_seconds", wall_before + time.perf_counter() - t_start)),
+        "resumed": bool(resume),
+    }
+    last = {m: v[-1][1] for m, v in _read_metrics(run).items() if v}
+    for key in ("dynamics/val_rmse", "policy/train_balanced_accuracy"):
+        if key in last:
+            summary[key.replace("/", "_")] = last[key]
+    metrics.close()
+    plot_metrics(run)
+    summary["wall_seconds"] = wall_before + time.perf_counter() - t_start
+    atomic_write_json(run / "summary.json", summary)
+    _write_state(run, **{**st, "wall_seconds": summary["wall_seconds"]})
+    env.close()
+    print(format_summary(summary, run), file=out or sys.stdout)
+    return summary
+
+
+def _load_inferred(run: Path, stem: str) -> tuple[np.ndarray, np.ndarray]:
+    from vidimit.runs import load_npz
+
+    d = load_npz(run / "inferred" / f"{stem}.npz", required=("actions", "confidence"))
+    return d["actions"], d["confidence"]
+
+
+def _read_metrics(run: Path) -> dict[str, list[tuple[int, float]]]:
+    from vidimit.runs import read_metrics
+
+    return read_metrics(run / "metrics.jsonl")
+
+
+def plot_metrics(run: str | Path) -> list[Path]:
+    """plots/<stage>.png: one figure per stage, one panel per metric, from metrics.jsonl."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vidimit.runs import atomic_path
+
+    run = Path(run)
+    metrics = _read_metrics(run)
+    by_stage: dict[str, list[str]] = {}
+    for m, rows in metrics.items():
+        if len(rows) >= 2 and not m.endswith("/seconds"):
+            by_stage.setdefault(m.split("/", 1)[0], []).append(m)
+    written = []
+    for stage, ms in sorted(by_stage.items()):
+        fig, axes = plt.subplots(len(ms), 1, figsize=(7, 2.2 * len(ms)), squeeze=False)
+        for ax, m in zip(axes[:, 0], sorted(ms), strict=True):
+            steps, values = zip(*metrics[m], strict=True)
+            ax.plot(steps, values, lw=1)
+            ax.set_title(m, fontsize=9)
+            ax.grid(alpha=0.3)
+        axes[-1, 0].set_xlabel("step (cycle for inference/*)")
+        fig.tight_layout()
+        path = run / "plots" / f"{stage}.png"
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=80, format="png")
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
+    rows: list[tuple[str, str]] = [
+        ("run folder", str(run)),
+        ("videos / frames", f"{s['n_videos']} / {s['n_frames']}"),
+        ("detector found", f"{100 * s['detector_found_fraction']:.1f}% of frames"),
+        ("predictor val error", f"{s['predictor_val_error_px']:.2f} px (constant velocity: "
+                                f"{s['predictor_val_error_const_vel_px']:.2f} px)"),
+        ("env steps / cycles", f"{s['env_steps']} / {s['cycles']}" + (" (converged)" if s["converged"] else "")),
+        ("replay transitions", str(s["replay_size"])),
+        ("inferred action rates", ", ".join(f"{k}: {100 * r:.1f}%" for k, r in enumerate(s["inferred_action_rates"]))),
+        ("inferred mean margin", f"{s['inferred_mean_confidence']:.2f} (below 1: "
+                                 f"{100 * s['inferred_low_confidence_fraction']:.2f}% of steps)"),
+    ]
+    if "dynamics_val_rmse" in s:
+        rows.append(("dynamics val rmse", f"{s['dynamics_val_rmse']:.3f}"))
+    if "policy_train_balanced_accuracy" in s:
+        rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
+    rows.append(("wall time", f"{s['wall_seconds']:.0f} s"))
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+LogFn = Callable[[str, int, float], None]
