@@ -353,7 +353,9 @@ def default_blueprint() -> Any:
         ),
         rrb.Vertical(
             rrb.TimeSeriesView(name="predictor error (px)", origin="/predictor", contents=f"/{PREDICTOR_ERROR}"),
-            rrb.TimeSeriesView(name="inferred action vs confidence", origin="/inference"),
+            rrb.TimeSeriesView(name="inferred action vs confidence", origin="/inference",
+                               contents=[f"/{p}" for p in (INFERENCE_ACTION, INFERENCE_CONFIDENCE,
+                                                           INFERENCE_TRUE_ACTION, INFERENCE_AGREEMENT)]),
             rrb.TextLogView(name="videos", origin=f"/{VIDEO_SOURCE}"),
             row_shares=[2, 2, 1],
         ),
@@ -664,10 +666,11 @@ class RerunViewer(Viewer):
             self._video_offset[vi] = self._frame_end
             self._frame_end += int(n_frames)
             self._declared_frames += int(n_frames)
-            if not self.n_logged.get(VIDEO_FRAME):  # an even stride, decided before the first frame
-                need = self._declared_frames * self.cfg.expected_frame_kb * 1e3
-                room = 0.7 * self._streams[VIDEO_FRAME].budget
-                self._video_every = max(self.cfg.video_frame_every, -(-int(need) // int(room)))
+            # one stride for all the frames declared so far (never lowered): even over every video when all are
+            # declared before the first frame, else at least coarser for the later ones
+            need = self._declared_frames * self.cfg.expected_frame_kb * 1e3
+            room = max(1, int(0.7 * self._streams[VIDEO_FRAME].budget))
+            self._video_every = max(self._video_every, -(-int(need) // room))
         if name:
             self._set(self._frame_times(vi, 0))
             self._log(VIDEO_SOURCE, self._rr.TextLog(f"video {vi}: {name} ({int(n_frames)} frames)"))
