@@ -20,7 +20,7 @@ AGENT_RADIUS = 0.15
 TARGET_RADIUS = 0.3  # arrival when the agent's centre is within this distance of the target
 OBSTACLE_RADIUS = 0.8
 START_MIN_DIST = 6.0  # agent and target start at least this far apart
-OBSTACLE_CLEARANCE = 0.6  # free space beyond the collision radius kept around start, target, between obstacles
+OBSTACLE_CLEARANCE = 0.9  # free space beyond the collision radius kept around start, target, between obstacles
 PROGRESS_REWARD = 10.0  # per unit of distance gained towards the target
 COLLISION_REWARD = -100.0
 ARRIVAL_REWARD = 100.0
@@ -189,7 +189,7 @@ class ObstaclesEnv(gym.Env):
 
 PHI_SLICE = (0, 1)  # phi = the agent's (x, y): the part of the state the action moves
 PHI_NAMES = ("x", "y")
-EXPERT_MARGIN = 0.3  # the expert keeps this much extra distance from every obstacle's collision circle
+EXPERT_MARGIN = 0.6  # the expert keeps this much extra distance from every obstacle's collision circle
 
 
 def _rotate(v: np.ndarray, angle: float) -> np.ndarray:

@@ -43,14 +43,17 @@ class ContinuousConfig:
     policy_hidden: MLP widths, shared by the model-based policy and the DDPG actor (and the critic).
     dynamics_hidden: units of f's one hidden layer (paper: 8). dynamics_steps: Adam steps per fit (warm start).
     cycles: Algorithm 1 iterations k; switching_frequency: explorer episodes per cycle (paper: 5).
-    mb_steps/mb_batch/mb_lr: eq. 4 updates per cycle (one-shot: `oneshot_steps` in total).
+    mb_steps/mb_batch/mb_lr: eq. 4 updates per cycle (one-shot: `oneshot_steps` at `oneshot_lr`, cosine-annealed).
     reward: "estimated" (eq. 1 from the predictor) or "true" (the env's reward, reacher experiment 3.1).
+    ddpg_noise: std of DDPG's Gaussian action noise, in half-widths of the action box (wide: f needs to see
+    small and large actions alike).
     reward_sigma: eq. 1's sigma in phi units; None = half the expert's median per-step phi change.
     mb_updates: False = DDPG alone (the baseline of Figure 3b), same loop otherwise.
     dynamics: path of a frozen dynamics checkpoint -> one-shot transfer (no predictor, no exploration).
     val_fraction: demo episodes held out (paper: 800 / 200) for the reported errors.
     eval_episodes: test episodes after each cycle (the curve) and `final_eval_episodes` at the end.
-    max_episode_steps: explorer / evaluation episode length (None: the env's own).
+    max_episode_steps: evaluation (and explorer) episode length (None: the env's own).
+    explore_episode_steps: explorer episode length; None = 1.5 x the longest demo (at most the env's own).
     env_id, env_kwargs: override the env stored in the demos file (None: the demos' own).
     """
 
@@ -63,14 +66,15 @@ class ContinuousConfig:
     mb_steps: int = 200
     mb_batch: int = 256
     mb_lr: float = 1e-3
-    oneshot_steps: int = 6000
+    oneshot_steps: int = 20000
+    oneshot_lr: float = 2e-3
     reward: str = "estimated"
     reward_k: float = 1.0
     reward_sigma: float | None = None
     mb_updates: bool = True
     predictor_steps: int = 600
     ddpg_lr: float = 1e-3
-    ddpg_noise: float = 0.2
+    ddpg_noise: float = 0.5
     ddpg_batch: int = 256
     ddpg_learning_starts: int = 200
     ddpg_gamma: float = 0.98
@@ -80,6 +84,7 @@ class ContinuousConfig:
     eval_episodes: int = 5
     final_eval_episodes: int = 50
     max_episode_steps: int | None = None
+    explore_episode_steps: int | None = None
     env_id: str | None = None
     env_kwargs: dict[str, Any] | None = None
 
@@ -94,7 +99,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     # a few minutes on 2 cores
     "quick": {"cycles": 10, "dynamics_first_steps": 1000, "dynamics_steps": 300, "mb_steps": 150,
-              "oneshot_steps": 2000, "predictor_steps": 200, "final_eval_episodes": 20},
+              "oneshot_steps": 6000, "predictor_steps": 200, "final_eval_episodes": 20},
     # seconds: tests
     "tiny": {"cycles": 2, "switching_frequency": 2, "dynamics_first_steps": 200, "dynamics_steps": 50,
              "mb_steps": 30, "oneshot_steps": 150, "predictor_steps": 20, "eval_episodes": 1,
@@ -268,6 +273,9 @@ def model_based_update(policy, dynamics, states: np.ndarray, phi: np.ndarray, ne
     for p in dynamics.net.parameters():
         p.requires_grad_(False)
     opt = optimizer or torch.optim.Adam(policy.parameters(), lr=lr)
+    # a one-off fit (no optimiser handed in: one-shot transfer) anneals the step size for a precise end point;
+    # Algorithm 1's repeated updates keep theirs constant
+    sched = None if optimizer is not None else torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1), lr * 0.05)
     s_t, p_t, n_t = (torch.as_tensor(x) for x in (states, phi, next_phi))
     scale = torch.as_tensor(_phi_scale(dynamics))
     losses = []
@@ -278,6 +286,8 @@ def model_based_update(policy, dynamics, states: np.ndarray, phi: np.ndarray, ne
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if sched is not None:
+            sched.step()
         losses.append(loss.item())
         if log is not None and (k % max(steps // 10, 1) == 0 or k == steps - 1):
             log("policy/mb_loss", step0 + k, loss.item())
@@ -297,11 +307,13 @@ def phi_error(policy, dynamics, states: np.ndarray, phi: np.ndarray, next_phi: n
 
 
 def train_bc(policy, states: np.ndarray, actions: np.ndarray, steps: int, batch: int, lr: float, seed: int) -> float:
-    """Behaviour cloning from TRUE actions (the baseline): MSE between pi(s_t) and a_t, same network and budget."""
+    """Behaviour cloning from TRUE actions (the baseline): MSE between pi(s_t) and a_t, same network, budget and
+    step-size schedule as the one-shot eq. 4 fit."""
     import torch
 
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1), lr * 0.05)
     s_t, a_t = torch.as_tensor(states), torch.as_tensor(actions)
     loss = torch.tensor(float("nan"))
     for _ in range(steps):
@@ -310,6 +322,7 @@ def train_bc(policy, states: np.ndarray, actions: np.ndarray, steps: int, batch:
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
     return float(loss.item())
 
 
@@ -480,6 +493,13 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     s_tr, p_tr, n_tr = expert_pairs(train.states, demos.phi_slice)
     s_va, p_va, n_va = expert_pairs(val.states, demos.phi_slice)
     env = make_env(demos.env_id, demos.env_kwargs, cfg.max_episode_steps)
+    explore_steps = cfg.explore_episode_steps
+    if explore_steps is None and cfg.max_episode_steps is None:
+        # the expert never needed more than T_max steps; exploring much longer mostly leaves the explorer
+        # pressed against a wall, and f would spend its few units on the wall instead of the open arena
+        env_limit = env.spec.max_episode_steps if env.spec is not None else None
+        explore_steps = math.ceil(1.5 * max(len(ep) - 1 for ep in demos.states))
+        explore_steps = min(explore_steps, env_limit) if env_limit else explore_steps
     if env.observation_space.shape != (demos.state_dim,):
         raise InputError(f"{demos.source}: states have {demos.state_dim} columns, but env {demos.env_id} "
                          f"{demos.env_kwargs} observes {env.observation_space.shape}")
@@ -493,8 +513,8 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     if dynamics is not None:  # one-shot transfer: f frozen, no exploration
         if dynamics.action_dim != A:
             raise InputError(f"dynamics checkpoint takes {dynamics.action_dim}-D actions; env has {A}-D actions")
-        loss = model_based_update(policy, dynamics, s_tr, p_tr, n_tr, cfg.oneshot_steps, cfg.mb_batch, cfg.mb_lr,
-                                  rng, log=log)
+        loss = model_based_update(policy, dynamics, s_tr, p_tr, n_tr, cfg.oneshot_steps, cfg.mb_batch,
+                                  cfg.oneshot_lr, rng, log=log)
         out.update(dynamics=dynamics, mb_loss=loss, val_phi_rmse=phi_error(policy, dynamics, s_va, p_va, n_va))
         log("policy/val_phi_rmse", cfg.oneshot_steps, out["val_phi_rmse"])
         env.close()
@@ -520,6 +540,9 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
         out["predictor"], out["reward_sigma"] = predictor, sigma
 
     buffer = ReplayBuffer(ReplayConfig(alpha=cfg.replay_alpha if predictor is not None else 0.0))
+    if explore_steps is not None:
+        env.close()
+        env = make_env(demos.env_id, demos.env_kwargs, explore_steps)
     wrapped = _make_explorer_wrapper_cls()(env, demos.phi_slice, mean, std, buffer, predictor, reward_cfg, reward_idx)
     noise = NormalActionNoise(np.zeros(A), cfg.ddpg_noise * (high - low) / 2.0)
     ddpg = DDPG("MlpPolicy", wrapped, learning_rate=cfg.ddpg_lr, batch_size=cfg.ddpg_batch, gamma=cfg.ddpg_gamma,
@@ -547,7 +570,8 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
         if cfg.mb_updates:
             # 5: fit f on the replay buffer (warm start after the first fit; prioritised by estimated reward)
             tr = buffer.as_transitions()
-            dyn = train_dynamics(tr, dcfg if dyn is None else replace(dcfg, steps=cfg.dynamics_steps), seed + k,
+            warm = replace(dcfg, steps=cfg.dynamics_steps, lr=dcfg.lr * 0.3)  # a refit, not a fresh start
+            dyn = train_dynamics(tr, dcfg if dyn is None else warm, seed + k,
                                  model=dyn, names=demos.phi_names, sample_p=buffer.probabilities(), log=log,
                                  step0=k * 10_000)
             # 6: eq. 4 on the expert pairs, f frozen; written back into the DDPG actor
@@ -567,7 +591,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     if dyn is None and len(buffer) >= 2:  # DDPG alone still leaves an f of what it explored (for transfer)
         dyn = train_dynamics(buffer.as_transitions(), dcfg, seed, names=demos.phi_names, log=log)
     out.update(dynamics=dyn, explorer_episodes=len(wrapped.episode_returns), replay_size=len(buffer), ddpg=ddpg,
-               buffer=buffer)
+               buffer=buffer, explore_episode_steps=explore_steps)
     if dyn is not None:
         out["val_phi_rmse"] = phi_error(policy, dyn, s_va, p_va, n_va)
     env.close()

@@ -1,0 +1,120 @@
+"""One-shot transfer on the obstacle avoider (paper 3.2): expert vs behaviour cloning vs vidimit, 2 obstacles.
+
+1. 1000 one-obstacle expert STATE demos (800 train / 200 validation); Algorithm 1 (LSTM predictor, DDPG on the
+   estimated reward, dynamics f with one hidden layer of 8 units, policy MLP (64, 64), switching frequency 5)
+   gives a dynamics model.
+2. That f, frozen, and 500 two-obstacle state demos: the policy is learned by eq. 4 alone (no exploration).
+3. Behaviour cloning from the TRUE actions of the same 500 demos (same network, same train split, same steps).
+4. Expert, BC and vidimit each play the same 50 two-obstacle test episodes (reset seeds 10000..10049).
+
+Writes bench/results/obstacles.json (expert, bc, vidimit mean returns and more) and prints a table.
+`--quick`: 200 / 100 demos and a shorter Algorithm 1 (a few minutes); the default is the paper's setting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small demo sets, short Algorithm 1 (minutes)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "runs" / "bench_obstacles"), help="work folder (replaced)")
+    ap.add_argument("--results", default=None, help="results JSON (default bench/results/obstacles[_quick].json)")
+    ap.add_argument("--episodes", type=int, default=50, help="test episodes per row")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(1)
+    from vidimit import continuous as C  # noqa: N812
+    from vidimit.demos import load_demos, record_state_demos, save_demos
+    from vidimit.envs.obstacles import OBSTACLES_ID, PHI_NAMES, PHI_SLICE, heuristic
+
+    n1, n2 = (200, 100) if args.quick else (1000, 500)
+    cfg1 = C.preset("quick" if args.quick else "default")
+    work = Path(args.out)
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    t0 = time.time()
+    save_demos(work / "one.npz", record_state_demos(OBSTACLES_ID, {"n_obstacles": 1}, heuristic, n1, 0,
+                                                    PHI_SLICE, PHI_NAMES))
+    # two-obstacle demos from other reset seeds than the test episodes (10000+) and the one-obstacle demos
+    save_demos(work / "two.npz", record_state_demos(OBSTACLES_ID, {"n_obstacles": 2}, heuristic, n2, 100_000,
+                                                    PHI_SLICE, PHI_NAMES))
+    t_demos = time.time() - t0
+
+    t0 = time.time()
+    s1 = C.learn_from_demos([work / "one.npz"], work / "run1", cfg1, seed=args.seed)
+    t_alg1 = time.time() - t0
+    t0 = time.time()
+    cfg2 = C.preset("quick" if args.quick else "default", dynamics=str(work / "run1" / "dynamics.pt"),
+                    final_eval_episodes=args.episodes)
+    s2 = C.learn_from_demos([work / "two.npz"], work / "run2", cfg2, seed=args.seed)
+    t_oneshot = time.time() - t0
+    vid, _ = C.load_mlp_policy(work / "run2" / "policy.pt")
+
+    # behaviour cloning from true actions: same network, same train episodes, same number of steps
+    demos2 = load_demos(work / "two.npz", with_actions=True)
+    tr_idx, _ = C.split_episodes(len(demos2.states), cfg2.val_fraction, args.seed)
+    train = demos2.subset(tr_idx)
+    s_tr = np.concatenate([ep[:-1] for ep in train.states]).astype(np.float32)
+    a_tr = np.concatenate(train.actions).astype(np.float32)
+    mean, std = C.state_stats(train.states)
+    bc = C.make_policy(demos2.state_dim, 2, cfg2.policy_hidden, mean, std, -np.ones(2), np.ones(2), args.seed)
+    t0 = time.time()
+    bc_loss = C.train_bc(bc, s_tr, a_tr, cfg2.oneshot_steps, cfg2.mb_batch, cfg2.oneshot_lr, args.seed)
+    t_bc = time.time() - t0
+
+    env2 = {"n_obstacles": 2}
+    rows = {
+        "expert": C.rollout_returns(heuristic, OBSTACLES_ID, env2, args.episodes),
+        "bc": C.rollout_returns(C.policy_actor(bc), OBSTACLES_ID, env2, args.episodes),
+        "vidimit": C.rollout_returns(C.policy_actor(vid), OBSTACLES_ID, env2, args.episodes),
+    }
+    print(f"\nTwo-obstacle one-shot transfer, {args.episodes} test episodes (reset seeds {C.EVAL_SEED}+)")
+    print(f"{'':10s} {'mean return':>12s} {'std':>8s} {'arrivals':>9s} {'collisions':>11s}")
+    for name, r in rows.items():
+        print(f"{name:10s} {r['mean_return']:12.1f} {r['std_return']:8.1f} {r['arrivals']:9d} {r['collisions']:11d}")
+    print(f"\none-obstacle Algorithm 1: {s1['explorer_episodes']} explorer episodes, its own policy "
+          f"{s1['eval_mean_return']:.1f} on 1 obstacle; val phi rmse {s1['val_phi_rmse']:.4f}")
+    print(f"times: demos {t_demos:.0f}s, Algorithm 1 {t_alg1:.0f}s, one-shot {t_oneshot:.0f}s, BC {t_bc:.0f}s")
+
+    result = {
+        "expert": rows["expert"]["mean_return"], "bc": rows["bc"]["mean_return"],
+        "vidimit": rows["vidimit"]["mean_return"],
+        "episodes": args.episodes, "quick": args.quick, "seed": args.seed,
+        "details": {k: {kk: vv for kk, vv in v.items() if kk != "returns"} for k, v in rows.items()},
+        "demos_one_obstacle": n1, "demos_two_obstacles": n2,
+        "algorithm1": {k: s1[k] for k in ("explorer_episodes", "eval_mean_return", "val_phi_rmse", "reward_sigma",
+                                          "train_episodes", "val_episodes")},
+        "oneshot_val_phi_rmse": s2["val_phi_rmse"], "bc_final_loss": bc_loss,
+        "seconds": {"demos": t_demos, "algorithm1": t_alg1, "oneshot": t_oneshot, "bc": t_bc},
+        "config": {"policy_hidden": list(cfg1.policy_hidden), "dynamics_hidden": cfg1.dynamics_hidden,
+                   "switching_frequency": cfg1.switching_frequency, "cycles": cfg1.cycles,
+                   "oneshot_steps": cfg2.oneshot_steps},
+        "machine": f"{platform.machine()} {platform.processor() or ''} python {sys.version.split()[0]}".strip(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    res_path = Path(args.results) if args.results else ROOT / "bench" / "results" / (
+        "obstacles_quick.json" if args.quick else "obstacles.json")
+    from vidimit.runs import atomic_write_json
+
+    atomic_write_json(res_path, result)
+    print(f"wrote {res_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
