@@ -166,6 +166,7 @@ def record(out_dir: str | Path, cfg: RecordConfig, force: bool = False, progress
         raise InputError(f"env {env_id!r}: {e}") from None
     try:
         expert = get_expert(env_id, env)
+        _pos_px(env.reset(seed=cfg.seed)[1])  # the truth needs the agent's position: check before writing anything
         out = Path(out_dir)
         previous = _previous_files(out) if force else []
         out = check_output_dir(out, force=force)
