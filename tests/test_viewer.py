@@ -337,9 +337,11 @@ def test_two_viewers_in_one_process_do_not_collide(tmp_path):
 
 
 def test_frame_budget_bounds_an_endless_stream_and_keeps_frames_coming():
-    from vidimit.viewer import _FrameBudget
+    from vidimit.viewer import _FrameBudget, _share_budget
 
-    budget, frame = _FrameBudget(1000.0 * 100), 100  # room for 1000 frames of 100 bytes
+    budget, frame = _FrameBudget(1.0), 100
+    budget.active = True
+    _share_budget({"x": budget}, 1000.0 * 100)  # room for 1000 frames of 100 bytes
     kept, last_kept = 0, None
     for step in range(100_000):  # 100x more frames than fit
         if last_kept is not None and step - last_kept < budget.thin:
@@ -352,12 +354,25 @@ def test_frame_budget_bounds_an_endless_stream_and_keeps_frames_coming():
     assert last_kept > 50_000  # still a frame in the second half of the run
 
 
+def test_the_frame_budget_goes_to_the_streams_that_have_frames():
+    from vidimit.viewer import _FrameBudget, _share_budget
+
+    video, explorer, ev = _FrameBudget(3.0), _FrameBudget(1.0), _FrameBudget(1.0)
+    streams = {"v": video, "x": explorer, "e": ev}
+    ev.active = True
+    _share_budget(streams, 80.0)
+    assert (video.budget, explorer.budget, ev.budget) == (0.0, 0.0, 80.0)  # a standalone evaluation: all of it
+    ev.active, video.active, explorer.active = False, True, True
+    _share_budget(streams, 80.0)
+    assert (video.budget, explorer.budget, ev.budget) == (60.0, 20.0, 0.0)  # a learn run
+
+
 def test_image_budget_thins_frames_to_the_end_but_never_scalars(tmp_path, capfd):
     from rerun.chunk import RrdReader
 
     one = len(__import__("cv2").imencode(".jpg", _frame(0)[..., ::-1], [1, 75])[1])  # ~ one frame's JPEG bytes
-    share = 150 * one  # the explorer's 25% share holds about 150 frames
-    cfg = ViewerConfig(explorer_frame_every=1, image_budget_mb=4 * share / 1e6, expected_frame_kb=one / 1e3)
+    share = 150 * one  # the explorer, alone in the file, has all of the budget: about 150 frames
+    cfg = ViewerConfig(explorer_frame_every=1, image_budget_mb=share / 1e6, expected_frame_kb=one / 1e3)
     v = make_viewer("save", tmp_path, config=cfg)
     for s in range(4000):
         v.explorer_frame(s, _frame(s % 40))
@@ -374,8 +389,8 @@ def test_image_budget_thins_frames_to_the_end_but_never_scalars(tmp_path, capfd)
 
 
 def test_video_start_spreads_the_frame_budget_evenly_over_all_videos(tmp_path):
-    # 3 videos x 90 frames at an expected 10 kB: 2.7 MB, where the video share leaves room for 0.7 * 1.3 MB
-    cfg = ViewerConfig(image_budget_mb=2.6, expected_frame_kb=10.0)
+    # 3 videos x 90 frames at an expected 10 kB: 2.7 MB, where the budget leaves room for 0.7 * 1.3 MB
+    cfg = ViewerConfig(image_budget_mb=1.3, expected_frame_kb=10.0)
     v = make_viewer("save", tmp_path, config=cfg)
     for k in range(3):
         v.video_start(k, 90, name=f"episode_{k}.mp4")
@@ -446,8 +461,23 @@ def test_inspect_summary_lists_entities_rows_and_ranges(run_dir):
         assert int(rows[f"/{path}"][1]) == n, path
     assert "frame 0..23" in " ".join(rows["/video/frame"]) and "blueprint: " in r.stdout
     j = json.loads(_vidimit("inspect", str(d / "run.rrd"), "--summary", "--json").stdout)
+    assert len(j) == 1
     assert j[0]["entities"]["/policy/loss"]["rows"] == want["policy/loss"]
     assert j[0]["entities"]["/reward/estimated"]["timelines"] == {"step": [0, 39]}
+
+
+def test_inspect_lists_every_recording_of_a_run_with_run_rrd_first(tmp_path):
+    from vidimit.commands.inspect import recordings_of
+
+    for name in ("run-resumed", "run", "eval/run"):
+        v = make_viewer("save", tmp_path / Path(name).parent, name=Path(name).name)
+        v.dynamics_loss(0, 1.0)
+        v.close()
+    (tmp_path / ".run.rrd.tmp123.rrd").write_bytes(b"")  # a writer's temporary file is not a recording
+    got = [str(p.relative_to(tmp_path)) for p in recordings_of(str(tmp_path))]
+    assert got == ["run.rrd", "run-resumed.rrd", "eval/run.rrd"]
+    r = _vidimit("inspect", str(tmp_path), "--summary")
+    assert r.returncode == 0 and r.stdout.count("/dynamics/loss") == 3
 
 
 @pytest.mark.parametrize("content", [None, b"", b"not an rrd file at all", "cut"])

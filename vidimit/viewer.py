@@ -104,11 +104,13 @@ class ViewerConfig:
     explorer_frame_every: keep one explorer frame per k steps (the explorer sees many more frames than the videos)
     eval_frame_every:     keep one evaluation frame per k steps of an episode
     jpeg_quality:         JPEG quality of every logged frame (75: small, artefacts hardly visible at 288x512)
-    image_budget_mb:      MB the frames may add to the file, shared video 50% / explorer 25% / eval 25%. Each stream
+    image_budget_mb:      MB the frames may add to the file, shared by the streams that have frames, weighted
+                          video 3 / explorer 1 / eval 1 (a learn run: 60 + 20 MB; an evaluation: 80). Each stream
                           keeps every frame due until it has used 70% of its share, then quarters its frame rate
                           each time it has used half of what is left, so frames keep coming to the end of any
                           run while the total stays under the budget
-    expected_frame_kb:    file bytes one expert frame is expected to add (Flapper at quality 75: ~7 kB), used to
+    expected_frame_kb:    file kB one expert frame is expected to add (a shipped Flapper video at quality 75:
+                          8.25 kB after rerun's chunk compression, 13.7 kB as a lone JPEG), used to
                           choose one even video stride when `video_start` announces the videos' lengths
                           (one warning line per stream when thinning starts; scalars and overlays are never thinned)
     """
@@ -118,7 +120,7 @@ class ViewerConfig:
     eval_frame_every: int = 2
     jpeg_quality: int = 75
     image_budget_mb: float = 80.0
-    expected_frame_kb: float = 8.0
+    expected_frame_kb: float = 8.5
 
     def __post_init__(self) -> None:
         for name in ("video_frame_every", "explorer_frame_every", "eval_frame_every"):
@@ -294,19 +296,25 @@ def _check_writable(run_dir: Path) -> None:
 
 class _FrameBudget:
     """Thinning for a stream of unknown length under a byte budget: full rate until the stream has used 70% of
-    its share, then its stride is multiplied by 4 each time it has used half of what is left. Phase k >= 1 spends
-    0.3 * budget / 2^k bytes at stride 4^k, twice the steps of phase k-1: frames keep coming to the end of any
-    run (density ~ 1/steps) while an endless stream sums to at most `budget` (plus a frame)."""
+    its share, then its stride is multiplied by 4 each time it has used half of what is left (phase k ends at
+    budget * (1 - 0.3 / 2^k)). Phase k >= 1 spends 0.3 * budget / 2^k bytes at stride 4^k, twice the steps of
+    phase k-1: frames keep coming to the end of any run (density ~ 1/steps) while an endless stream sums to at
+    most `budget` (plus a frame). `budget` may shrink when another stream starts sharing the file."""
 
-    def __init__(self, budget_bytes: float):
-        self.budget = budget_bytes
+    def __init__(self, weight: float):
+        self.weight = weight
+        self.budget = 0.0
+        self.active = False
         self.raw = 0.0  # JPEG bytes of the frames admitted (estimated at admission)
         self.used = 0.0  # their share of the file
         self.thin = 1
         self.warned = False
         self.encoded_bytes = 0  # actual JPEG sizes, from the encoder thread
         self.encoded_n = 0
-        self._next = 0.7 * budget_bytes
+
+    def threshold(self) -> float:
+        k = (self.thin.bit_length() - 1) // 2  # thin = 4^k
+        return self.budget * (1.0 - 0.3 / 2**k)
 
     def add(self, n_bytes: float, file_ratio: float = 1.0) -> bool:
         """Count an admitted frame's JPEG bytes; `file_ratio` (file bytes per JPEG byte, as measured so far) turns
@@ -314,11 +322,18 @@ class _FrameBudget:
         self.raw += n_bytes
         self.used = self.raw * file_ratio
         lowered = False
-        while self.used > self._next and self._next < self.budget:
+        while self.used > self.threshold() and self.thin < 4**40:
             self.thin *= 4
-            self._next += (self.budget - self._next) / 2
             lowered = True
         return lowered
+
+
+def _share_budget(streams: dict[str, _FrameBudget], total_bytes: float) -> None:
+    """Split the file's frame budget over the streams that have frames, by weight: a learn run's file shares
+    it between the expert video (3) and the explorer (1), a standalone evaluation gives it all to eval."""
+    weights = sum(s.weight for s in streams.values() if s.active)
+    for s in streams.values():
+        s.budget = total_bytes * s.weight / weights if s.active and weights else 0.0
 
 
 def _as_pos(pos_px: Any) -> np.ndarray | None:
@@ -426,9 +441,8 @@ class RerunViewer(Viewer):
         self._queue: Any = None
         self._encoder_failed = False
         self._last_kept: dict[tuple[str, int], int] = {}  # (stream, video / episode) -> index of the last frame kept
-        budget = float(self.cfg.image_budget_mb) * 1e6
-        self._streams = {VIDEO_FRAME: _FrameBudget(0.5 * budget), EXPLORER_FRAME: _FrameBudget(0.25 * budget),
-                         EVAL_FRAME: _FrameBudget(0.25 * budget)}
+        self._streams = {VIDEO_FRAME: _FrameBudget(3.0), EXPLORER_FRAME: _FrameBudget(1.0),
+                         EVAL_FRAME: _FrameBudget(1.0)}
         self.n_logged: dict[str, int] = {}  # temporal rows per entity path, for tests and the closing line
 
         self._rec = rr.RecordingStream(APP_ID, send_properties=True)
@@ -589,6 +603,8 @@ class RerunViewer(Viewer):
         if last is not None and 0 <= i - last < every * stream.thin:
             return False
         self._last_kept[k] = i
+        if not stream.active:
+            self._activate(path)
         est = (stream.encoded_bytes / stream.encoded_n if stream.encoded_n
                else self.cfg.expected_frame_kb * 1e3 / self._ratio)
         if stream.add(est, self._ratio) and not stream.warned:
@@ -597,6 +613,10 @@ class RerunViewer(Viewer):
                   f"{stream.budget / 1e6:.1f} MB share; from now on 1 in {stream.thin} of the frames due, "
                   "thinning further as the share fills (see --rerun-frame-every, ViewerConfig.image_budget_mb)")
         return True
+
+    def _activate(self, path: str) -> None:
+        self._streams[path].active = True
+        _share_budget(self._streams, float(self.cfg.image_budget_mb) * 1e6)
 
     def _image(self, path: str, frame_rgb: np.ndarray, times: tuple[tuple[str, int], ...]) -> None:
         """Hand a frame to the encoder thread. JPEG encoding is most of the viewer's cost, and OpenCV releases
@@ -668,6 +688,8 @@ class RerunViewer(Viewer):
             self._declared_frames += int(n_frames)
             # one stride for all the frames declared so far (never lowered): even over every video when all are
             # declared before the first frame, else at least coarser for the later ones
+            if not self._streams[VIDEO_FRAME].active:
+                self._activate(VIDEO_FRAME)
             need = self._declared_frames * self.cfg.expected_frame_kb * 1e3
             room = max(1, int(0.7 * self._streams[VIDEO_FRAME].budget))
             self._video_every = max(self._video_every, -(-int(need) // room))

@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 DESCRIPTION = """\
-Open RUN/run.rrd (and RUN/eval.rrd or RUN/eval/run.rrd, if a standalone `vidimit evaluate` wrote one) in the
-rerun viewer: the native
+Open RUN/run.rrd (and RUN's other recordings: run-resumed.rrd after a --resume, eval.rrd or eval/run.rrd from
+a standalone `vidimit evaluate`) in the rerun viewer: the native
 viewer where a display exists, else a web viewer served on localhost whose URL is printed (open it in a browser;
 Ctrl-C stops it). RUN may also be an .rrd file. --summary prints the entities, their row counts and time ranges
 without starting any viewer. A missing or corrupt recording: one line, exit code 2."""
@@ -26,12 +26,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def recordings_of(target: str) -> list[Path]:
-    """RUN -> [RUN/run.rrd, and a standalone evaluate's RUN/eval.rrd or RUN/eval/run.rrd]; an .rrd path -> [it]."""
+    """RUN -> RUN/run.rrd first, then RUN's other recordings (run-resumed.rrd after a --resume, a standalone
+    evaluate's eval.rrd or eval/run.rrd); an .rrd path -> [it]."""
     from vidimit.errors import InputError
 
     p = Path(target)
     if p.is_dir():
-        files = [f for f in (p / "run.rrd", p / "eval.rrd", p / "eval" / "run.rrd") if f.is_file()]
+        files = sorted((f for f in [*p.glob("*.rrd"), *(p / "eval").glob("*.rrd")]
+                        if f.is_file() and not f.name.startswith(".")),
+                       key=lambda f: (f.parent != p, f.name != "run.rrd", str(f)))
         if not files:
             raise InputError(f"{p}/run.rrd: no such recording (the run was made with --rerun off, or is not a run "
                              "folder); `vidimit learn ... --rerun save` writes one")
