@@ -141,6 +141,9 @@ class TemplateDetector:
         # lands at the same angle and speed, so the fast path can try it before the expensive searches. Kept
         # across reset(): it describes the game's motion, not one video's positions (it changes speed only).
         self._jumps: dict[tuple[int, int, int], int] = {}
+        self._runs: dict[int, int] = {}  # how long an animation frame lasted -> count
+        self._succ: dict[tuple[int, int], dict[int, int]] = {}  # (previous frame, frame) -> {next frame: count}
+        self._all_sprites = tuple(range(len(self.sprites)))
         self._cache_batch: dict[tuple[int, tuple[int, ...]], tuple[np.ndarray, np.ndarray, np.ndarray, list]] = {}
         self.reset()
 
@@ -151,6 +154,9 @@ class TemplateDetector:
         self._ai = self._ai0
         self._dai = 0  # last change of the angle index (the sprite turns steadily between flaps)
         self._sprite = 0
+        self._acc = (0.0, 0.0)  # the last change of velocity, when it was small (gravity)
+        self._sprite_prev = -1  # the animation frame before the current run
+        self._run = 0  # frames the current animation frame has lasted
         self._lost = 0  # frames since the last detection (while a track exists)
         self._global_wait = 0  # frames to wait before the next whole-frame search
         self._global_backoff = 1
@@ -368,7 +374,8 @@ class TemplateDetector:
             self._cache_batch[key] = b
         return b
 
-    def _fast_try(self, frame: np.ndarray, px: float, py: float, ai0: int) -> tuple[_Hit, float] | None:
+    def _fast_try(self, frame: np.ndarray, px: float, py: float, ai0: int,
+                  all_at_once: bool = False) -> tuple[_Hit, float] | None:
         H, W = frame.shape[:2]
         E, rw, r = self._fast_e, self._fast_rw, self.cfg.fast_radius_px
         X0, Y0 = round(px) - E, round(py) - E
@@ -376,7 +383,8 @@ class TemplateDetector:
             return None  # near the frame's edge: the full path handles clipping
         roi = _luma(frame[Y0 - 1:Y0 + rw + 1, X0 - 1:X0 + rw + 1])[1:-1, 1:-1].astype(np.float32).ravel()
         # the last animation frame first; the others only when it does not fit (the wing moved)
-        for sprites in self._fast_sprite_sets():
+        sets = (self._all_sprites,) if all_at_once else self._fast_sprite_sets()
+        for sprites in sets:
             idx, vals, stds, meta = self._fast_batch(ai0, sprites)
             d = roi[idx] - vals
             ssd = np.einsum("cok,cok->co", d, d)  # [C, (2r+1)^2]
@@ -413,9 +421,19 @@ class TemplateDetector:
                 angle += max(-0.5, min(0.5, 0.5 * (lo - hi) / den)) * self.cfg.angle_step_deg
         return hit, angle
 
-    def _fast_sprite_sets(self) -> tuple[tuple[int, ...], tuple[int, ...]] | tuple[tuple[int, ...]]:
-        others = tuple(s for s in self._sprites_near(self._sprite) if s != self._sprite)
-        return ((self._sprite,), others) if others else ((self._sprite,),)
+    def _fast_sprite_sets(self) -> tuple[tuple[int, ...], ...]:
+        """The animation frame expected now first (learned: how long a frame lasts and which follows which),
+        then the rest."""
+        first = self._sprite
+        if self._run >= self._dwell():
+            succ = self._succ.get((self._sprite_prev, self._sprite))
+            if succ:
+                first = max(succ, key=succ.get)
+        rest = tuple(s for s in self._sprites_near(self._sprite) if s != first)
+        return ((first,), rest) if rest else ((first,),)
+
+    def _dwell(self) -> int:
+        return max(self._runs, key=self._runs.get) if self._runs else 1 << 30
 
     def _fast(self, frame: np.ndarray) -> tuple[_Hit, float] | None:
         """Sparse-point matches of every sprite at the predicted angle and its two neighbours (the error's minimum
@@ -423,14 +441,15 @@ class TemplateDetector:
         before (a flap lands at the same angle and speed each time). None unless one is confidently right."""
         lx, ly = self._last  # type: ignore[misc]
         vx, vy = (lx - self._prev[0], ly - self._prev[1]) if self._prev is not None else (0.0, 0.0)
+        ax, ay = self._acc  # constant acceleration (gravity) between jumps
         n_ai = len(self.angles_deg)
         ai_pred = max(0, min(n_ai - 1, self._ai + self._dai))
-        res = self._fast_try(frame, lx + vx, ly + vy, ai_pred)
+        res = self._fast_try(frame, lx + vx + ax, ly + vy + ay, ai_pred)
         if res is None and self._dai != 0:  # the turn stopped (a clipped angle)
-            res = self._fast_try(frame, lx + vx, ly + vy, self._ai)
+            res = self._fast_try(frame, lx + vx, ly + vy, self._ai, all_at_once=True)
         if res is None:
             for (jai, jvx, jvy), _ in sorted(self._jumps.items(), key=lambda kv: -kv[1])[:3]:
-                res = self._fast_try(frame, lx + jvx, ly + jvy, jai)
+                res = self._fast_try(frame, lx + jvx, ly + jvy, jai, all_at_once=True)
                 if res is not None:
                     break
         if res is not None and res[0].ai != ai_pred and 0 < res[0].ai < n_ai - 1:
@@ -572,13 +591,27 @@ class TemplateDetector:
         if self._prev is not None and self._lost == 0:  # remember jumps: a pose far from the prediction
             pvx, pvy = self._last[0] - self._prev[0], self._last[1] - self._prev[1]
             nvx, nvy = cx - self._last[0], cy - self._last[1]
-            if abs(hit.ai - (self._ai + self._dai)) > 1 or math.hypot(nvx - pvx, nvy - pvy) > 2:
+            jumped = abs(hit.ai - (self._ai + self._dai)) > 1 or math.hypot(nvx - pvx, nvy - pvy) > 2
+            big = abs(hit.ai - (self._ai + self._dai)) > 4  # no turning rate: a flap's jump, not a rotation
+            if jumped and hit.ai != self._ai:  # (an angle that merely stopped turning is no jump)
                 key = (hit.ai, round(nvx), round(nvy))
                 self._jumps[key] = self._jumps.get(key, 0) + 1
+            small = math.hypot(nvx - pvx, nvy - pvy) <= 2
+            self._acc = (nvx - pvx, nvy - pvy) if small else (0.0, 0.0)
+        else:
+            self._acc = (0.0, 0.0)
+            big = False
         self._prev = self._last if self._lost == 0 else None
         self._last = (cx, cy)
         self._lost = 0
-        self._dai = max(-5, min(5, hit.ai - self._ai)) if self._prev is not None else 0
+        self._dai = max(-5, min(5, hit.ai - self._ai)) if self._prev is not None and not big else 0
+        if self._lost == 0 and self._prev is not None and hit.sprite != self._sprite:
+            self._runs[self._run] = self._runs.get(self._run, 0) + 1
+            nxt = self._succ.setdefault((self._sprite_prev, self._sprite), {})
+            nxt[hit.sprite] = nxt.get(hit.sprite, 0) + 1
+            self._sprite_prev, self._run = self._sprite, 1
+        else:
+            self._run += 1
         self._ai, self._sprite = hit.ai, hit.sprite
         self._global_wait, self._global_backoff = 0, 1
         score = max(0.0, 1.0 - self._nrms(hit) / (2 * self.cfg.max_nrms))

@@ -1,0 +1,197 @@
+"""Detector accuracy, speed and memory (issue 3's bars). Prints its figures; copy them to BENCHMARKS.md.
+
+1. `flapper` on recordings/flapper against truth/: found, within 2 px, median error.
+2. `template:` given only the PNG sprites of another theme (other palette + noise texture), on videos of the
+   recorded episodes re-rendered with that theme (replaying truth/ actions from the same seeds; made here, in a
+   temporary folder, never shipped).
+3. Speed on one core (this process pinned to one CPU, OpenCV single-threaded): decode-only vs decode + detect of
+   the same file, alternated, best of `--repeats`; wall clock and CPU time.
+4. Peak memory of `vidimit detect` on a long video (default 108,000 frames = one hour at 30 fps, made by
+   concatenating the recordings), measured as the child process's max RSS.
+
+    .venv/bin/python bench/bench_detect.py [--videos 10] [--alt-videos 3] [--repeats 3] [--long-frames 108000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+REC = ROOT / "recordings" / "flapper"
+ALT_THEME = dict(sky=(40, 40, 90), cloud=(90, 60, 120), city=(60, 90, 60), bush=(30, 80, 30), pipe=(180, 60, 60),
+                 pipe_light=(220, 120, 120), pipe_dark=(100, 30, 30), bird_body=(80, 160, 250),
+                 bird_belly=(190, 225, 255), bird_wing=(230, 240, 255), bird_beak=(250, 170, 30),
+                 background_texture="noise", texture_strength=0.5)
+
+
+def accuracy(track, pos):
+    err = np.linalg.norm(track.pos_px - pos, axis=1)
+    return track.found, err
+
+
+def report(name, founds, errs):
+    f = np.concatenate(founds)
+    e = np.concatenate(errs)[f]
+    print(f"{name:<34} frames {len(f):6d}  found {f.mean():7.3%}  within 2 px {np.mean(e <= 2):7.3%}  "
+          f"median {np.median(e):.3f} px  p99 {np.percentile(e, 99):.3f}  max {e.max():.2f}")
+
+
+def bench_flapper(videos):
+    from vidimit.detectors import detect_video, make_detector
+
+    det = make_detector("flapper")
+    founds, errs = [], []
+    for v in videos:
+        truth = np.load(REC / "truth" / f"{v.stem}.npz")
+        f, e = accuracy(detect_video(v, det, progress=False), truth["pos_px"])
+        founds.append(f)
+        errs.append(e)
+    report("flapper on recordings/flapper", founds, errs)
+
+
+def rerender(video: Path, out: Path, theme) -> np.ndarray:
+    """Replay the recorded episode's actions (same seed) with another theme; returns the truth positions."""
+    import vidimit.envs  # noqa: F401
+    from vidimit.envs import make_env
+    from vidimit.video import VideoWriter
+
+    truth = np.load(REC / "truth" / f"{video.stem}.npz")
+    env = make_env("vidimit/Flapper-v0", theme=theme)
+    obs, info = env.reset(seed=int(truth["seed"]))
+    pos = [(info["bird_x"], info["bird_y"])]
+    with VideoWriter(out, 30, (obs.shape[1], obs.shape[0])) as w:
+        w.write(obs)
+        for a in truth["actions"]:
+            obs, _, term, trunc, info = env.step(int(a))
+            w.write(obs)
+            pos.append((info["bird_x"], info["bird_y"]))
+            if term or trunc:
+                break
+    env.close()
+    pos = np.array(pos, np.float32)
+    assert np.allclose(pos, truth["pos_px"][:len(pos)]), "the replay left the recorded trajectory"
+    return pos
+
+
+def bench_template(videos, tmp: Path):
+    import cv2
+
+    from vidimit.detectors import detect_video, make_detector
+    from vidimit.envs.flapper import FlapperTheme, bird_sprites
+
+    theme = FlapperTheme(**ALT_THEME)
+    pngs = []
+    for i, s in enumerate(bird_sprites(theme)):
+        pngs.append(tmp / f"alt_bird{i}.png")
+        cv2.imwrite(str(pngs[-1]), cv2.cvtColor(s, cv2.COLOR_RGBA2BGRA))
+    det = make_detector("template:" + ",".join(map(str, pngs)))
+    founds, errs, frames, seconds = [], [], 0, 0.0
+    for v in videos:
+        out = tmp / f"alt_{v.stem}.mp4"
+        pos = rerender(v, out, theme)
+        t0 = time.perf_counter()
+        tr = detect_video(out, det, progress=False)
+        seconds += time.perf_counter() - t0
+        frames += len(tr)
+        f, e = accuracy(tr, pos)
+        founds.append(f)
+        errs.append(e)
+    report("template (PNGs only) on alt theme", founds, errs)
+    print(f"{'':<34} decode + detect {frames / seconds:.0f} fps (wall, whole machine)")
+    return tmp / f"alt_{videos[0].stem}.mp4", "template:" + ",".join(map(str, pngs))
+
+
+def speed(path: Path, spec: str, repeats: int) -> None:
+    """Decode-only vs decode + detect of one file, alternated; best of `repeats` each (wall and CPU time)."""
+    import cv2
+
+    from vidimit.detectors import detect_video, make_detector
+    from vidimit.video import open_video
+
+    cv2.setNumThreads(1)
+    det = make_detector(spec)
+    detect_video(path, det, progress=False)  # builds the lazily rotated templates once
+    best = {"decode": [np.inf, np.inf], "detect": [np.inf, np.inf]}
+    n = 0
+    for _ in range(repeats):
+        for kind in ("decode", "detect"):
+            w0, c0 = time.perf_counter(), time.process_time()
+            n = sum(1 for _ in open_video(path)) if kind == "decode" else len(detect_video(path, det, progress=False))
+            w, c = time.perf_counter() - w0, time.process_time() - c0
+            best[kind] = [min(best[kind][0], w), min(best[kind][1], c)]
+    dw, dc = n / best["decode"][0], n / best["decode"][1]
+    tw, tc = n / best["detect"][0], n / best["detect"][1]
+    print(f"{spec.split(',')[0][:34]:<34} {path.name}: decode-only {dw:6.0f} fps wall / {dc:6.0f} CPU;  "
+          f"decode+detect {tw:6.0f} wall / {tc:6.0f} CPU;  ratio {tw / dw:.2f} wall, {tc / dc:.2f} CPU;  "
+          f"detect {1e6 * (1 / tc - 1 / dc):.0f} us/frame CPU")
+
+
+def make_long(videos, n_frames: int, out: Path) -> None:
+    from vidimit.video import VideoWriter, open_video
+
+    written = 0
+    with VideoWriter(out, 30, (288, 512)) as w:
+        while written < n_frames:
+            for v in videos:
+                for f in open_video(v):
+                    w.write(f)
+                    written += 1
+                    if written >= n_frames:
+                        return
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--videos", type=int, default=10)
+    ap.add_argument("--alt-videos", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--speed-videos", type=int, default=2)
+    ap.add_argument("--long-frames", type=int, default=108_000, help="0 skips the memory run")
+    ap.add_argument("--cpu", type=int, default=0, help="the core this process is pinned to")
+    args = ap.parse_args()
+    import vidimit  # noqa: F401
+
+    videos = sorted(REC.glob("*.mp4"))[: args.videos]
+    if not videos:
+        print(f"no recordings in {REC}; run `vidimit record` first")
+        return 1
+    os.sched_setaffinity(0, {args.cpu})
+    print(f"# bench_detect  {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}  {os.uname().nodename}  "
+          f"{os.cpu_count()} CPUs (pinned to CPU {args.cpu}), load average {os.getloadavg()[0]:.1f}")
+    bench_flapper(videos)
+    with tempfile.TemporaryDirectory(prefix="bench_detect_") as td:
+        tmp = Path(td)
+        alt_video, alt_spec = bench_template(videos[: args.alt_videos], tmp)
+        for v in videos[: args.speed_videos]:
+            speed(v, "flapper", args.repeats)
+        speed(alt_video, alt_spec, args.repeats)
+        if args.long_frames:
+            long = tmp / "long.mp4"
+            t0 = time.perf_counter()
+            make_long(videos, args.long_frames, long)
+            print(f"long video: {args.long_frames} frames, {long.stat().st_size / 1e6:.0f} MB, made in "
+                  f"{time.perf_counter() - t0:.0f} s")
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "vidimit.cli", "detect", str(long), "--out",
+                                str(tmp / "long.npz"), "--quiet"], capture_output=True, text=True)
+            rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+            print(r.stdout.strip())
+            if r.returncode != 0:
+                print(r.stderr.strip())
+            z = np.load(tmp / "long.npz")
+            print(f"vidimit detect on {len(z['found'])} frames: exit {r.returncode}, found {z['found'].mean():.3%}, "
+                  f"{time.perf_counter() - t0:.0f} s, peak RSS {rss_mb:.0f} MB (child max)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
