@@ -333,6 +333,7 @@ def test_two_viewers_in_one_process_do_not_collide(tmp_path):
     b.close()
     sa, sb = read_rrd_summary(tmp_path / "a" / "run.rrd"), read_rrd_summary(tmp_path / "b" / "run.rrd")
     assert (sa.rows("dynamics/loss"), sb.rows("dynamics/loss")) == (7, 3)
+    assert {k for k in sa.entities if not k.startswith("/__")} == {"/dynamics/loss"}  # no style-only entities
     assert sa.recording_ids != sb.recording_ids
 
 

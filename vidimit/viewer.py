@@ -450,7 +450,7 @@ class RerunViewer(Viewer):
         self._rec.set_sinks(*sinks, default_blueprint=default_blueprint())
         if recording_name:
             self._rec.send_recording_name(recording_name)
-        self._log_styles()
+        self._styles = self._build_styles()
         atexit.register(self.close)  # a run that forgets close() still gets its queued frames and its footer
 
     # ---- sinks ---------------------------------------------------------------------------------------------
@@ -530,9 +530,11 @@ class RerunViewer(Viewer):
         self._viewer_proc = None
         return None
 
-    def _log_styles(self) -> None:
-        """Static series names / colours, logged once (static rows do not count as logged data)."""
-        rr, rec = self._rr, self._rec
+    def _build_styles(self) -> dict[str, Any]:
+        """Static series names / colours / overlay styles, each logged once, with the entity's first row (so an
+        entity that never gets data does not appear); static rows do not count as logged data."""
+        rr = self._rr
+        styles: dict[str, Any] = {}
         lines = {
             PREDICTOR_ERROR: ("prediction error (px)", ORANGE), REWARD_ESTIMATED: ("estimated reward", GREEN),
             EXPLORER_RETURN: ("explorer return", GREEN), EXPLORER_TD_LOSS: ("TD loss", RED),
@@ -541,15 +543,16 @@ class RerunViewer(Viewer):
             EVAL_RETURN: ("return", GREEN),
         }
         for path, (label, colour) in lines.items():
-            rec.log(path, rr.SeriesLines(names=label, colors=colour), static=True)
+            styles[path] = rr.SeriesLines(names=label, colors=colour)
         points = {INFERENCE_ACTION: ("inferred action", (60, 120, 255)), INFERENCE_TRUE_ACTION: ("true action", GREEN),
                   INFERENCE_AGREEMENT: ("agrees (1) / not (0)", RED), EVAL_ACTION: ("action", (60, 120, 255))}
         for path, (label, colour) in points.items():
-            rec.log(path, rr.SeriesPoints(names=label, colors=colour, marker_sizes=2.0), static=True)
+            styles[path] = rr.SeriesPoints(names=label, colors=colour, marker_sizes=2.0)
         # overlay styles: static, so each frame logs only positions and labels (a third of the cost)
-        rec.log(VIDEO_PHI, rr.Points2D.from_fields(radii=4.0, colors=[GREEN]), static=True)
-        rec.log(PREDICTOR_NEXT_PHI, rr.Points2D.from_fields(radii=3.0, colors=[ORANGE]), static=True)
-        rec.log(VIDEO_GAP, rr.Boxes2D.from_fields(colors=[RED]), static=True)
+        styles[VIDEO_PHI] = rr.Points2D.from_fields(radii=4.0, colors=[GREEN])
+        styles[PREDICTOR_NEXT_PHI] = rr.Points2D.from_fields(radii=3.0, colors=[ORANGE])
+        styles[VIDEO_GAP] = rr.Boxes2D.from_fields(colors=[RED])
+        return styles
 
     # ---- time ----------------------------------------------------------------------------------------------
     # rerun's time is per thread: each log sets exactly the timelines it belongs to (reset, then set), so a
@@ -584,6 +587,8 @@ class RerunViewer(Viewer):
 
     # ---- logging primitives --------------------------------------------------------------------------------
     def _log(self, path: str, archetype: Any) -> None:
+        if path not in self.n_logged and path in self._styles:
+            self._rec.log(path, self._styles.pop(path), static=True)
         self._rec.log(path, archetype)
         self.n_logged[path] = self.n_logged.get(path, 0) + 1
 
