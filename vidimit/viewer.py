@@ -108,11 +108,11 @@ class ViewerConfig:
                           video 3 / explorer 1 / eval 1 (a learn run: 60 + 20 MB; an evaluation: 80). Each stream
                           keeps every frame due until it has used 70% of its share, then quarters its frame rate
                           each time it has used half of what is left, so frames keep coming to the end of any
-                          run while the total stays under the budget
+                          run while the total stays under the budget (one warning line per stream when thinning
+                          starts; scalars and overlays are never thinned)
     expected_frame_kb:    file kB one expert frame is expected to add (a shipped Flapper video at quality 75:
-                          8.25 kB after rerun's chunk compression, 13.7 kB as a lone JPEG), used to
-                          choose one even video stride when `video_start` announces the videos' lengths
-                          (one warning line per stream when thinning starts; scalars and overlays are never thinned)
+                          8.25 kB after rerun's chunk compression, 13.7 kB as a lone JPEG), used to choose one
+                          even video stride when `video_start` announces the videos' lengths
     """
 
     video_frame_every: int = 1
