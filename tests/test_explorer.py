@@ -108,3 +108,20 @@ def test_dqn_explores_continues_across_calls_and_saves(predictor, tmp_path):
     assert back.steps == 160
     obs = np.zeros((4, 80, 80), np.uint8)
     assert back.model.predict(obs, deterministic=True)[0] == ex.model.predict(obs, deterministic=True)[0]
+
+
+def test_episode_ends_when_the_agent_is_lost(predictor):
+    # Flapping every step presses the bird against the ceiling, where its clipped sprite is not detected.
+    buf = ReplayBuffer()
+    w = _wrapped(predictor, buf)
+    w.lost_patience = 3
+    w.reset(seed=1)
+    misses, info, term = 0, {}, False
+    for _ in range(200):
+        _, r, term, trunc, info = w.step(1)
+        misses = misses + 1 if not w.detector_found else 0
+        if term or trunc:
+            break
+    assert term and info["agent_lost"] and misses == 3 and r == 0.0
+    assert info["bird_y"] < 20  # it really was at the top
+    assert w.lost_episodes == 1

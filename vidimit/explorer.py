@@ -19,7 +19,12 @@ What the wrapper does each step, in order (timing as in vidimit/types.py):
      reaching into a miss, or the first frame of an episode, whose velocity is unobserved), and the step must
      not be terminal (a crash step's motion is cut short by the collision, e.g. the bird stopped by the ground);
   5. the predictor is fed (phi_{t+1}, frame t+1) for the next step's prediction; its LSTM state is reset with
-     the env.
+     the env;
+  6. when the detector has missed the agent in `lost_patience` consecutive frames, the episode ends (terminated,
+     info["agent_lost"]): nothing more can be recorded or rewarded there (the bird pressed against the ceiling,
+     or flown off the top in a game that allows it, where a detector cannot see a clipped sprite), and each
+     missed frame costs a whole-frame search. For the DQN the end is worth 0 (rewards are >= 0), so it learns
+     to keep the agent in view, which is where the expert's transitions are.
 The DQN sees the frame stack and r_t; the env's own reward is kept in info["env_reward"] and not used.
 """
 
@@ -52,7 +57,7 @@ class ExplorerConfig:
     learning_starts: int = 1_000
     batch_size: int = 32
     gamma: float = 0.97
-    train_freq: int = 4
+    train_freq: int = 8  # one gradient step per 8 env steps: the CPU cost that matters in a 10-min budget
     gradient_steps: int = 1
     target_update_interval: int = 1_000
     eps_start: float = 1.0
@@ -61,6 +66,7 @@ class ExplorerConfig:
     channels: tuple[int, int, int] = (16, 32, 32)
     features: int = 128
     frame_log_every: int = 50  # viewer: one explorer frame every this many steps
+    lost_patience: int = 5  # end the episode after this many consecutive frames without the agent (0: never)
 
 
 def epsilon(step: int, cfg: ExplorerConfig) -> float:
@@ -96,13 +102,16 @@ class EstimatedRewardEnv(gym.Wrapper):
 
     def __init__(self, env: Any, detector: Any, online_phi: Any, predictor: Any, reward_cfg: RewardConfig,
                  buffer: ReplayBuffer, phi_names: tuple[str, ...], env_id: str = "", viewer: Any = None,
-                 log: Callable[[str, int, float], None] | None = None, frame_log_every: int = 50):
+                 log: Callable[[str, int, float], None] | None = None, frame_log_every: int = 50,
+                 lost_patience: int = 5):
         super().__init__(env)
         self.observation_space = gym.spaces.Box(0, 255, (STACK, FRAME_SIZE, FRAME_SIZE), np.uint8)
         self.detector, self.online_phi, self.predictor = detector, online_phi, predictor
         self.reward_cfg, self.buffer, self.env_id = reward_cfg, buffer, env_id
         self.dims = reward_dims(phi_names, reward_cfg)
         self.viewer, self.log, self.frame_log_every = viewer, log, frame_log_every
+        self.lost_patience = int(lost_patience)
+        self.lost_episodes = 0
         self.stacker = FrameStacker()
         self.total_steps = 0  # env steps taken through this wrapper, all episodes
         self.episodes = 0
@@ -110,7 +119,7 @@ class EstimatedRewardEnv(gym.Wrapper):
         self._reset_episode_stats()
 
     def _reset_episode_stats(self) -> None:
-        self._ep_return, self._ep_len, self._ep_found = 0.0, 0, 0
+        self._ep_return, self._ep_len, self._ep_found, self._lost = 0.0, 0, 0, 0
 
     def _observe(self, frame: np.ndarray, first: bool) -> tuple[np.ndarray, np.ndarray, bool, bool]:
         """-> (phi, frame stack, found, filled)."""
@@ -118,6 +127,7 @@ class EstimatedRewardEnv(gym.Wrapper):
         phi = np.asarray(self.online_phi.update(det), np.float32)
         stack = self.stacker.reset(frame) if first else self.stacker.push(frame)
         found = bool(det.found)
+        self.detector_found = found
         filled = bool(getattr(self.online_phi, "last_filled", not found)) or first
         return phi, stack, found, filled
 
@@ -150,6 +160,11 @@ class EstimatedRewardEnv(gym.Wrapper):
         self._ep_return += r
         self._ep_len += 1
         self._ep_found += int(found_next)
+        self._lost = 0 if found_next else self._lost + 1
+        lost = bool(self.lost_patience) and self._lost >= self.lost_patience and not (terminated or truncated)
+        if lost:
+            terminated = True
+            self.lost_episodes += 1
         self._filled = filled_next
         self._phi = phi_next
         self._pred_next = self.predictor.step(phi_next, stack[-1])
@@ -163,6 +178,7 @@ class EstimatedRewardEnv(gym.Wrapper):
                 self.viewer.explorer_return(step, self._ep_return)
         info = dict(info)
         info["env_reward"] = env_reward
+        info["agent_lost"] = lost
         return stack, r, terminated, truncated, info
 
 

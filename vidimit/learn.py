@@ -379,7 +379,8 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     buffer = ReplayBuffer.load(ckpt / "replay.npz", cfg.replay) if cycle > 0 else ReplayBuffer(cfg.replay)
     wrapped = EstimatedRewardEnv(env, make_detector(cfg.detector, cfg.env_id), OnlinePhi(cfg.phi), predictor,
                                  cfg.reward, buffer, names, env_id=cfg.env_id, viewer=viewer, log=log,
-                                 frame_log_every=cfg.explorer.frame_log_every)
+                                 frame_log_every=cfg.explorer.frame_log_every,
+                                 lost_patience=cfg.explorer.lost_patience)
     explorer = Explorer(wrapped, cfg.explorer, seed, cfg.device,
                         model_path=(ckpt / "explorer.zip") if cycle > 0 else None)
     dynamics = load_dynamics(run / "dynamics.pt", names=names) if cycle > 0 else None

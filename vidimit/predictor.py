@@ -34,7 +34,7 @@ CONTEXTS = ("frame", "state", "none")
 
 @dataclass(frozen=True)
 class PredictorConfig:
-    """Defaults train on 10 x 1000 frames in about a minute on one core.
+    """Defaults train on 10 x 1000 frames in about a minute on one core (validation error plateaus by then).
 
     steps: gradient steps (minibatches of `batch` chunks of `chunk` steps); validated every `eval_every`.
 
@@ -47,11 +47,11 @@ class PredictorConfig:
     channels: tuple[int, int, int] = (8, 16, 16)
     feat_dim: int = 32
     hidden: int = 64
-    steps: int = 1000
+    steps: int = 400
     eval_every: int = 100
     chunk: int = 64
     burn_in: int = 8
-    batch: int = 16
+    batch: int = 8
     lr: float = 2e-3
     val_fraction: float = 0.2
     error_dims: tuple[str, ...] | None = ("x", "y")

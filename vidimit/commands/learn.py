@@ -29,8 +29,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=None, metavar="N",
                    help="explorer env-step budget (default: the preset's, 30000)")
     p.add_argument("--device", default=None, choices=("cpu", "cuda"), help="torch device for the DQN and the policy")
-    p.add_argument("--preset", default=None, choices=("default", "tiny"),
-                   help="default (the benchmarked settings) or tiny (seconds; for tests)")
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help="videos: default (the benchmarked settings) or tiny (seconds; for tests); "
+                        "state demos: see vidimit.continuous")
+    p.add_argument("--set", nargs="*", default=None, metavar="K=V",
+                   help="override config fields, e.g. steps_per_cycle=2000 policy_every=1 predictor__steps=200 "
+                        "(a double underscore reaches into a stage's config)")
+    p.add_argument("--dynamics", default=None, metavar="PATH",
+                   help="state demos only: a frozen dynamics checkpoint (one-shot transfer)")
     p.add_argument("--resume", default=None, metavar="RUN", help="continue RUN from its last completed cycle")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     from vidimit.viewer import add_rerun_args
@@ -75,14 +81,26 @@ def _demos_hook(args: argparse.Namespace) -> int | None:
 
     from vidimit.errors import InputError
 
-    if len(args.inputs) != 1 or not str(args.inputs[0]).endswith(".npz"):
+    demos_input = len(args.inputs) == 1 and str(args.inputs[0]).endswith(".npz")
+    demos_resume = False
+    if args.resume and not args.inputs:
+        import json
+
+        cfg_path = Path(args.resume) / "config.json"
+        try:
+            demos_resume = cfg_path.is_file() and "demos" in json.loads(cfg_path.read_text())
+        except (OSError, ValueError):
+            demos_resume = False
+    if not (demos_input or demos_resume):
+        if args.dynamics:
+            raise InputError("--dynamics applies to state demos (DEMOS.npz) only")
         return None
     if importlib.util.find_spec("vidimit.demos") is None:
-        raise InputError(f"{args.inputs[0]}: state-trajectory demos need vidimit.demos, which this install lacks")
+        raise InputError("state-trajectory demos need vidimit.demos, which this install lacks")
     mod = importlib.import_module("vidimit.demos")
     fn = getattr(mod, "learn_command", None)
     if fn is None:
-        raise InputError(f"{args.inputs[0]}: vidimit.demos has no learn_command(args); cannot learn from .npz demos")
+        raise InputError("vidimit.demos has no learn_command(args); cannot learn from .npz demos")
     return int(fn(args) or 0)
 
 
@@ -104,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         clash = [f for f, v in (("VIDEO", args.inputs), ("--env", args.env), ("--env-kwargs", args.env_kwargs),
                                 ("--detector", args.detector), ("--out", args.out), ("--seed", args.seed),
-                                ("--steps", args.steps), ("--preset", args.preset)) if v]
+                                ("--steps", args.steps), ("--preset", args.preset), ("--set", args.set)) if v]
         if clash:
             raise InputError(f"--resume continues the run with its own settings (RUN/config.json); drop "
                              f"{', '.join(clash)}")
@@ -145,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
             if args.steps < 1:
                 raise InputError(f"--steps must be >= 1, got {args.steps}")
             overrides["budget_steps"] = args.steps
-        cfg = preset(args.preset or "default", **overrides)
+        cfg = _apply_set(preset(args.preset or "default", **overrides), args.set)
         _probe_env(cfg.env_id, cfg.env_kwargs)
         run_dir = _new_run_dir(args.out, args.force_new)
         viewer_name = "run"
@@ -163,6 +181,30 @@ def run(args: argparse.Namespace) -> int:
     finally:
         viewer.close()
     return 0
+
+
+def _apply_set(cfg, pairs: list[str] | None):
+    """--set K=V: a top-level LearnConfig field, or STAGE__FIELD for a field of a stage's config."""
+    import dataclasses
+
+    from vidimit.errors import InputError
+    from vidimit.runs import parse_kv
+
+    for key, value in parse_kv(pairs).items():
+        stage, sep, name = key.partition("__")
+        target = getattr(cfg, stage, None) if sep else cfg
+        field = name if sep else key
+        if target is None or not dataclasses.is_dataclass(target) or \
+                field not in {f.name for f in dataclasses.fields(target)}:
+            raise InputError(f"--set {key}: no such config field (see RUN/config.json of any run for the names)")
+        try:
+            if sep:
+                cfg = dataclasses.replace(cfg, **{stage: dataclasses.replace(target, **{field: value})})
+            else:
+                cfg = dataclasses.replace(cfg, **{field: value})
+        except (TypeError, ValueError) as e:
+            raise InputError(f"--set {key}={value!r}: {e}") from None
+    return cfg
 
 
 def _probe_env(env_id: str, env_kwargs: dict) -> None:
