@@ -2,19 +2,24 @@
 
 Why this design:
 - The sprite's colours are known exactly (the PNG), the background is not (textured, scrolling,
-  any palette). So we match only the sprite's own pixels: masked sum of squared differences, with
-  the alpha mask eroded by a pixel so that edge pixels (whose colour depends on the game's
+  any palette). So we match only the sprite's own pixels: masked sum of squared differences over
+  the fully opaque pixels, eroded by one more, so edge pixels (whose colour depends on the game's
   interpolation, the codec's ringing and the background) never count.
-- Luma, not colour: video codecs keep luma at full resolution and halve chroma, and one channel is
-  three times cheaper to match.
-- Rotation: templates are pre-rotated with `pygame.transform.rotate` (what a pygame game draws, with
-  pygame's own bounding-box size) on a 1-degree grid, built lazily. Animation frames: every PATH is
-  one more sprite.
-- Motion prior: the agent moves a few pixels and turns a few degrees per frame, so each frame
-  searches a small window around the constant-velocity prediction, at the last angle, then climbs
-  the angle one degree at a time. Only when that fails (a flap that turns the sprite 100 degrees at
-  once, an occlusion) does it search a wide window at coarse angles, and only when that fails does it
-  search the whole frame at half resolution (throttled while the agent stays lost).
+- Luma, not colour: video codecs keep luma at full resolution and halve chroma (a colour key on mp4v
+  frames was tried for the default detector and lost pixels everywhere), and one channel is cheaper.
+  Frame and templates are both blurred 3x3, which makes the match insensitive to how the game
+  interpolates its rotation (pygame's nearest neighbour, bilinear).
+- Rotation: templates are rotated about the sprite's centre on a 1-degree grid (bilinear on
+  premultiplied alpha), built lazily, each on a canvas of pygame.transform.rotate's size so the
+  matched top-left is the corner a classic game blits at. Animation frames: every PATH is one sprite.
+- Motion prior, cheapest first (decode is ~0.2 ms/frame and detection must cost a fraction of it):
+  1. fast path: 64 edge points per template, compared in one numpy gather at the predicted pose
+     (constant acceleration; the angle and its two neighbours; the animation frame expected from the
+     learned frame order first), then at poses the agent jumped to before (a flap lands at the same
+     angle and speed each time), accepted only under a strict threshold;
+  2. local: masked matching in a small window at the predicted angle, then an angle-window climb;
+  3. wide: every sprite at coarse angles at half resolution in a large window, refined;
+  4. global: the whole frame at half resolution (throttled while the agent stays lost).
 - Sub-pixel: a parabola through the SSD minimum and its neighbours, in x and y (and in the angle).
 """
 
@@ -47,6 +52,8 @@ class TemplateConfig:
     erode_px: int = 1  # mask erosion beyond the fully opaque pixels (edge pixels never count)
     global_candidates: int = 3  # half-resolution hits refined at full resolution
     global_retry_max: int = 16  # while lost, the whole-frame search runs at most every this many frames
+    render: str = "auto"  # how the game rotates its sprite: "smooth" (bilinear), "pygame" (transform.rotate), "auto"
+    render_votes: int = 5  # "auto" decides on this many first detections
     fast: bool = True  # try a sparse-point match at the predicted pose first (see _fast)
     fast_points: int = 64  # sample points per template (edges, mostly)
     fast_radius_px: int = 2  # its window half-size
@@ -127,6 +134,10 @@ class TemplateDetector:
         self.angles_deg = c.angle_min_deg + c.angle_step_deg * np.arange(n)
         self._ai0 = int(np.argmin(np.abs(self.angles_deg)))  # start the search upright
         self._coarse = max(1, round(c.coarse_step_deg / c.angle_step_deg))
+        # how the game rotates its sprite: "auto" starts smooth and switches to pygame's nearest neighbour when
+        # that matches the first detections clearly better (see _vote_render)
+        self._render = "pygame" if self.cfg.render == "pygame" else "smooth"
+        self._render_votes: list[float] = [] if self.cfg.render == "auto" else [math.nan]
         self._cache: dict[tuple[int, int], _Tpl] = {}
         self._cache_half: dict[tuple[int, int], _Tpl | None] = {}
         diag = max(math.hypot(s.shape[0], s.shape[1]) for s in self.sprites)
@@ -161,15 +172,6 @@ class TemplateDetector:
         self._global_wait = 0  # frames to wait before the next whole-frame search
         self._global_backoff = 1
 
-    def prime(self, x: float, y: float, angle_deg: float, prev_xy: tuple[float, float] | None = None) -> None:
-        """Set the motion prior from another detector's answer (a faster one that hands over when unsure)."""
-        self._prev, self._last = prev_xy, (float(x), float(y))
-        ai = int(np.argmin(np.abs(self.angles_deg - angle_deg)))
-        self._dai = 0
-        self._ai = ai
-        self._lost = 0
-        self._global_wait, self._global_backoff = 0, 1
-
     # -- templates ------------------------------------------------------------------------------------
     def _tpl(self, s: int, ai: int) -> _Tpl:
         key = (s, ai)
@@ -179,17 +181,29 @@ class TemplateDetector:
             self._cache[key] = t
         return t
 
-    def _build(self, s: int, angle: float) -> _Tpl:
+    def _build(self, s: int, angle: float, render: str | None = None) -> _Tpl:
         """Rotate sprite `s` about its centre onto a canvas of pygame's rotated size; blurred luma + eroded mask.
 
-        Bilinear on premultiplied alpha (what a smooth renderer draws); the 3x3 blur and the eroded mask
-        make the match insensitive to how a game interpolates (pygame's nearest neighbour, bilinear).
+        render "smooth": bilinear on premultiplied alpha (what a smooth renderer draws); "pygame":
+        `pygame.transform.rotate` itself (nearest neighbour, what a classic pygame game blits, pixel for
+        pixel). The 3x3 blur and the eroded mask make either tolerant of the other.
         """
         import cv2
 
+        render = render or self._render
         rgba = self.sprites[s]
         h, w = rgba.shape[:2]
         bw, bh = pygame_rotated_size(w, h, angle)
+        if render == "pygame":
+            import pygame
+
+            surf = pygame.image.frombuffer(rgba.tobytes(), (w, h), "RGBA")
+            rot = pygame.transform.rotate(surf, float(angle))
+            nw, nh = rot.get_size()
+            arr = np.frombuffer(pygame.image.tobytes(rot, "RGBA"), np.uint8).reshape(nh, nw, 4)
+            a_r = arr[..., 3].astype(np.float32) / 255.0
+            pm_r = cv2.cvtColor(np.ascontiguousarray(arr[..., :3]), cv2.COLOR_RGB2GRAY).astype(np.float32) * a_r
+            return self._finish(pm_r, a_r, nw, nh, bw, bh)
         # the canvas keeps the sprite's parity so the rotation centre lands on the same sub-pixel phase as in
         # the sprite (a whole pixel for odd sizes): a half-pixel phase shift alone costs a bilinear render ~0.3 nrms
         nw, nh = bw + (bw - w) % 2, bh + (bh - h) % 2
@@ -201,6 +215,12 @@ class TemplateDetector:
         warp = {"dsize": (nw, nh), "flags": cv2.INTER_LINEAR, "borderMode": cv2.BORDER_CONSTANT, "borderValue": 0}
         pm_r = cv2.warpAffine(pm, M, **warp)
         a_r = cv2.warpAffine(a, M, **warp)
+        return self._finish(pm_r, a_r, nw, nh, bw, bh)
+
+    def _finish(self, pm_r: np.ndarray, a_r: np.ndarray, nw: int, nh: int, bw: int, bh: int) -> _Tpl:
+        """Premultiplied luma + alpha of a rotated sprite -> blurred luma (normalised convolution), eroded mask."""
+        import cv2
+
         gray = cv2.GaussianBlur(pm_r, (3, 3), 0) / np.maximum(cv2.GaussianBlur(a_r, (3, 3), 0), 1e-3)
         mask = (a_r >= 0.99).astype(np.uint8)
         if self.cfg.erode_px > 0:
@@ -231,14 +251,14 @@ class TemplateDetector:
 
     # -- matching -------------------------------------------------------------------------------------
     def _match(self, gray: np.ndarray, ox: int, oy: int, s: int, ai: int, cx: float, cy: float,
-               radius: int) -> _Hit | None:
+               radius: int, tpl: _Tpl | None = None) -> _Hit | None:
         """Best placement of template (s, ai) with its centre within `radius` of (cx, cy).
 
         `gray` is a region of the frame's luma whose top-left is frame pixel (ox, oy).
         """
         import cv2
 
-        t = self._tpl(s, ai)
+        t = tpl if tpl is not None else self._tpl(s, ai)
         gh, gw = gray.shape
         tlx_c = round(cx - (t.w - 1) / 2)
         tly_c = round(cy - (t.h - 1) / 2)
@@ -559,6 +579,24 @@ class TemplateDetector:
                 best = r
         return best
 
+    def _vote_render(self, frame: np.ndarray, hit: _Hit) -> None:
+        """Compare both ways of rotating the sprite at this detection; after `render_votes` detections keep the one
+        that matches clearly better. A classic pygame game's frames are then reproduced pixel for pixel, which
+        makes its corner anchor exact and lets the fast path accept."""
+        gray = self._gray_full(frame)
+        cx, cy = self._centre(hit)
+        other = "pygame" if self._render == "smooth" else "smooth"
+        mine = self._match(gray, 0, 0, hit.sprite, hit.ai, cx, cy, 2)
+        theirs = self._match(gray, 0, 0, hit.sprite, hit.ai, cx, cy, 2,
+                             tpl=self._build(hit.sprite, float(self.angles_deg[hit.ai]), other))
+        if mine is None or theirs is None:
+            return
+        self._render_votes.append(theirs.rms / max(mine.rms, 1e-6))
+        if len(self._render_votes) == self.cfg.render_votes and float(np.median(self._render_votes)) < 0.7:
+            self._render = other
+            for cache in (self._cache, self._cache_half, self._cache_sparse, self._cache_batch):
+                cache.clear()
+
     # -- the protocol ---------------------------------------------------------------------------------
     def detect(self, frame_rgb: np.ndarray) -> Detection:
         if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
@@ -585,6 +623,8 @@ class TemplateDetector:
                     self._lost = 0
             return NOT_FOUND
         hit, angle = res
+        if len(self._render_votes) < self.cfg.render_votes:
+            self._vote_render(frame_rgb, hit)
         t = self._tpl(hit.sprite, hit.ai)
         cx, cy = hit.tlx + hit.dx + (t.w - 1) / 2, hit.tly + hit.dy + (t.h - 1) / 2
         tlx, tly = cx - (t.bw - 1) / 2, cy - (t.bh - 1) / 2  # the corner of pygame's rotated bounding box

@@ -69,6 +69,9 @@ def test_flapper_detector_meets_the_bar(videos):
     assert np.median(np.abs(tr.angle_deg[f] - angle[f])) <= 1.0
     assert np.mean(tr.sprite[f] == sprite[f]) >= 0.95
     assert tr.pos_tl_px is not None and tr.detector == "flapper"
+    from vidimit.phi import choose_anchor
+
+    assert choose_anchor(tr) == "centre"  # our env draws the rotated bird centred on its physical position
 
 
 def test_template_detector_on_recoloured_textured_variant(videos):
@@ -250,3 +253,44 @@ def test_cli_bad_inputs_one_line_exit_2_nothing_written(tmp_path, videos):
     assert r.returncode == 0, r.stderr
     z = np.load(tmp_path / "partial.npz")
     assert 0 < len(z["found"]) < 60 and z["found"].all() and bool(z["truncated"])
+
+
+def test_classic_flappy_physics_picks_the_corner_anchor(tmp_path):
+    """The classic FlapPyBird: gravity +1/step (max 10), a flap sets vy = -9 and the rotation to 45 (-3/step, drawn
+    min(rot, 20)); the pygame-rotated sprite is blitted by its corner. The detector must recover that corner
+    (pygame rendering is detected and reproduced) and phi must choose it as the anchor."""
+    import pygame
+
+    import vidimit  # noqa: F401
+    from vidimit.phi import PhiConfig, choose_anchor, phi_from_track
+
+    sprites = [classic_sprite(w) for w in range(3)]
+    rng = np.random.default_rng(1)
+    tex = np.repeat(np.repeat(rng.integers(0, 255, (70, 20, 3), np.uint8), 8, 0), 8, 1)
+    y, vy, rot, rows = 200.0, -9.0, 45.0, []
+    for t in range(200):
+        rows.append((60, y, min(rot, 20.0), (t // 3) % 3))
+        if y > 260 and vy > 0:
+            vy, rot = -9.0, 45.0
+        else:
+            vy, rot = min(vy + 1, 10.0), max(rot - 3, -90.0)
+        y += vy
+    with VideoWriter(tmp_path / "classic.mp4", 30, (160, 512)) as w:
+        for t, (x, yy, a, wing) in enumerate(rows):
+            bg = np.roll(tex, -3 * t, axis=0)[:512].copy()
+            surf = pygame.image.frombuffer(bg.tobytes(), (160, 512), "RGB").copy()
+            img = pygame.image.frombuffer(sprites[wing].tobytes(), (34, 24), "RGBA")
+            surf.blit(pygame.transform.rotate(img, a), (int(x), int(yy)))
+            w.write(np.frombuffer(pygame.image.tobytes(surf, "RGB"), np.uint8).reshape(512, 160, 3))
+    det = TemplateDetector(sprites)
+    tr = detect_video(tmp_path / "classic.mp4", det, progress=False)
+    assert det._render == "pygame"
+    corner = np.array([(r[0], r[1]) for r in rows], np.float32)
+    f = tr.found
+    assert f.mean() >= 0.99
+    err = np.linalg.norm(tr.pos_tl_px[f] - corner[f], axis=1)
+    assert np.median(err) <= 0.3 and np.mean(err <= 1) >= 0.99
+    assert choose_anchor(tr) == "topleft"
+    # and with that anchor the vertical acceleration between flaps is exactly gravity or 0
+    acc = np.diff(phi_from_track(tr, PhiConfig(anchor="topleft")).values[1:, 3])
+    assert np.mean(np.abs(acc[np.abs(acc) < 3] - np.round(acc[np.abs(acc) < 3])) < 0.3) >= 0.97
