@@ -366,6 +366,10 @@ def test_the_frame_budget_goes_to_the_streams_that_have_frames():
     ev.active, video.active, explorer.active = False, True, True
     _share_budget(streams, 80.0)
     assert (video.budget, explorer.budget, ev.budget) == (60.0, 20.0, 0.0)  # a learn run
+    video.used, explorer.used, ev.active = 50.0, 4.0, True  # eval frames arrive late: they share what is left
+    _share_budget(streams, 80.0)
+    assert (video.budget, explorer.budget, ev.budget) == pytest.approx((65.6, 9.2, 5.2))
+    assert video.budget + explorer.budget + ev.budget == pytest.approx(80.0)
 
 
 def test_image_budget_thins_frames_to_the_end_but_never_scalars(tmp_path, capfd):

@@ -329,11 +329,13 @@ class _FrameBudget:
 
 
 def _share_budget(streams: dict[str, _FrameBudget], total_bytes: float) -> None:
-    """Split the file's frame budget over the streams that have frames, by weight: a learn run's file shares
-    it between the expert video (3) and the explorer (1), a standalone evaluation gives it all to eval."""
+    """Split what is left of the file's frame budget over the streams that have frames, by weight, on top of
+    what each has used: the budgets always sum to the total, however late a stream starts. A learn run's file
+    shares it between the expert video (3) and the explorer (1); a standalone evaluation gives it all to eval."""
     weights = sum(s.weight for s in streams.values() if s.active)
+    left = max(0.0, total_bytes - sum(s.used for s in streams.values()))
     for s in streams.values():
-        s.budget = total_bytes * s.weight / weights if s.active and weights else 0.0
+        s.budget = s.used + left * s.weight / weights if s.active and weights else s.used
 
 
 def _as_pos(pos_px: Any) -> np.ndarray | None:
