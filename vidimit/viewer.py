@@ -104,8 +104,9 @@ class ViewerConfig:
     explorer_frame_every: keep one explorer frame per k steps (the explorer sees many more frames than the videos)
     eval_frame_every:     keep one evaluation frame per k steps of an episode
     jpeg_quality:         JPEG quality of every logged frame (75: small, artefacts hardly visible at 288x512)
-    image_budget_mb:      MB the frames may add to the file, shared by the streams that have frames, weighted
-                          video 3 / explorer 1 / eval 1 (a learn run: 60 + 20 MB; an evaluation: 80). Each stream
+    image_budget_mb:      MB the frames may add to the file. When a stream gets its first frame, what is left
+                          is re-split by weight among the streams that have frames (video 3 / explorer 1 /
+                          eval 1; a standalone evaluation has all of it), so the shares always sum to it. Each stream
                           keeps every frame due until it has used 70% of its share, then quarters its frame rate
                           each time it has used half of what is left, so frames keep coming to the end of any
                           run while the total stays under the budget (one warning line per stream when thinning
