@@ -269,11 +269,17 @@ def test_connect_streams_to_a_listening_server_and_still_saves(tmp_path):
         assert v.mode == "connect" and v.url == f"rerun+http://127.0.0.1:{port}/proxy"
         for s in range(10):
             v.policy_loss(s, 1.0)
-        v.close()
-    finally:
-        server.terminate()
+        server.kill()  # the viewer goes away mid-run: logging goes on, nothing blocks
         server.wait(timeout=10)
-    assert read_rrd_summary(tmp_path / "run.rrd").rows("policy/loss") == 10  # the tee kept the file
+        t0 = time.monotonic()
+        for s in range(10, 500):
+            v.policy_loss(s, 1.0)
+        v.close()
+        assert time.monotonic() - t0 < 10
+    finally:
+        server.kill()
+        server.wait(timeout=10)
+    assert read_rrd_summary(tmp_path / "run.rrd").rows("policy/loss") == 500  # the tee kept the file
 
 
 def test_serve_hosts_a_web_viewer_on_localhost_and_saves(tmp_path, capfd):
