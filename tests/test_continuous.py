@@ -1,14 +1,13 @@
 """Continuous actions from state demos: gradient inference, eq. 4 through the dynamics, the demos format, the CLI."""
 
 import argparse
-import subprocess
-import sys
-from pathlib import Path
+import json
 
 import numpy as np
 import pytest
 
 from vidimit import continuous as C  # noqa: N812
+from vidimit.cli import main
 from vidimit.demos import StateDemos, learn_command, load_demo_files, load_demos, record_state_demos, save_demos
 from vidimit.envs.obstacles import MAX_STEP, PHI_NAMES, PHI_SLICE, heuristic
 from vidimit.errors import InputError
@@ -146,35 +145,51 @@ def test_dynamics_checkpoint_for_another_phi_is_refused(tmp_path, demos1):
         C.learn_from_demos([tmp_path / "d.npz"], tmp_path / "run", cfg, seed=0, progress=False)
 
 
-def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1):
+def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1, capsys):
     """Algorithm 1 on one-obstacle demos through the CLI, then one-shot on two obstacles with its frozen f."""
     d1, d2 = tmp_path / "one.npz", tmp_path / "two.npz"
     save_demos(d1, demos1)
     save_demos(d2, record_state_demos(OBST, {"n_obstacles": 2}, heuristic, 10, 500, PHI_SLICE, PHI_NAMES))
     run1, run2 = tmp_path / "run1", tmp_path / "run2"
-    cmd = [sys.executable, "-m", "vidimit.cli", "learn", str(d1), "--out", str(run1), "--preset", "tiny",
-           "--rerun", "off", "--quiet", "--seed", "0"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    # in-process through the CLI's own parser and dispatcher (a subprocess per call costs seconds of imports)
+    assert main(["learn", str(d1), "--out", str(run1), "--preset", "tiny", "--rerun", "off", "--quiet",
+                 "--seed", "0"]) == 0
     for f in ("policy.pt", "dynamics.pt", "predictor.pt", "summary.json", "metrics.jsonl", "config.json"):
         assert (run1 / f).is_file(), f
-    # one-shot: frozen dynamics from run1, no exploration (the CLI's --dynamics lands in learn_command)
-    args = argparse.Namespace(inputs=[str(d2)], out=str(run2), force_new=False, seed=0, steps=None, device=None,
-                              preset="tiny", resume=None, quiet=True, rerun="off", rerun_url=None,
-                              rerun_frame_every=None, env=None, env_kwargs=None, dynamics=str(run1 / "dynamics.pt"))
-    assert learn_command(args) == 0
-    import json
-
+    # one-shot: frozen dynamics from run1, no exploration
+    tail = ["--preset", "tiny", "--rerun", "off", "--quiet", "--seed", "0", "--dynamics", str(run1 / "dynamics.pt")]
+    assert main(["learn", str(d2), "--out", str(run2), *tail]) == 0
     s = json.loads((run2 / "summary.json").read_text())
     assert s["mode"] == "one-shot" and s["explorer_episodes"] == 0 and s["env_kwargs"] == {"n_obstacles": 2}
     assert not (run2 / "dynamics.pt").exists()  # the frozen model stays where it was
     pol, meta = C.load_mlp_policy(run2 / "policy.pt")
     assert meta["state_dim"] == 16 and pol.act(np.zeros(16, np.float32)).shape == (2,)
-    # a demos file with the wrong phi for that checkpoint: one line, exit 2, through the CLI
+    # demos whose phi differs from the checkpoint's: one line, exit 2, and no run folder left behind
     bad = StateDemos(states=demos1.states, phi_slice=np.array([2, 3]), phi_names=("tx", "ty"), env_id=OBST,
                      env_kwargs={"n_obstacles": 1})
     save_demos(tmp_path / "bad.npz", bad)
-    args.inputs, args.out = [str(tmp_path / "bad.npz")], str(tmp_path / "run3")
-    with pytest.raises(InputError, match="phi"):
-        learn_command(args)
-    assert not Path(tmp_path / "run3").exists()
+    run3 = tmp_path / "run3"
+    capsys.readouterr()
+    assert main(["learn", str(tmp_path / "bad.npz"), "--out", str(run3), *tail]) == 2
+    err = capsys.readouterr().err
+    assert "phi" in err and len(err.strip().splitlines()) == 1, err
+    assert not run3.exists()
+
+
+def test_learn_command_one_shot_in_process(tmp_path, demos1):
+    """The CLI's hook, called in-process (the signature vidimit/commands/learn.py relies on)."""
+    save_demos(tmp_path / "one.npz", demos1)
+    from vidimit.dynamics import DynamicsConfig, save_dynamics, train_dynamics
+    from vidimit.types import Transitions
+
+    rng = np.random.default_rng(0)
+    phi = rng.uniform(0, 10, size=(500, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(500, 2)).astype(np.float32)
+    tr = Transitions(phi=phi, actions=act, next_phi=phi + MAX_STEP * act, reward=np.ones(500, np.float32))
+    save_dynamics(tmp_path / "dyn.pt", train_dynamics(tr, DynamicsConfig(hidden=8, steps=300), 0, names=PHI_NAMES))
+    args = argparse.Namespace(inputs=[str(tmp_path / "one.npz")], out=str(tmp_path / "run"), force_new=False, seed=0,
+                              steps=None, device=None, preset="tiny", resume=None, quiet=True, rerun="off",
+                              rerun_url=None, rerun_frame_every=None, env=None, env_kwargs=None, set=None,
+                              dynamics=str(tmp_path / "dyn.pt"))
+    assert learn_command(args) == 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["mode"] == "one-shot"

@@ -49,6 +49,8 @@ class ContinuousConfig:
     small and large actions alike).
     reward_sigma: eq. 1's sigma in phi units; None = half the expert's median per-step phi change.
     mb_updates: False = DDPG alone (the baseline of Figure 3b), same loop otherwise.
+    mb_min_transitions: no f fit / eq. 4 update before the buffer holds this many transitions (an f fit on a
+    handful of episodes points the policy the wrong way, and the shared actor then costs DDPG episodes).
     dynamics: path of a frozen dynamics checkpoint -> one-shot transfer (no predictor, no exploration).
     val_fraction: demo episodes held out (paper: 800 / 200) for the reported errors.
     eval_episodes: test episodes after each cycle (the curve) and `final_eval_episodes` at the end.
@@ -72,6 +74,7 @@ class ContinuousConfig:
     reward_k: float = 1.0
     reward_sigma: float | None = None
     mb_updates: bool = True
+    mb_min_transitions: int = 1000
     predictor_steps: int = 600
     ddpg_lr: float = 1e-3
     ddpg_noise: float = 0.5
@@ -567,7 +570,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
             if viewer is not None:
                 viewer.explorer_return(ep, ret)
         _copy_actor_into(policy, ddpg)
-        if cfg.mb_updates:
+        if cfg.mb_updates and len(buffer) >= cfg.mb_min_transitions:
             # 5: fit f on the replay buffer (warm start after the first fit; prioritised by estimated reward)
             tr = buffer.as_transitions()
             warm = replace(dcfg, steps=cfg.dynamics_steps, lr=dcfg.lr * 0.3)  # a refit, not a fresh start
