@@ -4,15 +4,17 @@ The policy at step t sees the stack of preprocessed frames t-3..t (`vidimit.fram
 action t (the timing convention in `vidimit.types`). The actions may be inferred (learn) or true (the
 BC baseline in `vidimit.baselines`): both go through the same `train_policy`, so the two can be compared.
 
-Why the training choices (each was measured by playing, see BENCHMARKS.md):
-- Flaps are rare (~10% of steps): an unweighted loss learns "never flap". Balanced class weights fix the
-  recall, but a balanced classifier over-predicts the rare class (it flaps about twice as often as the
-  expert). So after training, the decision is *calibrated*: a per-class bias on the logits is chosen so
-  that the policy's predicted action frequencies on the training frames match the label frequencies.
-  This uses only the training labels (no env, no reward, no truth).
-- 10 videos show few gap heights; small random vertical/horizontal shifts of the whole stack (the same
-  shift for its 4 frames, so motion is kept) and brightness jitter make the net rely on relative positions.
+Why the training choices (each measured by PLAYING, 20 episodes; figures and seeds in BENCHMARKS.md):
+- The input is standardised (training mean/std, stored in the checkpoint): on raw x/255 the net did not
+  learn at all on the low-contrast game frames.
+- Flaps are rare (~7% of steps): balanced class weights give the rare class its recall, but a balanced
+  classifier over-predicts it (without the fix below it flapped 2.3x as often as the expert and returned
+  18% of the expert's return instead of 99%, same data and seed). So after training the decision is
+  *calibrated*: a per-class bias on the logits makes the predicted action frequencies on the training
+  frames match the label frequencies. It uses only the training labels (no env, no reward, no truth).
 - The checkpoint is chosen by balanced accuracy on held-out videos (early stopping).
+- Augmentation is available but off: random shifts of +-2 px (80x80) kept the net from learning anything
+  in 10 epochs, brightness jitter slowed it; weight averaging (EMA) did not help play.
 """
 
 from __future__ import annotations
