@@ -68,13 +68,8 @@ def detect_video(path_or_reader: str | os.PathLike[str] | object, detector: Dete
 
     reader = path_or_reader if isinstance(path_or_reader, VideoReader) else open_video(path_or_reader)
     n_hint = max(reader.info.n_frames_announced, 0)
-    cap = max(n_hint + 2, 16)
-    pos = np.full((cap, 2), np.nan, np.float32)
-    tl = np.full((cap, 2), np.nan, np.float32)
-    found = np.zeros(cap, bool)
-    angle = np.zeros(cap, np.float32)
-    sprite = np.full(cap, -1, np.int16)
-    score = np.zeros(cap, np.float32)
+    rows: list[tuple[float, float, float, float, float, int, float]] = []  # plain floats: cheap per frame
+    nan = float("nan")
     detector.reset()
     bar = None
     if progress:
@@ -82,40 +77,27 @@ def detect_video(path_or_reader: str | os.PathLike[str] | object, detector: Dete
 
         bar = tqdm(total=n_hint or None, desc=f"detect {Path(reader.path).name}", unit="frame", leave=False,
                    mininterval=0.5, disable=None)  # None: no bar when stderr is not a terminal
-    t = 0
     try:
         for frame in reader:
-            if t >= cap:  # the container announced fewer frames than it holds
-                cap *= 2
-                pos, tl = _grow(pos, cap, np.nan), _grow(tl, cap, np.nan)
-                found, angle = _grow(found, cap, False), _grow(angle, cap, 0)
-                sprite, score = _grow(sprite, cap, -1), _grow(score, cap, 0)
             d = detector.detect(frame)
             if d.found:
-                pos[t] = (d.x, d.y)
-                tl[t] = (d.x_tl, d.y_tl)
-                found[t] = True
-                angle[t] = d.angle_deg
-                sprite[t] = d.sprite
-                score[t] = d.score
+                rows.append((d.x, d.y, d.x_tl, d.y_tl, d.angle_deg, d.sprite, d.score))
+            else:
+                rows.append((nan, nan, nan, nan, 0.0, -1, 0.0))
             if preview is not None:
                 preview.write(draw_detection(frame, d))  # type: ignore[attr-defined]
-            t += 1
-            if bar is not None and t % 256 == 0:
+            if bar is not None and len(rows) % 256 == 0:
                 bar.update(256)
     finally:
         if bar is not None:
             bar.close()
-    has_tl = bool(np.isfinite(tl[:t][found[:t]]).all()) and bool(found[:t].any())
-    return Track(pos_px=pos[:t].copy(), found=found[:t].copy(), angle_deg=angle[:t].copy(), sprite=sprite[:t].copy(),
-                 score=score[:t].copy(), source=str(reader.path), detector=getattr(detector, "name", ""),
-                 pos_tl_px=tl[:t].copy() if has_tl else None)
-
-
-def _grow(a: np.ndarray, n: int, fill: float | bool | int) -> np.ndarray:
-    out = np.full((n, *a.shape[1:]), fill, a.dtype)
-    out[:len(a)] = a
-    return out
+    a = np.array(rows, np.float64).reshape(-1, 7)
+    found = np.isfinite(a[:, 0])
+    pos, tl = a[:, 0:2].astype(np.float32), a[:, 2:4].astype(np.float32)
+    has_tl = bool(found.any()) and bool(np.isfinite(tl[found]).all())
+    return Track(pos_px=pos, found=found, angle_deg=a[:, 4].astype(np.float32), sprite=a[:, 5].astype(np.int16),
+                 score=a[:, 6].astype(np.float32), source=str(reader.path), detector=getattr(detector, "name", ""),
+                 pos_tl_px=tl if has_tl else None)
 
 
 def draw_detection(frame_rgb: np.ndarray, d: Detection) -> np.ndarray:

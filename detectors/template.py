@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from vidimit.detectors._kernels import fast_eval
 from vidimit.detectors.base import NOT_FOUND, Detection, pygame_rotated_size
 from vidimit.errors import InputError
 
@@ -55,7 +56,7 @@ class TemplateConfig:
     render: str = "auto"  # how the game rotates its sprite: "smooth" (bilinear), "pygame" (transform.rotate), "auto"
     render_votes: int = 5  # "auto" decides on this many first detections
     fast: bool = True  # try a sparse-point match at the predicted pose first (see _fast)
-    fast_points: int = 64  # sample points per template (edges, mostly)
+    fast_points: int = 48  # sample points per template (edges, mostly)
     fast_radius_px: int = 2  # its window half-size
     fast_nrms: float = 0.12  # its strict acceptance: the exact pose scores ~0.05-0.08 after mp4v, 1 degree off ~0.08,
     #                          2 degrees off ~0.14; anything worse goes to the full search
@@ -365,10 +366,10 @@ class TemplateDetector:
             self._cache_sparse[key] = sp
         return sp
 
-    def _fast_batch(self, ai0: int, sprites: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                                       list[tuple[int, int]]]:
-        """`sprites` at angles ai0-1, ai0, ai0+1 as one gather: (flat indices [C, (2r+1)^2, K] into the fast
-        window, luma values [C, 1, K], spreads [C], the (sprite, angle index) of each row). Cached."""
+    def _fast_batch(self, ai0: int, sprites: tuple[int, ...]) -> tuple:
+        """`sprites` at angles ai0-1, ai0, ai0+1 as one gather: (flat offsets [C, K] of their sample points in the
+        fast window, luma values [C, K], spreads [C], the (sprite, angle index) of each row, the rows one angle
+        step down / up or -1). Cached."""
         key = (ai0, sprites)
         b = self._cache_batch.get(key)
         if b is None:
@@ -389,8 +390,10 @@ class TemplateDetector:
                     vals.append(v)
                     stds.append(sd)
                     meta.append((s, ai))
-            idx = np.stack(rows)[:, None, :] + self._fast_grid[None, :, None]
-            b = (idx.astype(np.intp), np.stack(vals)[:, None, :], np.array(stds, np.float64), meta)
+            lo = np.array([meta.index((s, ai - 1)) if (s, ai - 1) in meta else -1 for s, ai in meta], np.int64)
+            hi = np.array([meta.index((s, ai + 1)) if (s, ai + 1) in meta else -1 for s, ai in meta], np.int64)
+            b = (np.ascontiguousarray(np.stack(rows), np.int64), np.ascontiguousarray(np.stack(vals), np.float32),
+                 np.array(stds, np.float64), meta, lo, hi)
             self._cache_batch[key] = b
         return b
 
@@ -401,45 +404,25 @@ class TemplateDetector:
         X0, Y0 = round(px) - E, round(py) - E
         if X0 < 1 or Y0 < 1 or X0 + rw > W - 1 or Y0 + rw > H - 1:
             return None  # near the frame's edge: the full path handles clipping
-        roi = _luma(frame[Y0 - 1:Y0 + rw + 1, X0 - 1:X0 + rw + 1])[1:-1, 1:-1].astype(np.float32).ravel()
-        # the last animation frame first; the others only when it does not fit (the wing moved)
+        # the animation frame expected now first; the others only when it does not fit (the wing moved)
         sets = (self._all_sprites,) if all_at_once else self._fast_sprite_sets()
+        n = 2 * r + 1
         for sprites in sets:
-            idx, vals, stds, meta = self._fast_batch(ai0, sprites)
-            d = roi[idx] - vals
-            ssd = np.einsum("cok,cok->co", d, d)  # [C, (2r+1)^2]
-            best_o = ssd.min(axis=1)
-            nrms = np.sqrt(best_o / idx.shape[2]) / stds
-            c = int(nrms.argmin())
-            if nrms[c] <= self.cfg.fast_nrms:
+            rows, vals, stds, meta, lo, hi = self._fast_batch(ai0, sprites)
+            c, o, nrms, rms, dx, dy, edge, dang = fast_eval(frame, X0, Y0, rw, rows, vals, self._fast_grid, stds, n,
+                                                            lo, hi)
+            if nrms <= self.cfg.fast_nrms:
                 break
         else:
             return None
-        n = 2 * r + 1
-        o = int(ssd[c].argmin())
-        j, i = divmod(o, n)
-        if i == 0 or j == 0 or i == n - 1 or j == n - 1:
+        if edge:
             return None  # the minimum is on the window's edge: the agent may lie beyond it
-        m = ssd[c]
-        b = float(m[o])
-        a, cc = float(m[o - 1]), float(m[o + 1])
-        den = a - 2 * b + cc
-        dx = max(-0.5, min(0.5, 0.5 * (a - cc) / den)) if den > 1e-9 else 0.0
-        a, cc = float(m[o - n]), float(m[o + n])
-        den = a - 2 * b + cc
-        dy = max(-0.5, min(0.5, 0.5 * (a - cc) / den)) if den > 1e-9 else 0.0
+        j, i = divmod(o, n)
         s, ai = meta[c]
         t = self._tpl(s, ai)
-        rms = math.sqrt(max(b, 0.0) / idx.shape[2])
-        hit = _Hit(rms, s, ai, X0 + E - (t.w - 1) // 2 + i - r, Y0 + E - (t.h - 1) // 2 + j - r, dx, dy, False,
-                   float(nrms[c]))
-        angle = float(self.angles_deg[ai])
-        if 0 < c < len(meta) - 1 and meta[c - 1] == (s, ai - 1) and meta[c + 1] == (s, ai + 1):
-            lo, mid, hi = float(best_o[c - 1]), float(best_o[c]), float(best_o[c + 1])
-            den = lo - 2 * mid + hi
-            if den > 1e-9:  # sub-degree from the bracketing angles
-                angle += max(-0.5, min(0.5, 0.5 * (lo - hi) / den)) * self.cfg.angle_step_deg
-        return hit, angle
+        hit = _Hit(float(rms), s, ai, X0 + E - (t.w - 1) // 2 + i - r, Y0 + E - (t.h - 1) // 2 + j - r, float(dx),
+                   float(dy), False, float(nrms))
+        return hit, float(self.angles_deg[ai]) + float(dang) * self.cfg.angle_step_deg
 
     def _fast_sprite_sets(self) -> tuple[tuple[int, ...], ...]:
         """The animation frame expected now first (learned: how long a frame lasts and which follows which),
@@ -627,36 +610,38 @@ class TemplateDetector:
             self._vote_render(frame_rgb, hit)
         t = self._tpl(hit.sprite, hit.ai)
         cx, cy = hit.tlx + hit.dx + (t.w - 1) / 2, hit.tly + hit.dy + (t.h - 1) / 2
-        tlx, tly = cx - (t.bw - 1) / 2, cy - (t.bh - 1) / 2  # the corner of pygame's rotated bounding box
-        if self._prev is not None and self._lost == 0:  # remember jumps: a pose far from the prediction
-            pvx, pvy = self._last[0] - self._prev[0], self._last[1] - self._prev[1]
-            nvx, nvy = cx - self._last[0], cy - self._last[1]
-            jumped = abs(hit.ai - (self._ai + self._dai)) > 1 or math.hypot(nvx - pvx, nvy - pvy) > 2
-            big = abs(hit.ai - (self._ai + self._dai)) > 4  # no turning rate: a flap's jump, not a rotation
-            if jumped and hit.ai != self._ai:  # (an angle that merely stopped turning is no jump)
+        self._learn_motion(hit, cx, cy)
+        score = max(0.0, 1.0 - hit.nrms / (2 * self.cfg.max_nrms))
+        return Detection(x=cx, y=cy, found=True, angle_deg=angle, sprite=hit.sprite, score=score,
+                         x_tl=cx - (t.bw - 1) / 2, y_tl=cy - (t.bh - 1) / 2)  # the corner of pygame's rotated box
+
+    def _learn_motion(self, hit: _Hit, cx: float, cy: float) -> None:
+        """Update the prior from a detection: velocity, acceleration, turning rate, jump poses, animation order."""
+        consecutive = self._prev is not None and self._lost == 0
+        miss = abs(hit.ai - (self._ai + self._dai))  # how far the angle is from the turning-rate prediction
+        self._acc = (0.0, 0.0)
+        if consecutive:
+            pvx, pvy = self._last[0] - self._prev[0], self._last[1] - self._prev[1]  # type: ignore[index]
+            nvx, nvy = cx - self._last[0], cy - self._last[1]  # type: ignore[index]
+            dv = math.hypot(nvx - pvx, nvy - pvy)
+            if (miss > 1 or dv > 2) and hit.ai != self._ai:  # a jump (an angle that merely stopped turning is none)
                 key = (hit.ai, round(nvx), round(nvy))
                 self._jumps[key] = self._jumps.get(key, 0) + 1
-            small = math.hypot(nvx - pvx, nvy - pvy) <= 2
-            self._acc = (nvx - pvx, nvy - pvy) if small else (0.0, 0.0)
-        else:
-            self._acc = (0.0, 0.0)
-            big = False
+            if dv <= 2:
+                self._acc = (nvx - pvx, nvy - pvy)  # gravity, not a flap
+            if hit.sprite != self._sprite:  # an animation frame ended: learn how long it lasted, what came next
+                self._runs[self._run] = self._runs.get(self._run, 0) + 1
+                nxt = self._succ.setdefault((self._sprite_prev, self._sprite), {})
+                nxt[hit.sprite] = nxt.get(hit.sprite, 0) + 1
+                self._sprite_prev, self._run = self._sprite, 0
+        # a turning rate only from a continued turn: a flap's 100-degree jump is no rate
+        self._dai = max(-5, min(5, hit.ai - self._ai)) if consecutive and miss <= 4 else 0
+        self._run += 1
         self._prev = self._last if self._lost == 0 else None
         self._last = (cx, cy)
         self._lost = 0
-        self._dai = max(-5, min(5, hit.ai - self._ai)) if self._prev is not None and not big else 0
-        if self._lost == 0 and self._prev is not None and hit.sprite != self._sprite:
-            self._runs[self._run] = self._runs.get(self._run, 0) + 1
-            nxt = self._succ.setdefault((self._sprite_prev, self._sprite), {})
-            nxt[hit.sprite] = nxt.get(hit.sprite, 0) + 1
-            self._sprite_prev, self._run = self._sprite, 1
-        else:
-            self._run += 1
         self._ai, self._sprite = hit.ai, hit.sprite
         self._global_wait, self._global_backoff = 0, 1
-        score = max(0.0, 1.0 - self._nrms(hit) / (2 * self.cfg.max_nrms))
-        return Detection(x=cx, y=cy, found=True, angle_deg=angle, sprite=hit.sprite, score=score,
-                         x_tl=tlx, y_tl=tly)
 
 
 def make_template_detector(arg: str, cfg: TemplateConfig | None = None) -> TemplateDetector:

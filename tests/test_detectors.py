@@ -294,3 +294,23 @@ def test_classic_flappy_physics_picks_the_corner_anchor(tmp_path):
     # and with that anchor the vertical acceleration between flaps is exactly gravity or 0
     acc = np.diff(phi_from_track(tr, PhiConfig(anchor="topleft")).values[1:, 3])
     assert np.mean(np.abs(acc[np.abs(acc) < 3] - np.round(acc[np.abs(acc) < 3])) < 0.3) >= 0.97
+
+
+def test_compiled_kernel_equals_the_numpy_fallback(videos):
+    """The fast path's compiled loop (numba) and its numpy/OpenCV fallback compute the same table and choice."""
+    from vidimit.detectors import _kernels
+    from vidimit.video import open_video
+
+    frame = open_video(videos["dir"] / "day.mp4").read_all(1)[0]
+    det = make_detector("flapper")
+    det.detect(frame)
+    rows, vals, stds, meta, lo, hi = det._fast_batch(det._ai, det._all_sprites)
+    px, py = det._last
+    E, rw = det._fast_e, det._fast_rw
+    x0, y0 = round(px) - E, round(py) - E
+    ref = _kernels.sparse_ssd_numpy(frame, x0, y0, rw, rows, vals, det._fast_grid)
+    want = _kernels._select_body(ref, stds, rows.shape[1], 5, lo, hi)
+    got = _kernels.fast_eval(frame, x0, y0, rw, rows, vals, det._fast_grid, stds, 5, lo, hi)
+    assert got[:2] == want[:2] and got[6] == want[6]
+    np.testing.assert_allclose(np.array(got[2:6], float), np.array(want[2:6], float), rtol=0.02, atol=0.02)
+    assert want[2] < 0.12 and meta[want[0]][0] == det._sprite  # and it is the right answer
