@@ -20,6 +20,8 @@ import pytest
 from vidimit.errors import InputError
 from vidimit.viewer import (
     ENTITY_PATHS,
+    INFERENCE_AGREEMENT,
+    INFERENCE_TRUE_ACTION,
     NullViewer,
     ViewerConfig,
     add_rerun_args,
@@ -534,3 +536,50 @@ def test_inspect_without_a_usable_display_serves_the_web_viewer(run_dir, display
         assert "native viewer exited" in proc.stderr.read()
     time.sleep(0.3)
     assert not port_open("127.0.0.1", port, 0.3)  # the server went down with inspect
+
+
+# ---- a real (tiny) learn and evaluate --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory) -> tuple[Path, dict]:
+    """Two short expert videos recorded with the project's own env and expert, `learn --preset tiny --rerun save`
+    on them, then `evaluate --rerun save` of the run (which writes RUN/eval/run.rrd)."""
+    d = tmp_path_factory.mktemp("e2e")
+    rec, run = d / "rec", d / "run"
+    r = _vidimit("record", "--env", "vidimit/Flapper-v0", "--episodes", "2", "--seed", "3", "--max-steps", "60",
+                 "--out", str(rec), "--quiet")
+    assert r.returncode == 0, r.stderr
+    r = _vidimit("learn", str(rec), "--preset", "tiny", "--steps", "800", "--out", str(run), "--seed", "0",
+                 "--quiet", "--rerun", "save", timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = _vidimit("evaluate", str(run), "--episodes", "2", "--max-steps", "40", "--json", "--quiet", "--rerun", "save",
+                 timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return run, json.loads(r.stdout)
+
+
+def test_a_tiny_learn_and_evaluate_record_every_entity_with_the_rows_of_the_run(learned):
+    from vidimit.commands.inspect import recordings_of
+    from vidimit.runs import read_metrics
+
+    run, ev = learned
+    files = recordings_of(str(run))
+    assert [f.relative_to(run).as_posix() for f in files] == ["run.rrd", "eval/run.rrd"]
+    learn_s, eval_s = (read_rrd_summary(f) for f in files)
+    # every entity of the issue (true_action / agreement need `learn --truth`, which learn does not offer)
+    logged = set(learn_s.entities) | set(eval_s.entities)
+    missing = {f"/{p}" for p in ENTITY_PATHS if p not in (INFERENCE_TRUE_ACTION, INFERENCE_AGREEMENT)} - logged
+    assert not missing, missing
+    # rows: one per expert frame / inferred action / explorer step / metric the run wrote
+    lengths = [len(np.load(f)["found"]) for f in sorted((run / "tracks").glob("*.npz"))]
+    inferred = sum(len(np.load(f)["actions"]) for f in (run / "inferred").glob("*.npz"))
+    assert learn_s.rows("video/frame") == learn_s.rows("video/phi") == sum(lengths) == 2 * 61
+    assert learn_s.rows("predictor/next_phi") == learn_s.rows("predictor/error") == sum(n - 1 for n in lengths)
+    assert learn_s.rows("inference/action") == learn_s.rows("inference/confidence") == inferred == 2 * 60
+    assert learn_s.rows("reward/estimated") == json.loads((run / "summary.json").read_text())["env_steps"] == 800
+    metrics = read_metrics(run / "metrics.jsonl")
+    for m in ("dynamics/loss", "policy/loss", "policy/balanced_accuracy", "explorer/return", "explorer/td_loss"):
+        assert learn_s.rows(m) == len(metrics[m]) > 0, m
+    assert eval_s.rows("eval/action") == sum(ev["lengths"]) and eval_s.rows("eval/return") == 2
+    assert learn_s.blueprint_views and eval_s.blueprint_views

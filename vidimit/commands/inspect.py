@@ -125,7 +125,13 @@ def run(args: argparse.Namespace) -> int:
     files = recordings_of(args.run)
     summaries = [read_rrd_summary(f) for f in files]  # also rejects a corrupt file before any viewer starts
     if args.summary:
-        print_summary(summaries, args.json)
+        try:
+            print_summary(summaries, args.json)
+            sys.stdout.flush()
+        except BrokenPipeError:  # `vidimit inspect RUN --summary | head`: the reader has what it wanted
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if has_display() and not args.web:
         code = subprocess.call([str(rerun_executable()), *map(str, files)])
