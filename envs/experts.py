@@ -33,53 +33,93 @@ class Expert(Protocol):
 
 @dataclass
 class FlapperExpert:
-    """Flap when the bird would otherwise sink below a floor set by the gap ahead.
+    """Flap when the bird would otherwise sink below the gap ahead; time the last flaps in a pipe for the next gap.
 
-    The rule: flap iff `y + vy_next > floor`, where `y + vy_next` is where the bird centre will be
-    next step without a flap. The floor is `gap_bottom - 13 - gap_margin_px` of the first pipe the
-    bird has not yet cleared, once that pipe's left edge is within `view_x_px` (plainly visible at
-    80x80); before any such pipe, a fixed `idle_target_px`. While the bird is inside a pipe, the floor
-    moves toward the next pipe's floor as far as this gap allows (`band_top_px` below its top),
-    because the free stretch between two pipes is only ~14 steps.
+    The rule, from what the frames show (bird height y and speed vy, the pipes on screen):
+
+    - **Floor.** Flap iff `y + vy_next > floor`, i.e. the bird centre would be below the floor next
+      step without a flap. The floor is `gap_bottom - 13 - gap_margin_px` of the first pipe the bird
+      has not yet cleared, once that pipe's left edge is within `view_x_px` (plainly visible at 80x80);
+      before any such pipe, a fixed `idle_target_px`.
+    - **Exit timing.** Inside a pipe, with the next pipe in view (left edge within `view_next_px`),
+      the bird plays out the k steps left until it clears this pipe both ways (flap now, or not): a
+      way is *clear* if it stays between this gap's ceiling (`top_margin_px` below the gap top) and
+      floor for those k steps without another flap. If the next
+      gap is lower, it does not flap when not flapping is clear (it leaves the pipe falling), else it
+      flaps now when that is clear (the earliest flap, so it comes back down before the exit); if the
+      next gap is higher, the other way round (it leaves high and rising). Otherwise the floor decides.
+      This matters because only ~14 steps separate two pipes, and gaps differ by up to 141 px.
 
     The override (`lookahead_steps` > 0): if the rule's action leaves no way to survive the next
     `lookahead_steps` steps (a depth-first search over the env's physics and the pipes on screen)
-    and the other action does, take the other one.
+    and the other action does, take the other one. Over seeds 0-99 the rule alone survives 92 of 100
+    episodes and the override changes 25 of 100,000 actions (BENCHMARKS.md): what a cloner sees is the rule.
     """
 
     gap_margin_px: float = 10.0
+    top_margin_px: float = 2.0
     idle_target_px: float = 230.0
     view_x_px: float = 230.0
-    band_top_px: float = 70.0
+    view_next_px: float = 260.0
     lookahead_steps: int = 45
     name: str = "FlapperExpert"
 
     def reset(self) -> None:
         """Stateless: the decision uses only the current state."""
 
-    def target_y(self, info: dict[str, Any]) -> float:
-        """The lowest the bird centre may be next step (frame row); the bird flaps rather than sink below it."""
+    def _ahead(self, info: dict[str, Any], view_px: float | None = None) -> list[np.ndarray]:
+        """The pipes not yet cleared whose left edge is within view_px (default view_x_px), nearest first."""
         pipes = np.asarray(info["pipes"], np.float32).reshape(-1, 3)
-        ahead = [p for p in pipes if p[0] + F.PIPE_W > F.BIRD_LEFT and p[0] < self.view_x_px]
-        if not ahead:
-            return self.idle_target_px
-        floor = float(ahead[0][2]) - F.BIRD_H // 2 - 1 - self.gap_margin_px
-        if len(ahead) > 1 and ahead[0][0] <= F.BIRD_LEFT + F.BIRD_W:
-            nxt = float(ahead[1][2]) - F.BIRD_H // 2 - 1 - self.gap_margin_px
-            floor = min(max(nxt, float(ahead[0][1]) + self.band_top_px), floor)
-        return floor
+        view = self.view_x_px if view_px is None else view_px
+        return [p for p in pipes if p[0] + F.PIPE_W > F.BIRD_LEFT and p[0] < view]
+
+    def _floor(self, gap_bottom: float) -> float:
+        return gap_bottom - F.BIRD_H // 2 - 1 - self.gap_margin_px
+
+    def target_y(self, info: dict[str, Any]) -> float:
+        """The floor: the lowest the bird centre may be next step (frame row) before the rule flaps."""
+        ahead = self._ahead(info)
+        return self._floor(float(ahead[0][2])) if ahead else self.idle_target_px
+
+    def rule(self, info: dict[str, Any]) -> int:
+        """The visible rule alone (no search)."""
+        y, vy = float(info["bird_y"]), float(info["bird_vy"])
+        floor = self.target_y(info)
+        by_floor = int(y + min(vy + F.GRAVITY, F.MAX_VY) > floor)
+        ahead = self._ahead(info, self.view_next_px)
+        if len(ahead) < 2 or ahead[0][0] > F.BIRD_LEFT + F.BIRD_W - 1:
+            return by_floor  # not inside a pipe, or the next one not yet in view
+        x1, gap_top, _ = (float(v) for v in ahead[0])
+        k = int(np.ceil((x1 + F.PIPE_W - F.BIRD_LEFT) / -F.PIPE_VX))  # steps until the bird clears this pipe
+        ceiling = gap_top + F.BIRD_H // 2 + self.top_margin_px
+        clear = [_stays_between(y, vy, flap, k, ceiling, floor) for flap in (0, 1)]
+        prefer = 0 if self._floor(float(ahead[1][2])) >= floor else 1  # next gap lower: leave falling
+        if clear[prefer]:
+            return prefer
+        if clear[1 - prefer]:
+            return 1 - prefer
+        return by_floor
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
-        y, vy = float(info["bird_y"]), float(info["bird_vy"])
-        y_next = y + min(vy + F.GRAVITY, F.MAX_VY)
-        flap = int(y_next > self.target_y(info))
+        flap = self.rule(info)
         if self.lookahead_steps > 0:
+            y, vy = int(info["bird_y"]), int(info["bird_vy"])
             plan = _Lookahead(info, self.lookahead_steps, self)
-            if not plan.survives(0, int(y) - F.BIRD_H // 2, int(vy), flap):
+            if not plan.survives(0, y - F.BIRD_H // 2, vy, flap):
                 other = 1 - flap
-                if plan.survives(0, int(y) - F.BIRD_H // 2, int(vy), other):
+                if plan.survives(0, y - F.BIRD_H // 2, vy, other):
                     flap = other
         return flap
+
+
+def _stays_between(y: float, vy: float, flap: int, k: int, ceiling: float, floor: float) -> bool:
+    """Does the bird centre stay in [ceiling, floor] for k steps after this action and no further flap?"""
+    for j in range(k):
+        vy = F.FLAP_VY if (flap and j == 0) else min(vy + F.GRAVITY, F.MAX_VY)
+        y += vy
+        if y < ceiling or y > floor:
+            return False
+    return True
 
 
 class _Lookahead:
@@ -112,11 +152,9 @@ class _Lookahead:
         return False
 
     def rule(self, k: int, top: int, vy: int) -> int:
-        moved = dict(self.info)
-        moved["bird_y"] = top + F.BIRD_H // 2
-        moved["pipes"] = np.array([(x + F.PIPE_VX * k, gt, gb) for x, gt, gb in self.pipes], np.float32)
-        y_next = top + F.BIRD_H // 2 + min(vy + F.GRAVITY, F.MAX_VY)
-        return int(y_next > self.expert.target_y(moved))
+        moved = {"bird_y": top + F.BIRD_H // 2, "bird_vy": vy,
+                 "pipes": np.array([(x + F.PIPE_VX * k, gt, gb) for x, gt, gb in self.pipes], np.float32)}
+        return self.expert.rule(moved)
 
     def survives(self, k: int, top: int, vy: int, action: int) -> bool:
         """Does taking `action` at lookahead step k from (top, vy) leave a way to live to the horizon?"""

@@ -71,9 +71,21 @@ def test_rule_follows_the_visible_gap():
     assert floor == 250 - 13 - ex.gap_margin_px
     assert ex.act(None, _info(floor - 5, 4, pipes)) == 0
     assert ex.act(None, _info(floor - 5, 5, pipes)) == 1
-    # inside a pipe, the floor moves toward the next gap (here a higher one) as far as this gap allows
-    inside = [(60, 200), (204, 90)]
-    assert ex.target_y(_info(0, 0, inside)) == 200 + ex.band_top_px
+
+
+def test_exit_timing_inside_a_pipe():
+    ex = FlapperExpert(lookahead_steps=0)
+    # inside a pipe at x=40 (9 steps to clear it), gap 120..219: floor 197, ceiling 134
+    lower, higher = [(40, 120), (184, 200)], [(40, 120), (184, 50)]
+    # next gap lower: the floor alone would wait (next step 189 <= 197), but a flap is needed before the
+    # exit anyway and one now keeps the bird inside until it clears the pipe, so it comes back down falling
+    assert ex.rule(_info(190, 3, [(200, 120)])) == 0  # (outside any pipe: the floor rule)
+    assert ex.rule(_info(185, 3, lower)) == 1
+    # ... and where not flapping stays clear until the exit, it leaves the pipe falling
+    assert ex.rule(_info(150, -2, lower)) == 0
+    # next gap higher: flap whenever the arc stays under this gap's top until the exit (leave high, rising)
+    assert ex.rule(_info(180, 0, higher)) == 1
+    assert ex.rule(_info(170, 0, higher)) == 0  # the arc would touch the ceiling: the floor decides
 
 
 def test_expert_is_stateless_and_deterministic():
