@@ -156,6 +156,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--speed-videos", type=int, default=2)
     ap.add_argument("--long-frames", type=int, default=108_000, help="0 skips the memory run")
+    ap.add_argument("--long-video", type=Path, default=None,
+                    help="reuse this long video (made if missing; kept), instead of a temporary one")
     ap.add_argument("--cpu", type=int, default=0, help="the core this process is pinned to")
     args = ap.parse_args()
     import vidimit  # noqa: F401
@@ -175,11 +177,11 @@ def main() -> int:
             speed(v, "flapper", args.repeats)
         speed(alt_video, alt_spec, args.repeats)
         if args.long_frames:
-            long = tmp / "long.mp4"
+            long = args.long_video or tmp / "long.mp4"
             t0 = time.perf_counter()
-            make_long(videos, args.long_frames, long)
-            print(f"long video: {args.long_frames} frames, {long.stat().st_size / 1e6:.0f} MB, made in "
-                  f"{time.perf_counter() - t0:.0f} s")
+            if not long.is_file():
+                make_long(videos, args.long_frames, long)
+            print(f"long video: {long} {long.stat().st_size / 1e6:.0f} MB, ready in {time.perf_counter() - t0:.0f} s")
             t0 = time.perf_counter()
             r = subprocess.run([sys.executable, "-m", "vidimit.cli", "detect", str(long), "--out",
                                 str(tmp / "long.npz"), "--quiet"], capture_output=True, text=True)

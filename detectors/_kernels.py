@@ -81,9 +81,11 @@ if njit is not None:
         n = rw + 2
         lum = np.empty((n, n), np.float32)
         for y in range(n):
+            yy = y0 - 1 + y
             for x in range(n):
-                p = frame[y0 - 1 + y, x0 - 1 + x]
-                lum[y, x] = _W_R * p[0] + _W_G * p[1] + _W_B * p[2]
+                xx = x0 - 1 + x
+                lum[y, x] = (np.float32(_W_R) * frame[yy, xx, 0] + np.float32(_W_G) * frame[yy, xx, 1]
+                             + np.float32(_W_B) * frame[yy, xx, 2])
         hor = np.empty((n, rw), np.float32)
         for y in range(n):
             for x in range(rw):

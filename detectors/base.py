@@ -17,17 +17,15 @@ the rotated surface); `vidimit.phi` picks the anchor whose motion is the most re
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 NAN = float("nan")
 
 
-@dataclass(frozen=True)
-class Detection:
-    """One frame's answer. Positions in frame pixels, continuous coordinates (pixel i covers [i, i+1)).
+class Detection(NamedTuple):
+    """One frame's answer. Positions in frame pixels, array-index coordinates (pixel i's centre is at i).
 
     x, y:       sprite centre (the rotation-invariant anchor when the game rotates about the centre); NaN if not found
     found:      whether the agent was found
@@ -35,6 +33,8 @@ class Detection:
     sprite:     index of the matched animation frame (-1 if unknown)
     score:      confidence in [0, 1]; 0 if not found
     x_tl, y_tl: top-left corner of the rotated sprite's bounding box (NaN if unknown / not found)
+
+    A NamedTuple, not a dataclass: it is made once per frame on the detector's hot path.
     """
 
     x: float = NAN
@@ -45,10 +45,6 @@ class Detection:
     score: float = 0.0
     x_tl: float = NAN
     y_tl: float = NAN
-
-    def __post_init__(self) -> None:
-        if self.found and not (math.isfinite(self.x) and math.isfinite(self.y)):
-            raise ValueError(f"Detection found=True needs finite x, y, got ({self.x}, {self.y})")
 
 
 NOT_FOUND = Detection()

@@ -154,6 +154,8 @@ class TemplateDetector:
         # across reset(): it describes the game's motion, not one video's positions (it changes speed only).
         self._jumps: dict[tuple[int, int, int], int] = {}
         self._runs: dict[int, int] = {}  # how long an animation frame lasted -> count
+        self._dwell_cache: int | None = None
+        self._sets_cache: dict[tuple[int, int], tuple[tuple[int, ...], ...]] = {}
         self._succ: dict[tuple[int, int], dict[int, int]] = {}  # (previous frame, frame) -> {next frame: count}
         self._all_sprites = tuple(range(len(self.sprites)))
         self._cache_batch: dict[tuple[int, tuple[int, ...]], tuple[np.ndarray, np.ndarray, np.ndarray, list]] = {}
@@ -432,11 +434,17 @@ class TemplateDetector:
             succ = self._succ.get((self._sprite_prev, self._sprite))
             if succ:
                 first = max(succ, key=succ.get)
-        rest = tuple(s for s in self._sprites_near(self._sprite) if s != first)
-        return ((first,), rest) if rest else ((first,),)
+        key = (first, self._sprite)
+        sets = self._sets_cache.get(key)
+        if sets is None:
+            rest = tuple(s for s in self._sprites_near(self._sprite) if s != first)
+            sets = self._sets_cache[key] = ((first,), rest) if rest else ((first,),)
+        return sets
 
     def _dwell(self) -> int:
-        return max(self._runs, key=self._runs.get) if self._runs else 1 << 30
+        if self._dwell_cache is None:
+            self._dwell_cache = max(self._runs, key=self._runs.get) if self._runs else 1 << 30
+        return self._dwell_cache
 
     def _fast(self, frame: np.ndarray) -> tuple[_Hit, float] | None:
         """Sparse-point matches of every sprite at the predicted angle and its two neighbours (the error's minimum
@@ -631,6 +639,7 @@ class TemplateDetector:
                 self._acc = (nvx - pvx, nvy - pvy)  # gravity, not a flap
             if hit.sprite != self._sprite:  # an animation frame ended: learn how long it lasted, what came next
                 self._runs[self._run] = self._runs.get(self._run, 0) + 1
+                self._dwell_cache = None
                 nxt = self._succ.setdefault((self._sprite_prev, self._sprite), {})
                 nxt[hit.sprite] = nxt.get(hit.sprite, 0) + 1
                 self._sprite_prev, self._run = self._sprite, 0
