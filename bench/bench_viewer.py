@@ -10,6 +10,7 @@ these are the viewer's absolute costs, to set against a learn run's wall time.
 
     .venv/bin/python bench/bench_viewer.py                 # ~1 min on 2 cores
     .venv/bin/python bench/bench_viewer.py --videos 20 --frames 1000 --explorer-steps 100000   # size bound
+    .venv/bin/python bench/bench_viewer.py --recordings recordings/flapper                    # the demo's size
 """
 
 from __future__ import annotations
@@ -110,6 +111,48 @@ def workload(viewer, frames, pos, acts, args) -> dict[str, tuple[float, float, f
     return c.rows
 
 
+def demo_size(recordings: str, announce: bool, explorer_steps: int = 30_000, frame_every: int = 50) -> None:
+    """The demo's .rrd, without the learning: every frame of the shipped videos with detection, prediction and
+    inferred action as learn logs them, explorer frames (1 per `frame_every` steps) and a reward per step.
+    `announce`: call video_start for every video first (one even video stride)."""
+    from vidimit.video import list_videos, open_video
+    from vidimit.viewer import make_viewer
+
+    paths = list_videos([recordings])
+    with tempfile.TemporaryDirectory() as d:
+        v = make_viewer("save", Path(d))
+        t0 = time.perf_counter()
+        lengths = []
+        if announce:
+            from vidimit.video import probe_dataset
+
+            for i, info in enumerate(probe_dataset(paths)):
+                v.video_start(i, info.n_frames, name=Path(info.path).name)
+        frame = None
+        for i, p in enumerate(paths):
+            n = 0
+            for n, f in enumerate(open_video(p), 1):
+                v.video_frame(i, n - 1, f)
+                frame = f
+            lengths.append(n)
+        for i, n in enumerate(lengths):
+            for t in range(n):
+                v.video_phi(i, t, (74.0, 200.0 + t % 50), "agent")
+                if t:
+                    v.predictor_next_phi(i, t, (74.0, 201.0 + t % 50), 1.0)
+                if t < n - 1:
+                    v.inference_action(i, t, t % 2, 0.5)
+        for s in range(explorer_steps):
+            v.reward_estimated(s, 0.3)
+            if s % frame_every == 0:
+                v.explorer_frame(s, frame)
+        v.close()
+        size = (Path(d) / "run.rrd").stat().st_size / 1e6
+    print(f"demo frames ({len(paths)} videos, {sum(lengths)} frames, video_start {'yes' if announce else 'no'}): "
+          f"{v.n_logged.get('video/frame', 0)} expert frames kept, {v.n_logged.get('explorer/frame', 0)} explorer "
+          f"frames, run.rrd {size:.1f} MB, {time.perf_counter() - t0:.0f} s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--videos", type=int, default=10)
@@ -118,7 +161,13 @@ def main() -> None:
     ap.add_argument("--explorer-steps", type=int, default=20000)
     ap.add_argument("--train-steps", type=int, default=2000, help="dynamics / policy training steps")
     ap.add_argument("--eval-episodes", type=int, default=5)
+    ap.add_argument("--recordings", default=None, metavar="DIR",
+                    help="instead: the .rrd size of the demo's frames from these videos (e.g. recordings/flapper)")
     args = ap.parse_args()
+    if args.recordings:
+        demo_size(args.recordings, announce=False)
+        demo_size(args.recordings, announce=True)
+        return
 
     from vidimit.viewer import NullViewer, make_viewer
 
