@@ -109,3 +109,14 @@ def test_dataset_must_share_size_and_fps(tmp_path):
     write_video(tmp_path / "d.mp4", n=3, size_wh=(64, 48), fps=15)
     with pytest.raises(InputError, match=r"d\.mp4: 64x48 at 15 fps"):
         probe_dataset(list_videos([tmp_path]))
+
+
+def test_truncated_webm_is_caught_and_a_whole_one_is_not(tmp_path):
+    p = tmp_path / "v.webm"
+    write_video(p, n=60)
+    assert sum(1 for _ in open_video(p)) == 60  # its estimated count does not call a whole file truncated
+    data = p.read_bytes()
+    (tmp_path / "cut.webm").write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="truncated video"):
+        for _ in open_video(tmp_path / "cut.webm"):
+            pass

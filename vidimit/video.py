@@ -89,9 +89,11 @@ class VideoWriter:
 
 # Suffixes taken as videos when a folder is given (a file named explicitly is tried whatever its suffix).
 VIDEO_SUFFIXES = (".mp4", ".avi", ".webm", ".mkv", ".mov", ".m4v", ".mpg", ".mpeg", ".ogv", ".wmv", ".flv")
-# A container may announce a frame count estimated from its duration (webm/mkv); allow this much slack
-# before calling a video truncated.
-_ANNOUNCE_SLACK = 1
+# Containers with an index (mp4, avi, mov) announce an exact frame count; Matroska/WebM announce one estimated from
+# the duration, which may be off by a frame or a few per cent. Slack before a video is called truncated:
+_ANNOUNCE_SLACK_FRAMES = 1
+_ESTIMATED_COUNT_SUFFIXES = (".webm", ".mkv", ".ogv", ".flv")
+_ESTIMATED_COUNT_SLACK = 0.02
 
 
 class VideoReader:
@@ -174,7 +176,10 @@ class VideoReader:
         announced = self.info.n_frames_announced
         info = VideoInfo(path=self.info.path, fps=self.info.fps, width=self.info.width, height=self.info.height,
                          n_frames=n_decoded, n_frames_announced=announced)
-        if announced > 0 and n_decoded < announced - _ANNOUNCE_SLACK:
+        slack = _ANNOUNCE_SLACK_FRAMES
+        if self.path.suffix.lower() in _ESTIMATED_COUNT_SUFFIXES:
+            slack = max(slack, round(_ESTIMATED_COUNT_SLACK * announced))
+        if announced > 0 and n_decoded < announced - slack:
             if not self.allow_partial:
                 raise InputError(f"{self.path}: truncated video: decoded {n_decoded} of {announced} announced "
                                  f"frames; pass --allow-partial to use the frames that decode")
