@@ -487,7 +487,15 @@ class RerunViewer(Viewer):
             web_port = free_port(9090)
             while web_port == grpc_port:  # the gRPC server binds only in set_sinks, so free_port may offer it
                 web_port = free_port()
-            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
+            try:
+                rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
+            except Exception as e:  # a viewer that cannot start must not cost the run
+                if not files:
+                    raise InputError(f"could not serve the web viewer ({e}) and there is no run folder to save "
+                                     "to instead") from None
+                _warn(f"could not serve the web viewer ({e}); saving to {self.rrd_path} instead")
+                self.mode = "save"
+                return files
             self.url = server.uri
             self.web_url = web_viewer_url(web_port, server.uri)
             where = f"; also saved to {self.rrd_path}" if self.rrd_path else ""
