@@ -87,9 +87,9 @@ class FlapperTheme:
     ground_stripe: Color = (157, 225, 89)
     ground_stripe_dark: Color = (115, 191, 46)
     ground_edge: Color = (84, 56, 71)
-    pipe: Color = (115, 191, 46)
-    pipe_light: Color = (157, 225, 89)
-    pipe_dark: Color = (85, 128, 34)
+    pipe: Color = (80, 150, 30)  # darker than the classic's green: in grayscale the classic pipe (151) is
+    pipe_light: Color = (110, 175, 50)  # nearly the sky's grey (159); this one is 115, so gaps stand out at 80x80
+    pipe_dark: Color = (55, 100, 20)
     outline: Color = (84, 56, 71)
     bird_body: Color = (250, 200, 40)
     bird_belly: Color = (250, 240, 170)

@@ -264,3 +264,16 @@ def test_human_mode_runs_headless():
     env.reset(seed=0)
     env.step(1)
     env.close()
+
+
+def test_default_pipes_and_bird_stand_out_from_the_sky_in_grayscale():
+    """The policy sees grey 80x80 frames: the classic's green pipe is nearly the sky's grey; ours must not be."""
+    import cv2
+
+    env = make()
+    frame, info = start(env, bird_y=250, pipes=[(150, 120)])
+    gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY).astype(int)
+    sky = gray[60, 250]
+    assert abs(gray[60, 150 + 20] - sky) >= 30  # upper pipe body
+    assert abs(gray[300, 150 + 20] - sky) >= 30  # lower pipe body
+    assert abs(gray[int(info["bird_y"]), int(info["bird_x"]) - 3] - sky) >= 25  # bird body
