@@ -329,6 +329,12 @@ def test_cli_flags_build_the_viewer(tmp_path):
     assert isinstance(make_viewer_from_args(p.parse_args(["--rerun", "off"]), tmp_path), NullViewer)
     with pytest.raises(InputError, match="only applies to --rerun connect"):
         make_viewer_from_args(p.parse_args(["--rerun-url", "9876"]), tmp_path)
+    port = _closed_port()
+    v = make_viewer_from_args(p.parse_args(["--rerun", f"connect=127.0.0.1:{port}"]), tmp_path)  # nothing there
+    assert v.mode == "save"
+    v.close()
+    with pytest.raises(SystemExit):
+        p.parse_args(["--rerun", "bogus"])
 
 
 def test_two_viewers_in_one_process_do_not_collide(tmp_path):

@@ -849,15 +849,26 @@ def make_viewer(mode: str = "off", run_dir: str | os.PathLike[str] | None = None
     return RerunViewer(mode, rd, url, name=name, config=config, recording_name=recording_name)
 
 
+def _rerun_mode(value: str) -> str:
+    """argparse type for --rerun: a mode, or `connect=URL` (the issue's `--rerun connect URL` in one word)."""
+    mode = value.strip().lower()
+    if mode.startswith("connect=") and len(mode) > len("connect="):
+        return value.strip()
+    if mode not in MODES:
+        raise argparse.ArgumentTypeError(f"invalid choice: {value!r} (choose from {', '.join(MODES)}, connect=URL)")
+    return mode
+
+
 def add_rerun_args(parser: argparse.ArgumentParser, default: str = "save") -> None:
     """Add `--rerun MODE`, `--rerun-url URL`, `--rerun-frame-every K` to a command's parser (learn, evaluate)."""
     g = parser.add_argument_group("viewer (rerun)")
-    g.add_argument("--rerun", choices=MODES, default=default, metavar="MODE",
+    g.add_argument("--rerun", type=_rerun_mode, default=default, metavar="MODE",
                    help=f"{' | '.join(MODES)} (default {default}): save writes RUN/run.rrd; spawn opens the native "
-                        "viewer, connect streams to --rerun-url, serve hosts a web viewer on localhost; "
-                        "the live modes also write the file. Without a display spawn falls back to save")
+                        "viewer, connect streams to --rerun-url (or write connect=URL), serve hosts a web viewer on "
+                        "localhost; the live modes also write the file. Without a display spawn, and with nothing "
+                        "listening connect, fall back to save")
     g.add_argument("--rerun-url", default=None, metavar="URL",
-                   help=f"viewer address for --rerun connect (default {DEFAULT_URL}; a port number also works)")
+                   help=f"viewer address for --rerun connect (default {DEFAULT_URL}; host:port or a port also work)")
     g.add_argument("--rerun-frame-every", type=int, default=None, metavar="K",
                    help=f"keep one explorer / eval frame per K steps (default {ViewerConfig.explorer_frame_every} "
                         f"and {ViewerConfig.eval_frame_every}); expert video frames are all kept while the image "
@@ -867,8 +878,12 @@ def add_rerun_args(parser: argparse.ArgumentParser, default: str = "save") -> No
 def make_viewer_from_args(args: argparse.Namespace, run_dir: str | os.PathLike[str] | None, *, name: str = "run",
                           recording_name: str | None = None) -> Viewer:
     """`make_viewer` from the flags `add_rerun_args` added."""
-    mode = getattr(args, "rerun", "off")
+    mode = getattr(args, "rerun", "off") or "off"
     url = getattr(args, "rerun_url", None)
+    if mode.lower().startswith("connect="):
+        if url:
+            raise InputError(f"--rerun {mode} and --rerun-url {url}: give the viewer address once")
+        mode, url = "connect", mode.split("=", 1)[1]
     if url and mode != "connect":
         raise InputError(f"--rerun-url only applies to --rerun connect (got --rerun {mode})")
     every = getattr(args, "rerun_frame_every", None)
