@@ -561,12 +561,21 @@ class TemplateDetector:
             if len(picked) >= n_cands:
                 break
         best: tuple[_Hit, float] | None = None
-        for _, s, ai, cx, cy in picked:
+        n_ai = len(self.angles_deg)
+        if self.cfg.fast:  # the compiled sparse match covers 3 angles x every sprite per call: scan the stride
+            for _, _s, ai, cx, cy in picked:
+                for a0 in range(max(1, ai - self._coarse + 1), min(n_ai - 1, ai + self._coarse), 3):
+                    f = self._fast_try(frame, cx, cy, a0, all_at_once=True)
+                    if f is not None and (best is None or f[0].nrms < best[0].nrms):
+                        best = f
+            if best is not None:
+                return best  # confident (its strict threshold): the other candidates are elsewhere
+        for _, s, ai, cx, cy in picked:  # not confident (another renderer, the frame's edge): masked matching
             h0 = self._match(gray, 0, 0, s, ai, cx, cy, 3)
             if h0 is None:
                 continue
             r = self._refine(gray, h0)
-            if r is not None and (best is None or r[0].rms < best[0].rms):
+            if r is not None and (best is None or r[0].nrms < best[0].nrms):
                 best = r
         return best
 
