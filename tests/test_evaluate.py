@@ -75,25 +75,6 @@ class HashPolicy(TrainedPolicy):
         return int(zlib.crc32(stack_u8.tobytes()) % 10 == 0)
 
 
-def test_seed_repeats_and_episode_order_does_not_matter() -> None:
-    pol = HashPolicy(CnnPolicy(2, SMALL.channels, SMALL.hidden), None, SMALL)
-    a = evaluate(pol, FLAPPER, {}, episodes=4, seed=100, max_steps=None, progress=False)
-    b = evaluate(pol, FLAPPER, {}, episodes=4, seed=100, max_steps=None, progress=False)
-    np.testing.assert_array_equal(a.returns, b.returns)
-    # episode i uses seed + i in a fresh env, whatever ran before it
-    c = evaluate(pol, FLAPPER, {}, episodes=1, seed=102, max_steps=None, progress=False)
-    assert c.lengths[0] == a.lengths[2] and c.returns[0] == a.returns[2]
-    assert len(set(a.returns.tolist())) > 1  # the episodes differ, so the comparison above means something
-    assert 0 < a.action_rates[1] < 1
-
-
-def test_max_steps_caps_an_episode_and_counts_as_truncated() -> None:
-    res = evaluate(constant_policy(0), FLAPPER, {}, episodes=2, seed=0, max_steps=5, progress=False)
-    np.testing.assert_array_equal(res.lengths, [5, 5])
-    assert res.truncated.all()
-    np.testing.assert_allclose(res.returns, [0.5, 0.5])
-
-
 class RecordingViewer:
     """Collects what evaluate sends to a viewer (the calls of vidimit.viewer's eval_* methods)."""
 
@@ -111,6 +92,35 @@ class RecordingViewer:
 
     def eval_return(self, episode: int, ret: float) -> None:
         self.returns.append((episode, ret))
+
+
+def test_seed_repeats_and_episode_order_does_not_matter() -> None:
+    pol = HashPolicy(CnnPolicy(2, SMALL.channels, SMALL.hidden), None, SMALL)
+
+    def play(episodes: int, seed: int) -> tuple[list[list[int]], np.ndarray]:
+        viewer = RecordingViewer()
+        res = evaluate(pol, FLAPPER, {}, episodes=episodes, seed=seed, max_steps=None, viewer=viewer,
+                       progress=False)
+        per_episode = [[a for e, _, a in viewer.actions if e == i] for i in range(episodes)]
+        return per_episode, res.returns
+
+    acts_a, ret_a = play(4, 100)
+    acts_b, ret_b = play(4, 100)
+    assert acts_a == acts_b
+    np.testing.assert_array_equal(ret_a, ret_b)
+    # episode i uses seed + i in a fresh env, whatever ran before it
+    acts_c, ret_c = play(1, 102)
+    assert acts_c[0] == acts_a[2] and ret_c[0] == ret_a[2]
+    # the episodes differ (the policy reacts to what it sees), so the comparisons above mean something
+    assert len({tuple(x) for x in acts_a}) == 4
+    assert any(1 in x for x in acts_a)
+
+
+def test_max_steps_caps_an_episode_and_counts_as_truncated() -> None:
+    res = evaluate(constant_policy(0), FLAPPER, {}, episodes=2, seed=0, max_steps=5, progress=False)
+    np.testing.assert_array_equal(res.lengths, [5, 5])
+    assert res.truncated.all()
+    np.testing.assert_allclose(res.returns, [0.5, 0.5])
 
 
 def test_viewer_and_video(tmp_path: Path) -> None:
@@ -223,3 +233,10 @@ def test_cli_compare_side_by_side(tmp_path: Path, capsys: pytest.CaptureFixture[
     table = capsys.readouterr().out
     assert "method" in table and "always0.pt" in table
     assert main(["compare"]) == 2
+
+
+def test_cli_rerun_save_writes_eval_recording(run_dir: Path) -> None:
+    pytest.importorskip("vidimit.viewer")
+    assert main(["evaluate", str(run_dir), "--episodes", "1", "--max-steps", "20", "--rerun", "save", "--quiet"]) == 0
+    rrd = run_dir / "eval" / "run.rrd"
+    assert rrd.is_file() and rrd.stat().st_size > 0

@@ -208,6 +208,16 @@ class PolicyActor:
         return int(self.policy.act(stack_u8))
 
 
+def env_from_meta(meta: Mapping[str, Any], env_id: str | None, env_kwargs: Mapping[str, Any] | None
+                  ) -> tuple[str, dict[str, Any]]:
+    """The env to play in: the one given, else the checkpoint's (with its kwargs), else the flapper."""
+    if env_id is None:
+        env_id = meta.get("env_id") or DEFAULT_ENV_ID
+        if env_kwargs is None:
+            env_kwargs = meta.get("env_kwargs") or {}
+    return env_id, dict(env_kwargs or {})
+
+
 def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None,
              episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
              viewer: Any = None, progress: bool = True) -> EvalResult:
@@ -218,10 +228,7 @@ def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping
     `video_path` writes every episode's rendered frames, one after another, to one video file.
     """
     policy, meta = resolve_policy(policy_or_path)
-    if env_id is None:
-        env_id = meta.get("env_id") or DEFAULT_ENV_ID
-        if env_kwargs is None:
-            env_kwargs = meta.get("env_kwargs") or {}
+    env_id, env_kwargs = env_from_meta(meta, env_id, env_kwargs)
     return rollouts(PolicyActor(policy), int(policy.n_actions), env_id, env_kwargs, episodes=episodes, seed=seed,
                     max_steps=max_steps, video_path=video_path, viewer=viewer, progress=progress)
 

@@ -47,6 +47,7 @@ class PolicyConfig:
     channels: tuple[int, int, int] = (16, 32, 32)  # Nature-DQN shape (8x8/4, 4x4/2, 3x3/1), narrower
     hidden: int = 256  # fully connected layer after the convolutions
     dropout: float = 0.0  # before the output layer
+    pixel_mean: bool = True  # standardise by the training frames' mean IMAGE (else their mean value)
     epochs: int = 10  # passes over the training samples
     batch_size: int = 64
     lr: float = 1e-3  # Adam
@@ -107,13 +108,17 @@ class CnnPolicy(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(n_flat, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, self.n_actions)
         )
-        self.register_buffer("in_mean", torch.tensor(0.5))  # of x / 255 over the training frames
+        # of x / 255 over the training frames: the mean image [80, 80] (or its scalar mean) and the std
+        self.register_buffer("in_mean", torch.full((FRAME_SIZE, FRAME_SIZE), 0.5))
         self.register_buffer("in_std", torch.tensor(0.25))
 
-    def set_input_stats(self, frames_u8: np.ndarray) -> None:
+    def set_input_stats(self, frames_u8: np.ndarray, per_pixel: bool = True) -> None:
+        """Per pixel, the mean image removes the static backdrop (sky, clouds, skyline): what is left is
+        what moves (the bird, the pipes), with the same contrast whatever is behind it."""
         x = np.asarray(frames_u8, np.float64) / 255.0
-        self.in_mean.fill_(float(x.mean()))
-        self.in_std.fill_(max(float(x.std()), 1e-3))
+        mean = x.mean(axis=0) if per_pixel else np.full(x.shape[1:], x.mean())
+        self.in_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
+        self.in_std.fill_(max(float((x - mean).std()), 1e-3))
 
     def forward(self, stacks: torch.Tensor) -> torch.Tensor:
         """uint8 stacks, or float stacks already divided by 255 (augmented batches)."""
@@ -277,7 +282,7 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout)
-    model.set_input_stats(samples.frames[::7])  # a subsample is plenty for two numbers
+    model.set_input_stats(samples.frames[::3], per_pixel=cfg.pixel_mean)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
     loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights), label_smoothing=cfg.label_smoothing)
@@ -440,7 +445,10 @@ def load_policy(path: str | Path) -> tuple[TrainedPolicy, dict[str, Any]]:
         cfg = _config_from_dict(ckpt["config"])
         n_actions = int(ckpt["n_actions"])
         model = CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout)
-        model.load_state_dict(ckpt["state_dict"])
+        sd = dict(ckpt["state_dict"])
+        if "in_mean" in sd and sd["in_mean"].ndim == 0:  # checkpoints from before the per-pixel mean
+            sd["in_mean"] = sd["in_mean"].expand(FRAME_SIZE, FRAME_SIZE).clone()
+        model.load_state_dict(sd)
         bias = np.asarray(ckpt["bias"], np.float32)
         if bias.shape != (n_actions,):
             raise ValueError(f"bias shape {bias.shape}")

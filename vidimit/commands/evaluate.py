@@ -35,13 +35,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vidimit.errors import InputError
-    from vidimit.evaluate import evaluate, format_result
+    from vidimit.evaluate import env_from_meta, evaluate, format_result, resolve_policy
     from vidimit.runs import parse_kv
 
     env_kwargs = dict(parse_kv(args.env_kwargs)) if args.env_kwargs is not None else None
     src = Path(args.policy)
     if not src.exists():
         raise InputError(f"{src}: no such run folder or policy checkpoint")
+    policy, meta = resolve_policy(src)  # a bad checkpoint fails here, before a viewer writes anything
+    env_id, env_kwargs = env_from_meta(meta, args.env, env_kwargs)
     viewer = None
     if args.rerun != "off":
         try:
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         run_dir = (src if src.is_dir() else src.parent) / "eval"
         viewer = make_viewer(args.rerun, run_dir=run_dir)
     try:
-        res = evaluate(src, env_id=args.env, env_kwargs=env_kwargs, episodes=args.episodes, seed=args.seed,
+        res = evaluate(policy, env_id=env_id, env_kwargs=env_kwargs, episodes=args.episodes, seed=args.seed,
                        max_steps=args.max_steps, video_path=args.video, viewer=viewer, progress=not args.quiet)
     finally:
         if viewer is not None:
