@@ -415,6 +415,8 @@ class TemplateDetector:
                                                             lo, hi)
             if nrms <= self.cfg.fast_nrms:
                 break
+            if nrms > 4 * self.cfg.fast_nrms:  # nowhere near: another animation frame would not fit either
+                return None
         else:
             return None
         if edge:
@@ -455,16 +457,20 @@ class TemplateDetector:
         ax, ay = self._acc  # constant acceleration (gravity) between jumps
         n_ai = len(self.angles_deg)
         ai_pred = max(0, min(n_ai - 1, self._ai + self._dai))
-        res = self._fast_try(frame, lx + vx + ax, ly + vy + ay, ai_pred)
-        if res is None and self._dai != 0:  # the turn stopped (a clipped angle)
-            res = self._fast_try(frame, lx + vx, ly + vy, self._ai, all_at_once=True)
-        if res is None:
-            for (jai, jvx, jvy), _ in sorted(self._jumps.items(), key=lambda kv: -kv[1])[:3]:
-                res = self._fast_try(frame, lx + jvx, ly + jvy, jai, all_at_once=True)
-                if res is not None:
-                    break
-        if res is not None and res[0].ai != ai_pred and 0 < res[0].ai < n_ai - 1:
-            # not bracketed by the window: look one window further along (costs one more gather)
+        tries = [(lx + vx + ax, ly + vy + ay, ai_pred, False)]
+        if self._dai != 0:  # the turn stopped (a clipped angle)
+            tries.append((lx + vx, ly + vy, self._ai, True))
+        res, centre = None, ai_pred
+        for i, (px, py, a0, every) in enumerate(tries):
+            res = self._fast_try(frame, px, py, a0, all_at_once=every)
+            if res is not None:
+                centre = a0
+                break
+            if i == len(tries) - 1 and len(tries) < 8:  # then the poses the agent jumped to before, most common first
+                for (jai, jvx, jvy), _ in sorted(self._jumps.items(), key=lambda kv: -kv[1])[:3]:
+                    tries.append((lx + jvx, ly + jvy, jai, True))
+        if res is not None and res[0].ai != centre and 0 < res[0].ai < n_ai - 1:
+            # the best angle is the window's edge, so not bracketed: look one window further along
             more = self._fast_try(frame, *self._centre(res[0]), res[0].ai)
             if more is not None and more[0].rms < res[0].rms:
                 res = more
