@@ -238,5 +238,5 @@ def test_cli_compare_side_by_side(tmp_path: Path, capsys: pytest.CaptureFixture[
 def test_cli_rerun_save_writes_eval_recording(run_dir: Path) -> None:
     pytest.importorskip("vidimit.viewer")
     assert main(["evaluate", str(run_dir), "--episodes", "1", "--max-steps", "20", "--rerun", "save", "--quiet"]) == 0
-    rrd = run_dir / "eval" / "run.rrd"
+    rrd = run_dir / "eval.rrd"  # beside learn's run.rrd, never over it
     assert rrd.is_file() and rrd.stat().st_size > 0

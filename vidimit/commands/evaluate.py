@@ -27,8 +27,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="cap on steps per episode (default: the env's own limit, else 1000)")
     p.add_argument("--json", action="store_true", help="print only one JSON object on stdout (progress on stderr)")
     p.add_argument("--video", default=None, metavar="OUT.mp4", help="write the policy's play to this video")
-    p.add_argument("--rerun", default="off", metavar="MODE",
-                   help="log the play to rerun: off (default) | save | spawn | connect | serve")
+    try:
+        from vidimit.viewer import add_rerun_args
+    except ImportError:  # a vidimit without the viewer module
+        p.add_argument("--rerun", default="off", metavar="MODE", help="log the play to rerun (needs vidimit.viewer)")
+    else:
+        add_rerun_args(p, default="off")  # save -> RUN/eval.rrd (learn's RUN/run.rrd is left alone)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -45,13 +49,12 @@ def run(args: argparse.Namespace) -> int:
     policy, meta = resolve_policy(src)  # a bad checkpoint fails here, before a viewer writes anything
     env_id, env_kwargs = env_from_meta(meta, args.env, env_kwargs)
     viewer = None
-    if args.rerun != "off":
+    if (args.rerun or "off") != "off":
         try:
-            from vidimit.viewer import make_viewer
+            from vidimit.viewer import make_viewer_from_args
         except ImportError:
             raise InputError("--rerun needs vidimit.viewer, which this install lacks; use --rerun off") from None
-        run_dir = (src if src.is_dir() else src.parent) / "eval"
-        viewer = make_viewer(args.rerun, run_dir=run_dir)
+        viewer = make_viewer_from_args(args, src if src.is_dir() else src.parent, name="eval")
     try:
         res = evaluate(policy, env_id=env_id, env_kwargs=env_kwargs, episodes=args.episodes, seed=args.seed,
                        max_steps=args.max_steps, video_path=args.video, viewer=viewer, progress=not args.quiet)
