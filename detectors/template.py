@@ -144,7 +144,12 @@ class TemplateDetector:
         diag = max(math.hypot(s.shape[0], s.shape[1]) for s in self.sprites)
         self._half_ext = math.ceil(diag / 2) + 2  # half-size of any rotated template, with margin
         r = self.cfg.fast_radius_px
-        self._fast_e = self._half_ext + r + 1  # the fast path's window: a square of side _fast_rw around the pose
+        # the fast path's window: a square of side _fast_rw around the pose, just large enough for every rotated
+        # canvas (its parity-padded pygame size) shifted by +-r
+        big = max(max(bw + (bw - s.shape[1]) % 2, bh + (bh - s.shape[0]) % 2)
+                  for s in self.sprites for bw, bh in (pygame_rotated_size(s.shape[1], s.shape[0], a)
+                                                       for a in self.angles_deg))
+        self._fast_e = big - (big - 1) // 2 + r
         self._fast_rw = 2 * self._fast_e + 1
         gy, gx = np.mgrid[-r:r + 1, -r:r + 1]
         self._fast_grid = (gy * self._fast_rw + gx).ravel().astype(np.int64)
