@@ -114,10 +114,7 @@ if njit is not None:
         ssd = _sparse_ssd_compiled(frame, x0, y0, rw, rows, vals, grid)
         return _select_compiled(ssd, stds, rows.shape[1], n_side, lo, hi)
 
-    def fast_eval(frame: np.ndarray, x0: int, y0: int, rw: int, rows: np.ndarray, vals: np.ndarray,
-                  grid: np.ndarray, stds: np.ndarray, n_side: int, lo: np.ndarray, hi: np.ndarray) -> tuple:
-        """sparse_ssd then select, in one compiled call."""
-        return _fast_eval_compiled(frame, x0, y0, rw, rows, vals, grid, stds, n_side, lo, hi)
+    fast_eval = _fast_eval_compiled  # sparse_ssd then select, in one compiled call (no Python frame around it)
 
     COMPILED = True
 else:  # pragma: no cover
