@@ -168,3 +168,20 @@ def test_load_bad_checkpoints(tmp_path) -> None:
     torch.save(ckpt, wrong)
     with pytest.raises(InputError, match="incompatible"):
         load_policy(wrong)
+
+
+def test_ensemble_averages_members_and_round_trips(tmp_path) -> None:
+    frames, actions = _square_task(n_videos=2, T=60)
+    cfg = PolicyConfig(**{**TINY.__dict__, "epochs": 1, "ensemble": 2})
+    pol = train_policy(frames, actions, None, 2, cfg, seed=3)
+    single = train_policy(frames, actions, None, 2, PolicyConfig(**{**cfg.__dict__, "ensemble": 1}), seed=3)
+    x = stack_frames(frames[0])[:60]
+    # member 0 is the single net of the same seed; the ensemble's raw logits are the members' mean
+    members = pol.model.members
+    np.testing.assert_allclose(members[0](torch.from_numpy(x)).detach().numpy(),
+                               single.model(torch.from_numpy(x)).detach().numpy(), rtol=1e-5, atol=1e-6)
+    mean = torch.stack([m(torch.from_numpy(x)) for m in members]).mean(0).detach().numpy()
+    np.testing.assert_allclose(pol.logits(x), mean + pol.bias, rtol=1e-5, atol=1e-5)
+    save_policy(tmp_path / "ens.pt", pol, {})
+    loaded, _ = load_policy(tmp_path / "ens.pt")
+    np.testing.assert_allclose(loaded.logits(x), pol.logits(x), rtol=1e-6)

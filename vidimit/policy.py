@@ -63,6 +63,7 @@ class PolicyConfig:
     early_stop: bool = True  # keep the model at the best held-out evaluation (else the last one)
     ema: float = 0.0  # Polyak averaging of the weights per step (e.g. 0.995); the average is what is kept; 0 = off
     cosine: bool = False  # cosine decay of the learning rate to 0 over the run
+    ensemble: int = 1  # train this many nets (seeds seed, seed+1, ...) and average their logits
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
 
@@ -126,10 +127,28 @@ class CnnPolicy(nn.Module):
         return self.head(self.features((x - self.in_mean) / self.in_std))
 
 
+class CnnEnsemble(nn.Module):
+    """Several `CnnPolicy` nets whose logits are averaged: the same interface as one net."""
+
+    def __init__(self, members: Sequence[CnnPolicy]):
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self.n_actions = members[0].n_actions
+
+    def forward(self, stacks: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
+
+
+def build_model(n_actions: int, cfg: PolicyConfig) -> nn.Module:
+    """The (untrained) network `cfg` describes: one CnnPolicy, or a CnnEnsemble of cfg.ensemble of them."""
+    nets = [CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout) for _ in range(max(1, int(cfg.ensemble)))]
+    return nets[0] if len(nets) == 1 else CnnEnsemble(nets)
+
+
 class TrainedPolicy:
     """A trained `CnnPolicy` plus its calibrated logit bias: what evaluation and the CLI use."""
 
-    def __init__(self, model: CnnPolicy, bias: np.ndarray | None = None, cfg: PolicyConfig | None = None,
+    def __init__(self, model: nn.Module, bias: np.ndarray | None = None, cfg: PolicyConfig | None = None,
                  stats: TrainStats | None = None):
         self.model = model.eval()
         self.n_actions = model.n_actions
@@ -269,7 +288,7 @@ def _augment(x: np.ndarray, cfg: PolicyConfig, rng: np.random.Generator) -> torc
 
 
 @torch.no_grad()
-def _predict_logits(model: CnnPolicy, samples: _Samples, sel: np.ndarray, batch: int = 512) -> np.ndarray:
+def _predict_logits(model: nn.Module, samples: _Samples, sel: np.ndarray, batch: int = 512) -> np.ndarray:
     model.eval()
     out = [model(torch.from_numpy(samples.stacks(sel[i:i + batch]))).numpy() for i in range(0, len(sel), batch)]
     return np.concatenate(out) if out else np.zeros((0, model.n_actions), np.float32)
@@ -369,8 +388,19 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
         train_sel = np.nonzero(~is_val)[0]
         val_sel = np.nonzero(is_val)[0]
         weights = class_weights(samples.labels[train_sel], n_actions, cfg.class_balance)
-        model, best_step, best_acc, steps = _fit(samples, train_sel, val_sel, n_actions, cfg, seed, weights, log)
-        if cfg.refit_all and len(val_sel):
+        members, accs = [], []
+        steps = 0
+        for k in range(max(1, int(cfg.ensemble))):
+            member, best_step, best_acc, n = _fit(samples, train_sel, val_sel, n_actions, cfg, seed + k, weights,
+                                                  log if k == 0 else None)
+            members.append(member)
+            accs.append(best_acc)
+            steps += n
+        model: nn.Module = members[0] if len(members) == 1 else CnnEnsemble(members)
+        if len(members) > 1 and len(val_sel):
+            best_acc = balanced_accuracy(_predict_logits(model, samples, val_sel).argmax(axis=1),
+                                         samples.labels[val_sel], n_actions)
+        if cfg.refit_all and len(val_sel) and len(members) == 1:  # (a single net only)
             all_sel = np.arange(len(samples.labels))
             weights = class_weights(samples.labels, n_actions, cfg.class_balance)
             n_steps = max(1, round(best_step * len(all_sel) / max(1, len(train_sel))))
@@ -444,10 +474,10 @@ def load_policy(path: str | Path) -> tuple[TrainedPolicy, dict[str, Any]]:
     try:
         cfg = _config_from_dict(ckpt["config"])
         n_actions = int(ckpt["n_actions"])
-        model = CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+        model = build_model(n_actions, cfg)
         sd = dict(ckpt["state_dict"])
-        if "in_mean" in sd and sd["in_mean"].ndim == 0:  # checkpoints from before the per-pixel mean
-            sd["in_mean"] = sd["in_mean"].expand(FRAME_SIZE, FRAME_SIZE).clone()
+        for k in [k for k in sd if k.endswith("in_mean") and sd[k].ndim == 0]:  # from before the per-pixel mean
+            sd[k] = sd[k].expand(FRAME_SIZE, FRAME_SIZE).clone()
         model.load_state_dict(sd)
         bias = np.asarray(ckpt["bias"], np.float32)
         if bias.shape != (n_actions,):
