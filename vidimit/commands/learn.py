@@ -171,6 +171,11 @@ def run(args: argparse.Namespace) -> int:
     viewer = make_viewer_from_args(args, run_dir, name=viewer_name)
     try:
         learn(videos, cfg, run_dir, resume=bool(args.resume), viewer=viewer, progress=not args.quiet)
+    except KeyboardInterrupt:
+        import sys
+
+        sys.stderr.write(f"\nvidimit learn: go on with `vidimit learn --resume {run_dir}`\n")
+        raise
     except InputError:
         viewer.close()
         if not args.resume and not (run_dir / "state.json").exists():
