@@ -550,7 +550,7 @@ def test_inspect_without_a_usable_display_serves_the_web_viewer(run_dir, display
 @pytest.fixture(scope="module")
 def learned(tmp_path_factory) -> tuple[Path, dict]:
     """Two short expert videos recorded with the project's own env and expert, `learn --preset tiny --rerun save`
-    on them, then `evaluate --rerun save` of the run (which writes RUN/eval/run.rrd)."""
+    on them, then `evaluate --rerun save` of the run (which writes RUN/eval.rrd)."""
     d = tmp_path_factory.mktemp("e2e")
     rec, run = d / "rec", d / "run"
     r = _vidimit("record", "--env", "vidimit/Flapper-v0", "--episodes", "2", "--seed", "3", "--max-steps", "60",
@@ -571,7 +571,7 @@ def test_a_tiny_learn_and_evaluate_record_every_entity_with_the_rows_of_the_run(
 
     run, ev = learned
     files = recordings_of(str(run))
-    assert [f.relative_to(run).as_posix() for f in files] == ["run.rrd", "eval/run.rrd"]
+    assert [f.relative_to(run).as_posix() for f in files] == ["run.rrd", "eval.rrd"]
     learn_s, eval_s = (read_rrd_summary(f) for f in files)
     # every entity of the issue (true_action / agreement need `learn --truth`, which learn does not offer)
     logged = set(learn_s.entities) | set(eval_s.entities)
