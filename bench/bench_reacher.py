@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="250 episodes per learner (minutes)")
     ap.add_argument("--episodes", type=int, default=None, help="explorer episodes per learner (default 2000)")
+    ap.add_argument("--vidimit-episodes", type=int, default=None,
+                    help="explorer episodes for DDPG + vidimit (default: as many as DDPG; it only needs 1/4)")
     ap.add_argument("--demos", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_reacher"), help="work folder (replaced)")
@@ -71,11 +73,13 @@ def main(argv: list[str] | None = None) -> int:
 
     base = {"policy_hidden": (128, 64), "dynamics_hidden": 128, "reward": "true", "switching_frequency": sw,
             "cycles": episodes // sw, "ddpg_noise": 0.1, "ddpg_gamma": 0.99, "ddpg_learning_starts": 500,
-            "dynamics_first_steps": 2000, "dynamics_steps": 300, "mb_steps": 200, "mb_min_transitions": 2500,
+            "dynamics_first_steps": 2000, "dynamics_steps": 300, "mb_steps": 500, "mb_min_transitions": 2500,
             "eval_episodes": 5, "final_eval_episodes": 20}
     results, times = {}, {}
+    vid_episodes = args.vidimit_episodes or episodes
     for name, mb in (("ddpg", False), ("vidimit", True)):
-        cfg = C.preset("default", **base, mb_updates=mb)
+        n_cycles = (episodes if not mb else vid_episodes) // sw
+        cfg = C.preset("default", **{**base, "cycles": n_cycles}, mb_updates=mb)
         t0 = time.time()
         s = C.learn_from_demos([work / "reacher.npz"], work / name, cfg, seed=args.seed)
         times[name] = time.time() - t0
@@ -90,9 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     reach = episodes_to_reach(vid_curve, ddpg_final)
     ddpg_reach = episodes_to_reach(ddpg_curve, ddpg_final)
     ratio = None if reach is None else reach / episodes
-    print(f"\nReacher-v5, true reward, {episodes} explorer episodes each, eval every {sw} episodes (5 test episodes)")
+    print(f"\nReacher-v5, true reward, {episodes} DDPG / {vid_episodes} vidimit explorer episodes, eval every {sw} "
+          "episodes (5 test episodes)")
     print(f"{'':8s} {'final (last 10%)':>17s} {'episodes to DDPG final':>23s}")
-    vid_final = float(np.mean([r for _, r in vid_curve[-tail:]]))
+    vid_final = float(np.mean([r for _, r in vid_curve[-max(1, len(vid_curve) // 10):]]))
     print(f"{'expert':8s} {expert['mean_return']:17.2f} {'-':>23s}")
     print(f"{'ddpg':8s} {ddpg_final:17.2f} {ddpg_reach!s:>23s}")
     print(f"{'vidimit':8s} {vid_final:17.2f} {reach!s:>23s}")
@@ -120,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
 
     out = {
         "ddpg_final_return": ddpg_final, "ddpg_episodes": episodes, "vidimit_episodes_to_ddpg_final": reach,
+        "vidimit_episodes": vid_episodes, "ddpg_episodes_to_own_final": ddpg_reach,
         "vidimit_fraction_of_ddpg_episodes": ratio, "vidimit_final_return": vid_final,
         "expert_return": expert["mean_return"], "ddpg_curve": ddpg_curve, "vidimit_curve": vid_curve,
         "demos": args.demos, "demo_steps": 100, "quick": args.quick, "seed": args.seed,

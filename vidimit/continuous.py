@@ -41,7 +41,8 @@ class ContinuousConfig:
     """Algorithm 1 for continuous actions. Defaults: the paper's obstacle-avoider settings (3.2).
 
     policy_hidden: MLP widths, shared by the model-based policy and the DDPG actor (and the critic).
-    dynamics_hidden: units of f's one hidden layer (paper: 8). dynamics_steps: Adam steps per fit (warm start).
+    dynamics_hidden: units of f's one hidden layer (paper: 8). dynamics_steps: Adam steps per refit (warm start);
+    dynamics_first_steps: the first fit; dynamics_final_steps: the last fit on the whole buffer (the saved f).
     cycles: Algorithm 1 iterations k; switching_frequency: explorer episodes per cycle (paper: 5).
     mb_steps/mb_batch/mb_lr: eq. 4 updates per cycle (one-shot: `oneshot_steps` at `oneshot_lr`, cosine-annealed).
     reward: "estimated" (eq. 1 from the predictor) or "true" (the env's reward, reacher experiment 3.1).
@@ -63,6 +64,7 @@ class ContinuousConfig:
     dynamics_hidden: int = 8
     dynamics_steps: int = 600
     dynamics_first_steps: int = 2000
+    dynamics_final_steps: int = 4000
     cycles: int = 40
     switching_frequency: int = 5
     mb_steps: int = 200
@@ -101,10 +103,12 @@ class ContinuousConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     # a few minutes on 2 cores
-    "quick": {"cycles": 10, "dynamics_first_steps": 1000, "dynamics_steps": 300, "mb_steps": 150,
+    "quick": {"cycles": 10, "dynamics_first_steps": 1000, "dynamics_steps": 300, "dynamics_final_steps": 2000,
+              "mb_steps": 150,
               "oneshot_steps": 6000, "predictor_steps": 200, "final_eval_episodes": 20},
     # seconds: tests
     "tiny": {"cycles": 2, "switching_frequency": 2, "dynamics_first_steps": 200, "dynamics_steps": 50,
+             "dynamics_final_steps": 100,
              "mb_steps": 30, "oneshot_steps": 150, "predictor_steps": 20, "eval_episodes": 1,
              "final_eval_episodes": 3, "ddpg_learning_starts": 20, "max_episode_steps": 60},
 }
@@ -591,8 +595,11 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
         log("eval/return", n_eps, ev["mean_return"])
         if viewer is not None:
             viewer.scalar("eval/return", n_eps, ev["mean_return"])
-    if dyn is None and len(buffer) >= 2:  # DDPG alone still leaves an f of what it explored (for transfer)
-        dyn = train_dynamics(buffer.as_transitions(), dcfg, seed, names=demos.phi_names, log=log)
+    if len(buffer) >= 2:
+        # the f this run leaves behind (for one-shot transfer) gets one last, full-length fit on the whole buffer;
+        # DDPG alone (mb_updates False) still leaves an f of what it explored
+        dyn = train_dynamics(buffer.as_transitions(), replace(dcfg, steps=cfg.dynamics_final_steps), seed, model=dyn,
+                             names=demos.phi_names, sample_p=buffer.probabilities(), log=log, step0=10**7)
     out.update(dynamics=dyn, explorer_episodes=len(wrapped.episode_returns), replay_size=len(buffer), ddpg=ddpg,
                buffer=buffer, explore_episode_steps=explore_steps)
     if dyn is not None:
