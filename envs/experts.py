@@ -52,12 +52,14 @@ class FlapperExpert:
 
     The override (`lookahead_steps` > 0): if the rule's action leaves no way to survive the next
     `lookahead_steps` steps (a depth-first search over the env's physics and the pipes on screen)
-    and the other action does, take the other one. Over seeds 0-99 the rule alone survives 92 of 100
-    episodes and the override changes 25 of 100,000 actions (BENCHMARKS.md): what a cloner sees is the rule.
+    and the other action does, take the other one. Over seeds 0-99 the rule alone survives 74 of 100
+    episodes and the override changes 117 of 100,000 actions (BENCHMARKS.md): what a cloner sees is the rule.
+    `top_margin_px` trades the two: at 2 px the rule alone survives 92 / 100, but a cloned policy that flaps
+    one step early inside a pipe hits its top; 6 px cloned measurably better (BENCHMARKS.md).
     """
 
     gap_margin_px: float = 10.0
-    top_margin_px: float = 2.0
+    top_margin_px: float = 6.0
     idle_target_px: float = 230.0
     view_x_px: float = 230.0
     view_next_px: float = 260.0

@@ -75,7 +75,7 @@ def test_rule_follows_the_visible_gap():
 
 def test_exit_timing_inside_a_pipe():
     ex = FlapperExpert(lookahead_steps=0)
-    # inside a pipe at x=40 (9 steps to clear it), gap 120..219: floor 197, ceiling 134
+    # inside a pipe at x=40 (9 steps to clear it), gap 120..219: floor 197, ceiling 120 + 12 + 6 = 138
     lower, higher = [(40, 120), (184, 200)], [(40, 120), (184, 50)]
     # next gap lower: the floor alone would wait (next step 189 <= 197), but a flap is needed before the
     # exit anyway and one now keeps the bird inside until it clears the pipe, so it comes back down falling
@@ -84,7 +84,7 @@ def test_exit_timing_inside_a_pipe():
     # ... and where not flapping stays clear until the exit, it leaves the pipe falling
     assert ex.rule(_info(150, -2, lower)) == 0
     # next gap higher: flap whenever the arc stays under this gap's top until the exit (leave high, rising)
-    assert ex.rule(_info(180, 0, higher)) == 1
+    assert ex.rule(_info(185, 0, higher)) == 1  # (the floor alone would wait: next step 186 <= 197)
     assert ex.rule(_info(170, 0, higher)) == 0  # the arc would touch the ceiling: the floor decides
 
 
