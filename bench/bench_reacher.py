@@ -10,7 +10,7 @@ applies eq. 4 to the shared actor after each 5 episodes. The explorer plays Reac
 Figures: ddpg_final_return (mean eval return over DDPG's last 10% of episodes), ddpg_episodes (its budget),
 vidimit_episodes_to_ddpg_final (first explorer-episode count at which vidimit's eval return, averaged over 3
 consecutive evaluations, reaches ddpg_final_return; null if never). Writes bench/results/reacher.json and
-bench/results/reacher.png. `--quick`: 250 episodes each instead of 2000.
+bench/results/reacher.png. Default: 2000 DDPG episodes, 1000 vidimit episodes; `--quick`: 250 each.
 """
 
 from __future__ import annotations
@@ -44,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="250 episodes per learner (minutes)")
     ap.add_argument("--episodes", type=int, default=None, help="explorer episodes per learner (default 2000)")
     ap.add_argument("--vidimit-episodes", type=int, default=None,
-                    help="explorer episodes for DDPG + vidimit (default: as many as DDPG; it only needs 1/4)")
+                    help="explorer episodes for DDPG + vidimit (default: half of DDPG's; the claim is about its "
+                         "first 1/4, and its model-based updates make an episode cost about 2.5 of DDPG's)")
     ap.add_argument("--demos", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_reacher"), help="work folder (replaced)")
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             "dynamics_first_steps": 2000, "dynamics_steps": 300, "mb_steps": 500, "mb_min_transitions": 2500,
             "eval_episodes": 5, "final_eval_episodes": 20}
     results, times = {}, {}
-    vid_episodes = args.vidimit_episodes or episodes
+    vid_episodes = args.vidimit_episodes or (episodes if args.quick else episodes // 2)
     for name, mb in (("ddpg", False), ("vidimit", True)):
         n_cycles = (episodes if not mb else vid_episodes) // sw
         cfg = C.preset("default", **{**base, "cycles": n_cycles}, mb_updates=mb)
