@@ -12,7 +12,10 @@ Why the training choices (each measured by PLAYING, 20 episodes; figures and see
   18% of the expert's return instead of 99%, same data and seed). So after training the decision is
   *calibrated*: a per-class bias on the logits makes the predicted action frequencies on the training
   frames match the label frequencies. It uses only the training labels (no env, no reward, no truth).
-- The checkpoint is chosen by balanced accuracy on held-out videos (early stopping).
+- 20 epochs with a cosine-decaying learning rate: BC from the true actions returned 103 / 91 / 99 (training
+  seeds 0 / 1 / 2; expert 125) against 67 / 66 with 10 epochs at a constant rate.
+- The checkpoint is chosen by balanced accuracy on held-out videos (early stopping), although that accuracy
+  did not rank policies by play.
 - Augmentation is available but off: random shifts of +-2 px (80x80) kept the net from learning anything
   in 10 epochs, brightness jitter slowed it; weight averaging (EMA) did not help play.
 """
@@ -42,13 +45,13 @@ LogFn = Callable[[str, int, float], None]
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """Behaviour-cloning settings. Defaults train on 10 videos x 1000 steps in about a minute on 2 CPU cores."""
+    """Behaviour-cloning settings. Defaults train on 10 videos x 1000 steps in ~2-4 minutes on one CPU thread."""
 
     channels: tuple[int, int, int] = (16, 32, 32)  # Nature-DQN shape (8x8/4, 4x4/2, 3x3/1), narrower
     hidden: int = 256  # fully connected layer after the convolutions
     dropout: float = 0.0  # before the output layer
     pixel_mean: bool = True  # standardise by the training frames' mean IMAGE (else their mean value)
-    epochs: int = 10  # passes over the training samples
+    epochs: int = 20  # passes over the training samples (20 with cosine decay played better than 10 flat)
     batch_size: int = 64
     lr: float = 1e-3  # Adam
     weight_decay: float = 1e-5
@@ -62,7 +65,7 @@ class PolicyConfig:
     evals_per_epoch: int = 2  # held-out evaluations per epoch; the best one (balanced accuracy) is kept
     early_stop: bool = True  # keep the model at the best held-out evaluation (else the last one)
     ema: float = 0.0  # Polyak averaging of the weights per step (e.g. 0.995); the average is what is kept; 0 = off
-    cosine: bool = False  # cosine decay of the learning rate to 0 over the run
+    cosine: bool = True  # cosine decay of the learning rate to 0 over the run
     ensemble: int = 1  # train this many nets (seeds seed, seed+1, ...) and average their logits
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
