@@ -557,7 +557,7 @@ def learned(tmp_path_factory) -> tuple[Path, dict]:
                  "--out", str(rec), "--quiet")
     assert r.returncode == 0, r.stderr
     r = _vidimit("learn", str(rec), "--preset", "tiny", "--steps", "800", "--out", str(run), "--seed", "0",
-                 "--quiet", "--rerun", "save", timeout=600)
+                 "--quiet", "--rerun", "save", "--truth", str(rec / "truth"), timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     r = _vidimit("evaluate", str(run), "--episodes", "2", "--max-steps", "40", "--json", "--quiet", "--rerun", "save",
                  timeout=300)
@@ -573,10 +573,12 @@ def test_a_tiny_learn_and_evaluate_record_every_entity_with_the_rows_of_the_run(
     files = recordings_of(str(run))
     assert [f.relative_to(run).as_posix() for f in files] == ["run.rrd", "eval.rrd"]
     learn_s, eval_s = (read_rrd_summary(f) for f in files)
-    # every entity of the issue (true_action / agreement need `learn --truth`, which learn does not offer)
+    # every entity of the issue, incl. the diagnosis-only true actions of `learn --truth`
     logged = set(learn_s.entities) | set(eval_s.entities)
-    missing = {f"/{p}" for p in ENTITY_PATHS if p not in (INFERENCE_TRUE_ACTION, INFERENCE_AGREEMENT)} - logged
+    missing = {f"/{p}" for p in ENTITY_PATHS} - logged
     assert not missing, missing
+    assert learn_s.rows(INFERENCE_TRUE_ACTION) == learn_s.rows(INFERENCE_AGREEMENT) == 2 * 60
+    assert 0.5 <= json.loads((run / "summary.json").read_text())["truth_agreement"] <= 1.0
     # rows: one per expert frame / inferred action / explorer step / metric the run wrote
     lengths = [len(np.load(f)["found"]) for f in sorted((run / "tracks").glob("*.npz"))]
     inferred = sum(len(np.load(f)["actions"]) for f in (run / "inferred").glob("*.npz"))
@@ -587,5 +589,7 @@ def test_a_tiny_learn_and_evaluate_record_every_entity_with_the_rows_of_the_run(
     metrics = read_metrics(run / "metrics.jsonl")
     for m in ("dynamics/loss", "policy/loss", "policy/balanced_accuracy", "explorer/return", "explorer/td_loss"):
         assert learn_s.rows(m) == len(metrics[m]) > 0, m
+    # the explorer's other scalars reach the viewer too (learn only leaves out the two it logs itself)
+    assert learn_s.rows("explorer/episode_length") == len(metrics["explorer/episode_length"]) > 0
     assert eval_s.rows("eval/action") == sum(ev["lengths"]) and eval_s.rows("eval/return") == 2
     assert learn_s.blueprint_views and eval_s.blueprint_views

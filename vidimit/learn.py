@@ -195,9 +195,12 @@ def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir:
     from vidimit.detectors import detect_video, load_track, save_track
     from vidimit.frames import preprocess
     from vidimit.phi import phi_from_track, resolve_phi_config
-    from vidimit.video import open_video
+    from vidimit.video import open_video, probe_dataset
 
     stems = _stems(paths)
+    if viewer is not None:  # declare every video first, so the viewer spreads its frame budget evenly over them
+        for i, (info, stem) in enumerate(zip(probe_dataset(paths), stems, strict=True)):
+            viewer.video_start(i, max(info.n_frames, info.n_frames_announced), name=stem)
     tracks, frames = [], []
     for i, (path, stem) in enumerate(tqdm(list(zip(paths, stems, strict=True)), desc="videos", unit="video",
                                           disable=not progress, leave=False)):
@@ -249,7 +252,7 @@ class _Log:
             v.policy_loss(step, value)
         elif metric == "policy/balanced_accuracy":
             v.policy_balanced_accuracy(step, value)
-        elif not metric.startswith("explorer/"):  # the explorer logs to the viewer itself
+        elif metric not in ("explorer/return", "explorer/td_loss"):  # the explorer logs these two itself
             v.scalar(metric, step, value)
 
 
@@ -297,11 +300,14 @@ def _resume_state(run: Path) -> dict[str, Any]:
 
 
 def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *, resume: bool = False,
-          viewer: Any = None, progress: bool = True, out: Any = None) -> dict[str, Any]:
+          viewer: Any = None, progress: bool = True, out: Any = None,
+          truth_dir: str | Path | None = None) -> dict[str, Any]:
     """Run Algorithm 1 on expert `videos` and fill `run_dir`; returns the summary (also RUN/summary.json).
 
     resume: go on from RUN/state.json (cfg must be the run's own, see `config_from_dict`).
     out: where the summary table is printed (default sys.stdout; progress bars go to stderr).
+    truth_dir: diagnosis only (`learn --truth DIR`): after learning has finished, DIR/<stem>.npz's true actions
+        are logged beside the inferred ones and their agreement goes into the summary. Nothing learned reads it.
     """
     import torch
 
@@ -454,9 +460,11 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         inferred_arrays = [_load_inferred(run, e.stem) for e in experts]
     else:
         inferred_arrays = [(inf.actions, inf.confidence) for inf in inferred]
-    for i, (a, c) in enumerate(inferred_arrays):
+    truths = _load_truth(truth_dir, experts) if truth_dir is not None else [None] * len(experts)
+    for i, ((a, c), true_a) in enumerate(zip(inferred_arrays, truths, strict=True)):
         for t in range(len(a)):
-            viewer.inference_action(i, t, int(a[t]), float(c[t]))
+            viewer.inference_action(i, t, int(a[t]), float(c[t]),
+                                    true_action=None if true_a is None else int(true_a[t]))
     st = _resume_state(run)
     all_a = np.concatenate([a for a, _ in inferred_arrays])
     all_c = np.concatenate([c for _, c in inferred_arrays])
@@ -475,6 +483,10 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         "wall_seconds": float(st.get("wall_seconds", wall_before + time.perf_counter() - t_start)),
         "resumed": bool(resume),
     }
+    if truth_dir is not None:  # diagnosis only; computed after everything learned was written
+        agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
+        summary["truth_agreement"] = float(np.mean(agree))
+        log("inference/truth_agreement", int(summary["cycles"]), summary["truth_agreement"])
     last = {m: v[-1][1] for m, v in _read_metrics(run).items() if v}
     for key in ("dynamics/val_rmse", "policy/train_balanced_accuracy"):
         if key in last:
@@ -487,6 +499,23 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     env.close()
     print(format_summary(summary, run), file=out or sys.stdout)
     return summary
+
+
+def _load_truth(truth_dir: str | Path, experts: Sequence[ExpertVideo]) -> list[np.ndarray]:
+    """The true actions of every expert video from DIR/<stem>.npz (a recordings folder or its truth/)."""
+    from vidimit.runs import load_npz
+
+    d = Path(truth_dir)
+    if (d / "truth").is_dir():
+        d = d / "truth"
+    out = []
+    for e in experts:
+        a = load_npz(d / f"{e.path.stem}.npz", required=("actions",))["actions"]
+        if len(a) != len(e.phi) - 1:
+            raise InputError(f"{d / (e.path.stem + '.npz')}: {len(a)} true actions for a video of {len(e.phi)} frames "
+                             f"(expected {len(e.phi) - 1})")
+        out.append(a.astype(np.int64))
+    return out
 
 
 def _load_inferred(run: Path, stem: str) -> tuple[np.ndarray, np.ndarray]:

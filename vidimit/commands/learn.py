@@ -38,6 +38,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dynamics", default=None, metavar="PATH",
                    help="state demos only: a frozen dynamics checkpoint (one-shot transfer)")
     p.add_argument("--resume", default=None, metavar="RUN", help="continue RUN from its last completed cycle")
+    p.add_argument("--truth", default=None, metavar="DIR",
+                   help="diagnosis only: log the true actions of DIR/<stem>.npz beside the inferred ones "
+                        "after learning (learning never reads them)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     from vidimit.viewer import add_rerun_args
 
@@ -110,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
     from vidimit.errors import InputError
     from vidimit.runs import parse_kv
 
+    if args.truth is not None and not Path(args.truth).is_dir():
+        raise InputError(f"--truth {args.truth}: no such folder (give a recordings folder or its truth/)")
     hooked = _demos_hook(args)
     if hooked is not None:
         return hooked
@@ -170,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, cfg.threads))
     viewer = make_viewer_from_args(args, run_dir, name=viewer_name)
     try:
-        learn(videos, cfg, run_dir, resume=bool(args.resume), viewer=viewer, progress=not args.quiet)
+        learn(videos, cfg, run_dir, resume=bool(args.resume), viewer=viewer, progress=not args.quiet,
+              truth_dir=args.truth)
     except KeyboardInterrupt:
         import sys
 
