@@ -262,6 +262,12 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     writer = None
     t0 = time.perf_counter()
     bar = tqdm(range(episodes), desc=desc, unit="ep", disable=not progress, leave=False)
+    # One sample per forward pass: torch's thread pool only adds overhead, and on a busy machine its spinning
+    # threads cost 30 ms a step instead of under 1 ms (measured with 2 threads under load).
+    import torch
+
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
         for i in bar:
             env = make_env(env_id, env_kwargs)
@@ -317,6 +323,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
         raise
     finally:
         bar.close()
+        torch.set_num_threads(prev_threads)
     return EvalResult(
         env_id=env_id, env_kwargs=env_kwargs, seed=int(seed), returns=np.asarray(returns, np.float64),
         lengths=np.asarray(lengths, np.int64), scores=np.asarray(scores, np.float64) if has_score else None,
