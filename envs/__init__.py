@@ -45,6 +45,8 @@ def make_env(env_id: str, render_mode: str | None = "rgb_array", **kwargs: Any) 
         raise InputError(f"env {env_id!r}: cannot import module {e.name!r}") from None
     except TypeError as e:
         raise InputError(f"env {env_id!r}: bad env arguments {kwargs} ({e})") from None
+    except (ValueError, AttributeError) as e:  # an env's own check of its arguments
+        raise InputError(f"env {env_id!r}: cannot be made with {kwargs} ({e})") from None
 
 # The obstacle avoider (issue 6, engineer E): 1 or 2 obstacles via `n_obstacles`.
 OBSTACLES_ID = "vidimit/Obstacles-v0"

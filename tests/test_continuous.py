@@ -164,6 +164,13 @@ def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1, capsys):
     assert not (run2 / "dynamics.pt").exists()  # the frozen model stays where it was
     pol, meta = C.load_mlp_policy(run2 / "policy.pt")
     assert meta["state_dim"] == 16 and pol.act(np.zeros(16, np.float32)).shape == (2,)
+    # `vidimit evaluate RUN` plays a state-policy run in the env it learned (two obstacles), continuous actions
+    capsys.readouterr()
+    assert main(["evaluate", str(run2), "--episodes", "2", "--seed", "5", "--json", "--quiet"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    want = C.rollout_returns(C.policy_actor(pol), OBST, {"n_obstacles": 2}, 2, seed=5)
+    assert ev["episodes"] == 2 and ev["env_id"] == OBST
+    assert np.allclose(ev["mean_return"], want["mean_return"]) and np.allclose(ev["mean_length"], want["mean_length"])
     # demos whose phi differs from the checkpoint's: one line, exit 2, and no run folder left behind
     bad = StateDemos(states=demos1.states, phi_slice=np.array([2, 3]), phi_names=("tx", "ty"), env_id=OBST,
                      env_kwargs={"n_obstacles": 1})

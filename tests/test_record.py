@@ -92,7 +92,7 @@ def test_video_frame_t_is_shown_before_action_t(tmp_path):
     (["--episodes", "-3"], "--episodes must be at least 1"),
     (["--env", "CartPole-v1"], "no scripted expert"),
     (["--env-kwarg", "theme=purple"], "unknown Flapper theme"),
-    (["--env-kwarg", "colour=3"], "bad env arguments"),
+    (["--env-kwargs", "colour=3"], "bad env arguments"),
     (["--max-steps", "0"], "--max-steps must be at least 1"),
 ])
 def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, message):

@@ -338,23 +338,13 @@ def train_bc(policy, states: np.ndarray, actions: np.ndarray, steps: int, batch:
 # ----------------------------------------------------------------------------------------------------------------
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None, max_episode_steps: int | None = None,
              render_mode: str | None = None):
-    """gymnasium.make with vidimit's envs registered; unknown ids -> InputError."""
-    import gymnasium as gym
-
-    import vidimit.envs  # noqa: F401
-    # (registers vidimit/Flapper-v0, vidimit/Obstacles-v0)
+    """vidimit.envs.make_env (one-line InputErrors) with an optional time limit."""
+    from vidimit.envs import make_env as _make
 
     kw = dict(env_kwargs or {})
     if max_episode_steps is not None:
         kw["max_episode_steps"] = int(max_episode_steps)
-    try:
-        return gym.make(env_id, render_mode=render_mode, **kw)
-    except gym.error.Error as e:
-        raise InputError(f"unknown env {env_id!r} ({e})") from None
-    except (ModuleNotFoundError, ImportError) as e:
-        raise InputError(f"env {env_id!r} cannot be made: {e}") from None
-    except TypeError as e:
-        raise InputError(f"env {env_id!r}: bad env arguments {kw} ({e})") from None
+    return _make(env_id, render_mode=render_mode, **kw)
 
 
 def rollout_returns(act: Callable[[Any, np.ndarray], np.ndarray], env_id: str, env_kwargs: dict[str, Any] | None,

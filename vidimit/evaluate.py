@@ -10,9 +10,9 @@ scrolling background) across `reset`, and a fresh env makes episode i independen
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
+import os
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -118,30 +118,19 @@ def default_viewer() -> Any:
     return NullViewer()
 
 
-def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> Any:
+def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, require_discrete: bool = True) -> Any:
     """`gymnasium.make(env_id, render_mode="rgb_array", **env_kwargs)` with one-line InputErrors.
 
     `env_id` may be `module:Id` (gymnasium imports the module first) or a short name of vidimit.envs
-    ("flapper"). vidimit's own envs are registered on import of vidimit.envs.
+    ("flapper"). vidimit's own envs are registered on import of vidimit.envs. The frame-stack policy needs
+    a Discrete action space; a state-vector policy (`require_discrete=False`) plays any.
     """
     import gymnasium as gym
 
-    with contextlib.suppress(ImportError):
-        import vidimit.envs  # (registers vidimit/Flapper-v0 and friends)
+    from vidimit.envs import make_env as _make
 
-        env_id = vidimit.envs.resolve_env_id(env_id)  # short names such as "flapper"
-    kwargs = dict(env_kwargs or {})
-    try:
-        env = gym.make(env_id, render_mode="rgb_array", **kwargs)
-    except gym.error.Error as e:
-        raise InputError(f"cannot make env {env_id!r}: {e}") from None
-    except ModuleNotFoundError as e:
-        raise InputError(f"cannot make env {env_id!r}: {e}") from None
-    except TypeError as e:
-        raise InputError(f"env {env_id!r} does not accept --env-kwargs {kwargs}: {e}") from None
-    except (ValueError, AttributeError) as e:
-        raise InputError(f"cannot make env {env_id!r} with {kwargs}: {e}") from None
-    if not isinstance(env.action_space, gym.spaces.Discrete):
+    env = _make(env_id, render_mode="rgb_array", **dict(env_kwargs or {}))
+    if require_discrete and not isinstance(env.action_space, gym.spaces.Discrete):
         env.close()
         raise InputError(f"env {env_id!r} has action space {env.action_space}; vidimit's policy needs Discrete")
     return env
@@ -162,15 +151,20 @@ def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
     """
     from vidimit.policy import TrainedPolicy, load_policy
 
-    if isinstance(policy_or_path, TrainedPolicy):
-        return policy_or_path, {}
+    if isinstance(policy_or_path, TrainedPolicy) or not isinstance(policy_or_path, str | os.PathLike):
+        return policy_or_path, {}  # a policy object (frame-stack CNN or state MLP) already loaded
     p = Path(policy_or_path)
     run_dir = p if p.is_dir() else None
     if run_dir is not None:
         p = run_dir / "policy.pt"
         if not p.is_file():
             raise InputError(f"{run_dir}: no policy.pt in this run folder (did `vidimit learn` finish a cycle?)")
-    policy, meta = load_policy(p)
+    if _is_state_policy(p):  # `vidimit learn DEMOS.npz` runs: an MLP on the env's state vector
+        from vidimit.continuous import load_mlp_policy
+
+        policy, meta = load_mlp_policy(p)
+    else:
+        policy, meta = load_policy(p)
     cfg_path = (run_dir or p.parent) / "config.json"
     if ("env_id" not in meta or "env_kwargs" not in meta) and cfg_path.is_file():
         try:
@@ -183,6 +177,19 @@ def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
     return policy, meta
 
 
+def _is_state_policy(path: Path) -> bool:
+    """Whether a checkpoint holds vidimit.continuous's state-vector MLP policy (and not a frame-stack CNN)."""
+    import torch
+
+    from vidimit.continuous import POLICY_FORMAT
+
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:
+        return False  # load_policy gives the one-line error for an unreadable file
+    return isinstance(ck, dict) and ck.get("format") == POLICY_FORMAT
+
+
 class Actor(Protocol):
     """What `rollouts` drives: `reset()` at each episode start, then `act(stack_u8, obs, info) -> int` per step.
 
@@ -192,6 +199,19 @@ class Actor(Protocol):
     def reset(self) -> None: ...
 
     def act(self, stack_u8: np.ndarray, obs: Any, info: dict[str, Any]) -> int: ...
+
+
+class StatePolicyActor:
+    """A state-vector policy (vidimit.continuous) as an Actor: it acts on the env's observation, not on frames."""
+
+    def __init__(self, policy: Any):
+        self.policy = policy
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, stack_u8: np.ndarray, obs: Any, info: dict[str, Any]) -> Any:
+        return self.policy.act(np.asarray(obs, np.float32))
 
 
 class PolicyActor:
@@ -229,7 +249,11 @@ def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping
     """
     policy, meta = resolve_policy(policy_or_path)
     env_id, env_kwargs = env_from_meta(meta, env_id, env_kwargs)
-    return rollouts(PolicyActor(policy), int(policy.n_actions), env_id, env_kwargs, episodes=episodes, seed=seed,
+    if hasattr(policy, "n_actions"):
+        actor, n_actions = PolicyActor(policy), int(policy.n_actions)
+    else:
+        actor, n_actions = StatePolicyActor(policy), None
+    return rollouts(actor, n_actions, env_id, env_kwargs, episodes=episodes, seed=seed,
                     max_steps=max_steps, video_path=video_path, viewer=viewer, progress=progress)
 
 
@@ -251,8 +275,10 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     env_kwargs = dict(env_kwargs or {})
     viewer = viewer if viewer is not None else default_viewer()
 
-    probe = make_env(env_id, env_kwargs)  # fail on a bad id / kwargs / action space before anything starts
-    n = int(probe.action_space.n)
+    need_discrete = n_actions is not None
+    probe = make_env(env_id, env_kwargs, require_discrete=need_discrete)  # fail on a bad id / kwargs / space first
+    discrete = hasattr(probe.action_space, "n")  # a Box (continuous) space: no per-action counts
+    n = int(probe.action_space.n) if discrete else 0
     probe.close()
     if n_actions is not None and n != n_actions:
         raise InputError(f"env {env_id!r} has {n} actions, the policy was trained for {n_actions}")
@@ -270,7 +296,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     torch.set_num_threads(1)
     try:
         for i in bar:
-            env = make_env(env_id, env_kwargs)
+            env = make_env(env_id, env_kwargs, require_discrete=need_discrete)
             try:
                 limit = max_steps
                 if limit is None:
@@ -291,9 +317,11 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
                     if writer is not None:
                         writer.write(frame)
                     viewer.eval_frame(i, steps, frame)
-                    action = int(actor.act(stack, obs, info))
+                    action = actor.act(stack, obs, info)
+                    if discrete:
+                        action = int(action)
+                        counts[action] += 1
                     viewer.eval_action(i, steps, action)
-                    counts[action] += 1
                     obs, reward, term, trunc, info = env.step(action)
                     ret += float(reward)
                     steps += 1

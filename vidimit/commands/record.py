@@ -18,8 +18,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i (default 0)")
     p.add_argument("--out", required=True, help="output folder (must be empty or new, unless --force)")
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many steps (default: env limit)")
-    p.add_argument("--env-kwarg", action="append", metavar="K=V", default=[],
-                   help="keyword argument for the env, e.g. theme=night (repeatable)")
+    p.add_argument("--env-kwargs", "--env-kwarg", dest="env_kwarg", nargs="*", action="extend", metavar="K=V",
+                   default=[], help="keyword arguments for the env, e.g. theme=night (as in learn / evaluate)")
     p.add_argument("--force", action="store_true", help="write into a non-empty folder (replaces earlier recordings)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
