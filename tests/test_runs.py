@@ -86,3 +86,17 @@ def test_parse_kv_literals():
     for bad in ["novalue", "=3", "a b=1"]:
         with pytest.raises(InputError, match="K=V"):
             parse_kv([bad])
+
+
+def test_load_torch_checkpoint_errors(tmp_path):
+    from vidimit.runs import atomic_torch_save, load_torch_checkpoint
+
+    atomic_torch_save(tmp_path / "a.pt", {"format": "vidimit-x-1", "w": [1, 2]})
+    assert load_torch_checkpoint(tmp_path / "a.pt", "vidimit-x-1", "x")["w"] == [1, 2]
+    with pytest.raises(InputError, match="not a vidimit y checkpoint"):
+        load_torch_checkpoint(tmp_path / "a.pt", "vidimit-y-1", "y")
+    (tmp_path / "cut.pt").write_bytes((tmp_path / "a.pt").read_bytes()[:40])
+    with pytest.raises(InputError, match="not a readable x checkpoint"):
+        load_torch_checkpoint(tmp_path / "cut.pt", "vidimit-x-1", "x")
+    with pytest.raises(InputError, match="no such x checkpoint"):
+        load_torch_checkpoint(tmp_path / "none.pt", "vidimit-x-1", "x")

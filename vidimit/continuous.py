@@ -202,17 +202,9 @@ def save_mlp_policy(path: str | Path, policy, meta: dict[str, Any]) -> None:
 
 def load_mlp_policy(path: str | Path):
     """(policy, meta) from `save_mlp_policy`; InputError for a missing file or another kind of checkpoint."""
-    import torch
+    from vidimit.runs import load_torch_checkpoint
 
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such policy checkpoint")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise InputError(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(ck, dict) or ck.get("format") != POLICY_FORMAT:
-        raise InputError(f"{p}: not a vidimit continuous (MLP) policy checkpoint")
+    ck = load_torch_checkpoint(path, POLICY_FORMAT, "continuous (MLP) policy")
     S, A = ck["state_dim"], ck["action_dim"]
     pol = _make_policy_cls()(S, A, ck["hidden"], np.zeros(S), np.ones(S), -np.ones(A), np.ones(A))
     pol.load_state_dict(ck["state_dict"])

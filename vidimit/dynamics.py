@@ -204,15 +204,11 @@ def save_dynamics(path: str | Path, dyn: Dynamics) -> None:
 
 def load_dynamics(path: str | Path, names: Sequence[str] | None = None) -> Dynamics:
     """Load a checkpoint; InputError if it is missing, corrupt, or made for other phi names than `names`."""
-    import torch
+    from vidimit.runs import load_torch_checkpoint
 
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such dynamics checkpoint")
+    ck = load_torch_checkpoint(p, DYNAMICS_FORMAT, "dynamics")
     try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-        if not isinstance(ck, dict) or ck.get("format") != DYNAMICS_FORMAT:
-            raise ValueError("not a vidimit dynamics checkpoint")
         cfg = DynamicsConfig(**ck["cfg"])
         stats = {k: np.asarray(v, np.float32) for k, v in ck["stats"].items()}
         D = len(ck["names"])

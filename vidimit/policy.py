@@ -459,15 +459,10 @@ def save_policy(path: str | Path, trained: TrainedPolicy, meta: dict[str, Any]) 
 
 def load_policy(path: str | Path) -> tuple[TrainedPolicy, dict[str, Any]]:
     """Read a checkpoint written by `save_policy` -> (policy, meta). InputError if missing, corrupt or incompatible."""
+    from vidimit.runs import load_torch_checkpoint
+
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such policy checkpoint")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # pickle/zip errors, truncated files, EOFError ...
-        raise InputError(f"{p}: not a readable policy checkpoint ({type(e).__name__})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != POLICY_FORMAT:
-        raise InputError(f"{p}: not a vidimit policy checkpoint")
+    ckpt = load_torch_checkpoint(p, POLICY_FORMAT, "policy")
     if ckpt.get("format_version") != POLICY_FORMAT_VERSION:
         raise InputError(f"{p}: policy format version {ckpt.get('format_version')} is not "
                          f"{POLICY_FORMAT_VERSION}; retrain it with this vidimit")

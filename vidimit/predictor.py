@@ -309,15 +309,11 @@ def save_predictor(path: str | Path, model: Predictor) -> None:
 
 def load_predictor(path: str | Path, names: Sequence[str] | None = None) -> Predictor:
     """Load a checkpoint; InputError if missing, corrupt, or made for other phi names than `names`."""
-    import torch
+    from vidimit.runs import load_torch_checkpoint
 
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such predictor checkpoint")
+    ck = load_torch_checkpoint(p, PREDICTOR_FORMAT, "predictor")
     try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-        if not isinstance(ck, dict) or ck.get("format") != PREDICTOR_FORMAT:
-            raise ValueError("not a vidimit predictor checkpoint")
         c = dict(ck["cfg"])
         c["channels"] = tuple(c["channels"])
         if c.get("error_dims") is not None:

@@ -105,21 +105,50 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def check_output_dir(path: str | os.PathLike[str], force: bool = False) -> Path:
-    """Make sure `path` can be written to: create it, or refuse a non-empty one without `force`."""
+def ensure_writable_dir(path: str | os.PathLike[str], advice: str = "choose another --out") -> Path:
+    """Create folder `path` if needed and prove it can be written to (a probe file), before any real work.
+
+    `advice` ends the one-line error: what the user can do instead.
+    """
     out = Path(path)
     if out.exists() and not out.is_dir():
-        raise InputError(f"{out} exists and is not a folder; choose another --out")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise InputError(f"{out} is not empty; choose another --out or pass --force")
+        raise InputError(f"{out} exists and is not a folder; {advice}")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".vidimit-write-test-{os.getpid()}"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise InputError(f"{out} is not writable ({e.strerror}); choose another --out") from None
+        raise InputError(f"{out} is not writable ({e.strerror}); {advice}") from None
     return out
+
+
+def check_output_dir(path: str | os.PathLike[str], force: bool = False) -> Path:
+    """Make sure `path` can be written to: create it, or refuse a non-empty one without `force`."""
+    out = Path(path)
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise InputError(f"{out} is not empty; choose another --out or pass --force")
+    return ensure_writable_dir(out)
+
+
+def load_torch_checkpoint(path: str | os.PathLike[str], fmt: str, kind: str) -> dict[str, Any]:
+    """torch.load a vidimit checkpoint dict whose "format" is `fmt`, with one-line errors naming `kind`.
+
+    Missing, unreadable (truncated, not a torch file) and foreign checkpoints each say so; building the
+    model from the dict stays with its stage module.
+    """
+    import torch
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such {kind} checkpoint")
+    try:
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # pickle / zip errors, truncated files, EOFError ...
+        raise InputError(f"{p}: not a readable {kind} checkpoint ({type(e).__name__})") from None
+    if not isinstance(ck, dict) or ck.get("format") != fmt:
+        raise InputError(f"{p}: not a vidimit {kind} checkpoint")
+    return ck
 
 
 class MetricsLog:

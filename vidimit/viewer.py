@@ -284,15 +284,9 @@ def _warn(msg: str) -> None:
 
 
 def _check_writable(run_dir: Path) -> None:
-    if run_dir.exists() and not run_dir.is_dir():
-        raise InputError(f"{run_dir} exists and is not a folder; the recording cannot be written there")
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        probe = run_dir / f".vidimit-rrd-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(f"{run_dir} is not writable ({e.strerror}); choose another --out or --rerun off") from None
+    from vidimit.runs import ensure_writable_dir
+
+    ensure_writable_dir(run_dir, "choose another --out or --rerun off")
 
 
 class _FrameBudget:
