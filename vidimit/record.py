@@ -82,14 +82,16 @@ class EpisodeTruth:
             v = first[key]
             if isinstance(v, (bool, int, float, np.number)) and all(key in i for i in self.infos):
                 out[f"info_{key}"] = np.array([i[key] for i in self.infos])
-        if "bird_vy" in first:  # Flapper's names as the contract spells them
-            out["vy"] = np.array([i["bird_vy"] for i in self.infos], np.float32)
-            out["angle_deg"] = np.array([i["bird_angle_deg"] for i in self.infos], np.float32)
-            out["sprite"] = np.array([i["bird_frame"] for i in self.infos], np.int16)
-        if "pipes" in first:
-            pipes = np.full((T + 1, MAX_PIPES, 3), np.nan, np.float32)
+        # Flapper's names as the contract spells them; another env may have any of them, or none
+        for name, key, dtype in (("vy", "bird_vy", np.float32), ("angle_deg", "bird_angle_deg", np.float32),
+                                 ("sprite", "bird_frame", np.int16)):
+            if all(key in i for i in self.infos):
+                out[name] = np.array([i[key] for i in self.infos], dtype)
+        if all("pipes" in i for i in self.infos):
+            width = max(1, np.asarray(first["pipes"], np.float32).reshape(len(first["pipes"]), -1).shape[1])
+            pipes = np.full((T + 1, MAX_PIPES, width), np.nan, np.float32)
             for t, i in enumerate(self.infos):
-                p = np.asarray(i["pipes"], np.float32).reshape(-1, 3)[:MAX_PIPES]
+                p = np.asarray(i["pipes"], np.float32).reshape(-1, width)[:MAX_PIPES]
                 pipes[t, : len(p)] = p
             out["pipes"] = pipes
         return out
