@@ -164,6 +164,9 @@ class TemplateDetector:
         self._succ: dict[tuple[int, int], dict[int, int]] = {}  # (previous frame, frame) -> {next frame: count}
         self._all_sprites = tuple(range(len(self.sprites)))
         self._cache_batch: dict[tuple[int, tuple[int, ...]], tuple[np.ndarray, np.ndarray, np.ndarray, list]] = {}
+        # where the agent was in the first frame of the last video / episode: games start the agent at one pose,
+        # so the next first frame tries the strict fast match there before a whole-frame search (kept by reset)
+        self._start_pose: tuple[float, float, int] | None = None
         self.reset()
 
     # -- state --------------------------------------------------------------------------------------------
@@ -179,6 +182,7 @@ class TemplateDetector:
         self._lost = 0  # frames since the last detection (while a track exists)
         self._global_wait = 0  # frames to wait before the next whole-frame search
         self._global_backoff = 1
+        self._fresh = True  # no detection since reset
 
     # -- templates ------------------------------------------------------------------------------------
     def _tpl(self, s: int, ai: int) -> _Tpl:
@@ -618,6 +622,8 @@ class TemplateDetector:
             res = self._fast(frame_rgb)
         if res is None and self._last is not None:
             res = self._track(frame_rgb)
+        if res is None and self._fresh and self._start_pose is not None and self.cfg.fast:
+            res = self._fast_try(frame_rgb, *self._start_pose, all_at_once=True)
         if res is None:
             if self._global_wait > 0:
                 self._global_wait -= 1
@@ -638,6 +644,8 @@ class TemplateDetector:
             self._vote_render(frame_rgb, hit)
         t = self._tpl(hit.sprite, hit.ai)
         cx, cy = hit.tlx + hit.dx + (t.w - 1) / 2, hit.tly + hit.dy + (t.h - 1) / 2
+        if self._fresh:
+            self._start_pose, self._fresh = (cx, cy, hit.ai), False
         self._learn_motion(hit, cx, cy)
         score = max(0.0, 1.0 - hit.nrms / (2 * self.cfg.max_nrms))
         return Detection(x=cx, y=cy, found=True, angle_deg=angle, sprite=hit.sprite, score=score,

@@ -314,3 +314,30 @@ def test_compiled_kernel_equals_the_numpy_fallback(videos):
     assert got[:2] == want[:2] and got[6] == want[6]
     np.testing.assert_allclose(np.array(got[2:6], float), np.array(want[2:6], float), rtol=0.02, atol=0.02)
     assert want[2] < 0.12 and meta[want[0]][0] == det._sprite  # and it is the right answer
+
+
+def test_next_video_starts_at_the_last_start_pose_without_a_whole_frame_search(videos, tmp_path):
+    """After reset the first frame is tried (strictly) where the last video's agent started; a video whose agent
+    starts elsewhere still falls back to the whole-frame search and is found."""
+    import vidimit.envs  # noqa: F401
+    from vidimit.envs import make_env
+    from vidimit.video import open_video
+
+    det = make_detector("flapper")
+    detect_video(videos["dir"] / "day.mp4", det, progress=False)
+    searches = []
+    orig = det._coarse_search
+    det._coarse_search = lambda *a, **k: (searches.append(a[1]), orig(*a, **k))[1]
+    first = next(iter(open_video(videos["dir"] / "day.mp4")))
+    det.reset()
+    d = det.detect(first)
+    assert d.found and abs(d.y - videos["day"][0][0, 1]) <= 1.0
+    assert searches == []  # found at the remembered start pose
+    env = make_env("vidimit/Flapper-v0")
+    _, info = env.reset(seed=0, options={"bird_y": 120.0, "bird_vy": 0.0})
+    frame = env.render()
+    env.close()
+    det.reset()
+    d = det.detect(frame)
+    assert d.found and abs(d.x - info["bird_x"]) <= 1.0 and abs(d.y - info["bird_y"]) <= 1.0
+    assert searches == [None]  # elsewhere: one whole-frame search
