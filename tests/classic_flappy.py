@@ -25,18 +25,19 @@ BIRD_X = 50
 FLAP_VY, MAX_VY, GRAVITY = -9, 10, 1
 
 
-def sprite(wing: int) -> np.ndarray:
-    """[24, 34, 4] RGBA: a purple bird (alpha = mask); wing 0..2."""
+def sprite(wing: int, outline=(25, 10, 40), body=(150, 70, 210), beak=(240, 120, 40),
+           wing_colour=(230, 210, 250)) -> np.ndarray:
+    """[24, 34, 4] RGBA: a bird of our own drawing, even-sized as FlapPyBird's (alpha = mask); wing 0..2."""
     import pygame
 
     s = pygame.Surface((34, 24), pygame.SRCALPHA)
     s.fill((0, 0, 0, 0))
-    pygame.draw.ellipse(s, (25, 10, 40), (0, 1, 32, 22))
-    pygame.draw.ellipse(s, (150, 70, 210), (2, 3, 28, 18))
+    pygame.draw.ellipse(s, outline, (0, 1, 32, 22))
+    pygame.draw.ellipse(s, body, (2, 3, 28, 18))
     pygame.draw.circle(s, (255, 255, 255), (23, 8), 5)
     pygame.draw.rect(s, (0, 0, 0), (24, 6, 2, 4))
-    pygame.draw.polygon(s, (240, 120, 40), [(27, 13), (33, 16), (27, 19)])
-    pygame.draw.ellipse(s, (230, 210, 250), (3, (4, 9, 13)[wing], 12, 7))
+    pygame.draw.polygon(s, beak, [(27, 13), (33, 16), (27, 19)])
+    pygame.draw.ellipse(s, wing_colour, (3, (4, 9, 13)[wing], 12, 7))
     return np.frombuffer(pygame.image.tobytes(s, "RGBA"), np.uint8).reshape(24, 34, 4).copy()
 
 

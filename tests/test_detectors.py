@@ -96,17 +96,9 @@ def test_same_video_same_track(videos):
 
 def classic_sprite(wing: int) -> np.ndarray:
     """A 34x24 (even-sized, as FlapPyBird's) bird of our own drawing, in other colours than Flapper's."""
-    import pygame
+    from classic_flappy import sprite
 
-    s = pygame.Surface((34, 24), pygame.SRCALPHA)
-    s.fill((0, 0, 0, 0))
-    pygame.draw.ellipse(s, (30, 20, 20), (0, 1, 32, 22))
-    pygame.draw.ellipse(s, (220, 60, 60), (2, 3, 28, 18))
-    pygame.draw.circle(s, (255, 255, 255), (23, 8), 5)
-    pygame.draw.rect(s, (0, 0, 0), (24, 6, 2, 4))
-    pygame.draw.polygon(s, (250, 200, 30), [(27, 13), (33, 16), (27, 19)])
-    pygame.draw.ellipse(s, (250, 230, 230), (3, (4, 9, 13)[wing], 12, 7))
-    return np.frombuffer(pygame.image.tobytes(s, "RGBA"), np.uint8).reshape(24, 34, 4).copy()
+    return sprite(wing, outline=(30, 20, 20), body=(220, 60, 60), beak=(250, 200, 30), wing_colour=(250, 230, 230))
 
 
 def test_template_classic_convention_rotation_and_scrolling_texture(tmp_path):
