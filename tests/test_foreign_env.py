@@ -65,3 +65,21 @@ def test_evaluate_plays_the_run_in_the_unseen_env(learned):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["env_id"] == ENV and out["episodes"] == 2 and 0 < out["mean_length"] <= 60
+
+
+def test_videos_of_another_size_than_the_env_are_warned_about(learned, tmp_path):
+    """Flapper videos (288x512) with the unseen env (256x448): learn says so in one line before it starts."""
+    import vidimit.envs  # noqa: F401
+    from vidimit.envs import make_env
+    from vidimit.envs.experts import get_expert
+    from vidimit.record import run_episode
+    from vidimit.video import VideoWriter
+
+    env = make_env("vidimit/Flapper-v0")
+    with VideoWriter(tmp_path / "v" / "flap.mp4", 30, (288, 512)) as w:
+        run_episode(env, get_expert("vidimit/Flapper-v0", env), 0, 40, on_frame=w.write)
+    env.close()
+    r = _vidimit("learn", str(tmp_path / "v"), "--env", ENV, "--detector", "flapper", "--preset", "tiny",
+                 "--steps", "200", "--out", str(tmp_path / "run"), "--rerun", "off", "--quiet", timeout=300)
+    warn = [ln for ln in r.stderr.splitlines() if "warning" in ln]
+    assert len(warn) == 1 and "288x512" in warn[0] and "256x448" in warn[0], r.stderr[-2000:]

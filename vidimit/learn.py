@@ -340,13 +340,18 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     env = make_env(cfg.env_id, cfg.env_kwargs)
     n_actions = check_env(env, cfg.env_id)
     env.reset(seed=seed)
-    render_rgb(env, cfg.env_id)
+    env_frame = render_rgb(env, cfg.env_id)
 
     # 1. Expert videos -> tracks -> phi (+ the 80x80 frames).
     t0 = time.perf_counter()
-    from vidimit.video import list_videos
+    from vidimit.video import list_videos, probe_dataset
 
     paths = list_videos([str(v) for v in videos])
+    info0 = probe_dataset(paths[:1])[0]
+    if (info0.height, info0.width) != tuple(env_frame.shape[:2]):  # legal, but the usual cause of a blind explorer
+        sys.stderr.write(f"vidimit learn: warning: the videos are {info0.width}x{info0.height} but {cfg.env_id} "
+                         f"renders {env_frame.shape[1]}x{env_frame.shape[0]}; the detector does not search over "
+                         "scale, so a sprite drawn at another scale in the env will not be found\n")
     experts, phi_cfg = load_experts(paths, make_detector(cfg.detector, cfg.env_id), cfg.phi, run / "tracks",
                                     progress, viewer)
     if phi_cfg != cfg.phi:  # config.json holds the resolved config (e.g. the anchor chosen on these videos)
