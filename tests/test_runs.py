@@ -100,3 +100,8 @@ def test_load_torch_checkpoint_errors(tmp_path):
         load_torch_checkpoint(tmp_path / "cut.pt", "vidimit-x-1", "x")
     with pytest.raises(InputError, match="no such x checkpoint"):
         load_torch_checkpoint(tmp_path / "none.pt", "vidimit-x-1", "x")
+    atomic_torch_save(tmp_path / "n.pt", {"format": "vidimit-x-1", "names": ["x", "y", "vx", "vy"]})
+    assert load_torch_checkpoint(tmp_path / "n.pt", "vidimit-x-1", "x", names=("x", "y", "vx", "vy"))
+    want = r"x was fit on phi \('x', 'y', 'vx', 'vy'\), but this data has phi \('x', 'y'\)"
+    with pytest.raises(InputError, match=want):
+        load_torch_checkpoint(tmp_path / "n.pt", "vidimit-x-1", "x", names=("x", "y"))

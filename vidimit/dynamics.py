@@ -207,7 +207,7 @@ def load_dynamics(path: str | Path, names: Sequence[str] | None = None) -> Dynam
     from vidimit.runs import load_torch_checkpoint
 
     p = Path(path)
-    ck = load_torch_checkpoint(p, DYNAMICS_FORMAT, "dynamics")
+    ck = load_torch_checkpoint(p, DYNAMICS_FORMAT, "dynamics", names=names)
     try:
         cfg = DynamicsConfig(**ck["cfg"])
         stats = {k: np.asarray(v, np.float32) for k, v in ck["stats"].items()}
@@ -218,6 +218,4 @@ def load_dynamics(path: str | Path, names: Sequence[str] | None = None) -> Dynam
         net.eval()
     except Exception as e:
         raise InputError(f"{p}: not a readable dynamics checkpoint ({type(e).__name__})") from None
-    if names is not None and tuple(names) != tuple(ck["names"]):
-        raise InputError(f"{p}: dynamics was fit on phi {tuple(ck['names'])}, but this data has phi {tuple(names)}")
     return Dynamics(net, ck["names"], ck["n_actions"], ck["action_dim"], stats, cfg)

@@ -312,7 +312,7 @@ def load_predictor(path: str | Path, names: Sequence[str] | None = None) -> Pred
     from vidimit.runs import load_torch_checkpoint
 
     p = Path(path)
-    ck = load_torch_checkpoint(p, PREDICTOR_FORMAT, "predictor")
+    ck = load_torch_checkpoint(p, PREDICTOR_FORMAT, "predictor", names=names)
     try:
         c = dict(ck["cfg"])
         c["channels"] = tuple(c["channels"])
@@ -324,7 +324,5 @@ def load_predictor(path: str | Path, names: Sequence[str] | None = None) -> Pred
         net.eval()
     except Exception as e:
         raise InputError(f"{p}: not a readable predictor checkpoint ({type(e).__name__})") from None
-    if names is not None and tuple(names) != tuple(ck["names"]):
-        raise InputError(f"{p}: predictor was trained on phi {tuple(ck['names'])}, this data has {tuple(names)}")
     return Predictor(net, ck["names"], ck["stats"], cfg, int(ck["ctx_dim"]), ck["val_error_px"],
                      ck["val_error_const_vel_px"])

@@ -13,7 +13,7 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -131,11 +131,13 @@ def check_output_dir(path: str | os.PathLike[str], force: bool = False) -> Path:
     return ensure_writable_dir(out)
 
 
-def load_torch_checkpoint(path: str | os.PathLike[str], fmt: str, kind: str) -> dict[str, Any]:
+def load_torch_checkpoint(path: str | os.PathLike[str], fmt: str, kind: str,
+                          names: Sequence[str] | None = None) -> dict[str, Any]:
     """torch.load a vidimit checkpoint dict whose "format" is `fmt`, with one-line errors naming `kind`.
 
-    Missing, unreadable (truncated, not a torch file) and foreign checkpoints each say so; building the
-    model from the dict stays with its stage module.
+    Missing, unreadable (truncated, not a torch file) and foreign checkpoints each say so, and so does one
+    made for other phi components than `names` (when given; the checkpoint's own are under "names").
+    Building the model from the dict stays with its stage module.
     """
     import torch
 
@@ -148,6 +150,9 @@ def load_torch_checkpoint(path: str | os.PathLike[str], fmt: str, kind: str) -> 
         raise InputError(f"{p}: not a readable {kind} checkpoint ({type(e).__name__})") from None
     if not isinstance(ck, dict) or ck.get("format") != fmt:
         raise InputError(f"{p}: not a vidimit {kind} checkpoint")
+    if names is not None and tuple(ck.get("names") or ()) != tuple(names):
+        raise InputError(f"{p}: {kind} was fit on phi {tuple(ck.get('names') or ())}, but this data has phi "
+                         f"{tuple(names)}")
     return ck
 
 
