@@ -11,6 +11,7 @@ Specs:
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -57,12 +58,13 @@ def make_detector(spec: str | None, env_id: str | None = None) -> Detector:
 
 
 def detect_video(path_or_reader: str | os.PathLike[str] | object, detector: Detector, progress: bool = True,
-                 preview: object | None = None) -> Track:
+                 preview: object | None = None, on_frame: Callable[[np.ndarray], None] | None = None) -> Track:
     """Run `detector` over every frame of a video (streamed; memory does not grow with its length).
 
     path_or_reader: a path, or a `vidimit.video.VideoReader` (open it with allow_partial=True to accept a
     truncated file). preview: an open `vidimit.video.VideoWriter` that receives each frame with the
-    detection drawn on it, or None.
+    detection drawn on it, or None. on_frame: called with every RGB frame, so a caller that needs the frames
+    too (learn keeps their 80x80 versions) does not decode the video a second time.
     """
     from vidimit.video import VideoReader, open_video
 
@@ -80,6 +82,8 @@ def detect_video(path_or_reader: str | os.PathLike[str] | object, detector: Dete
     try:
         for frame in reader:
             d = detector.detect(frame)
+            if on_frame is not None:
+                on_frame(frame)
             if d.found:
                 rows.append((d.x, d.y, d.x_tl, d.y_tl, d.angle_deg, d.sprite, d.score))
             else:

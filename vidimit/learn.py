@@ -182,40 +182,56 @@ def _stems(paths: Sequence[Path]) -> list[str]:
     return out
 
 
+class _ExpertFrames:
+    """Collects one video's 80x80 frames (and hands each full frame to the viewer) as it is decoded."""
+
+    def __init__(self, video_idx: int, viewer: Any):
+        from vidimit.frames import preprocess
+
+        self.video_idx, self.viewer, self._preprocess = video_idx, viewer, preprocess
+        self.frames80: list[np.ndarray] = []
+
+    def __call__(self, frame_rgb: np.ndarray) -> None:
+        if self.viewer is not None:
+            self.viewer.video_frame(self.video_idx, len(self.frames80), frame_rgb)
+        self.frames80.append(self._preprocess(frame_rgb))
+
+
 def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir: Path | None,
-                 progress: bool = True, viewer: Any = None) -> tuple[list[ExpertVideo], Any]:
+                 progress: bool = True, viewer: Any = None,
+                 infos: Sequence[Any] | None = None) -> tuple[list[ExpertVideo], Any]:
     """Detect (or reload RUN/tracks/<stem>.npz), compute phi and read the 80x80 frames of every video.
 
     Returns the experts and the phi config resolved on the whole dataset (vidimit.phi.resolve_phi_config:
     the anchor is chosen once, and the explorer's OnlinePhi must use the same). A video where the detector
-    fails is an InputError that names it. Nothing here reads a truth/ file.
+    fails is an InputError that names it. Nothing here reads a truth/ file. infos: the videos'
+    `probe_dataset` result, if the caller has it already. Each video is decoded once (detection and the
+    80x80 frames share the pass), or once for its frames when its track is reloaded.
     """
     from tqdm import tqdm
 
     from vidimit.detectors import detect_video, load_track, save_track
-    from vidimit.frames import preprocess
     from vidimit.phi import phi_from_track, resolve_phi_config
     from vidimit.video import open_video, probe_dataset
 
     stems = _stems(paths)
     if viewer is not None:  # declare every video first, so the viewer spreads its frame budget evenly over them
-        for i, (info, stem) in enumerate(zip(probe_dataset(paths), stems, strict=True)):
+        for i, (info, stem) in enumerate(zip(infos or probe_dataset(paths), stems, strict=True)):
             viewer.video_start(i, max(info.n_frames, info.n_frames_announced), name=stem)
     tracks, frames = [], []
     for i, (path, stem) in enumerate(tqdm(list(zip(paths, stems, strict=True)), desc="videos", unit="video",
                                           disable=not progress, leave=False)):
         cached = tracks_dir / f"{stem}.npz" if tracks_dir is not None else None
+        sink = _ExpertFrames(i, viewer)
         if cached is not None and cached.is_file():
             track = load_track(cached)
+            for f in open_video(path):
+                sink(f)
         else:
-            track = detect_video(path, detector, progress=progress)
+            track = detect_video(path, detector, progress=progress, on_frame=sink)
             if cached is not None:
                 save_track(cached, track)
-        f80 = []
-        for t, f in enumerate(open_video(path)):
-            f80.append(preprocess(f))
-            if viewer is not None:
-                viewer.video_frame(i, t, f)
+        f80 = sink.frames80
         if len(f80) != len(track):
             raise InputError(f"{path}: decoded {len(f80)} frames but the track has {len(track)}")
         if len(f80) < 3:
@@ -347,13 +363,14 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     from vidimit.video import list_videos, probe_dataset
 
     paths = list_videos([str(v) for v in videos])
-    info0 = probe_dataset(paths[:1])[0]
+    infos = probe_dataset(paths)
+    info0 = infos[0]
     if (info0.height, info0.width) != tuple(env_frame.shape[:2]):  # legal, but the usual cause of a blind explorer
         sys.stderr.write(f"vidimit learn: warning: the videos are {info0.width}x{info0.height} but {cfg.env_id} "
                          f"renders {env_frame.shape[1]}x{env_frame.shape[0]}; the detector does not search over "
                          "scale, so a sprite drawn at another scale in the env will not be found\n")
     experts, phi_cfg = load_experts(paths, make_detector(cfg.detector, cfg.env_id), cfg.phi, run / "tracks",
-                                    progress, viewer)
+                                    progress, viewer, infos)
     if phi_cfg != cfg.phi:  # config.json holds the resolved config (e.g. the anchor chosen on these videos)
         cfg = dataclasses.replace(cfg, phi=phi_cfg)
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
