@@ -9,7 +9,11 @@ reproducible. Reads only the observation (gymnasium style `heuristic(env, obs)`)
 Two-link IK (link lengths `LINK1`, `LINK2`, from reacher.xml): with d = |target|,
 cos q2 = (d^2 - l1^2 - l2^2) / (2 l1 l2) and q1 = atan2(ty, tx) - atan2(l2 sin q2, l1 + l2 cos q2); of the two
 elbow solutions the one nearer the current q2 is taken (shorter path, no flipping). Torque
-`clip(KP * wrap(q* - q) - KD * dq, -1, 1)`; the gains were tuned by hand for a fast, non-oscillating reach.
+`clip(KP * wrap(q* - q) - KD * dq, -MAX_TORQUE, MAX_TORQUE)`. Reacher-v5's reward charges |a|^2 per step as much
+as the fingertip distance, so a gentle reach earns more than a fast one: the gains and the torque bound were chosen
+by a grid search (KP 0.2-0.7, KD 0.02-0.15, bound 0.2-1) on the true return of 30 episodes with reset seeds
+20000-20029, which no demo (seeds 0+) or test episode (10000+) uses. That took the expert from -5.24 (KP 0.5,
+KD 0.1, bound 1) to -4.16 there; over 50 other episodes (seeds 30000+) it scores -3.87.
 """
 
 from __future__ import annotations
@@ -20,8 +24,9 @@ import numpy as np
 
 LINK1 = 0.1
 LINK2 = 0.11
-KP = 0.5  # action units per radian of angle error
-KD = 0.1  # action units per rad/s
+KP = 0.3  # action units per radian of angle error
+KD = 0.05  # action units per rad/s
+MAX_TORQUE = 0.35  # |action| bound the expert keeps to (the env allows 1): torque is charged in the reward
 Q2_LIMIT = 3.0  # reacher.xml joint1 range
 
 
@@ -46,12 +51,12 @@ def joint_target(obs: np.ndarray) -> np.ndarray:
 
 
 def heuristic(env, obs: np.ndarray) -> np.ndarray:
-    """PD torques [2] in [-1, 1] towards the IK solution; `env` is unused (kept for the gymnasium signature)."""
+    """PD torques [2] in [-MAX_TORQUE, MAX_TORQUE] towards the IK solution; `env` is unused (gymnasium signature)."""
     obs = np.asarray(obs, np.float64)
     q = np.array([math.atan2(obs[2], obs[0]), math.atan2(obs[3], obs[1])])
     q_star = joint_target(obs)
     err = np.array([_wrap(q_star[0] - q[0]), q_star[1] - q[1]])  # q2 is a bounded hinge: no wrapping
-    return np.clip(KP * err - KD * obs[6:8], -1.0, 1.0).astype(np.float32)
+    return np.clip(KP * err - KD * obs[6:8], -MAX_TORQUE, MAX_TORQUE).astype(np.float32)
 
 
 class ReacherExpert:

@@ -105,3 +105,28 @@ def test_lookahead_only_overrides_a_doomed_rule():
     # free flight, rule safe: identical
     easy = _info(200, 0, [(250, 150)])
     assert ex.act(None, easy) == rule.act(None, easy)
+
+
+def test_reacher_expert_reaches_gently_and_beats_its_old_gains(monkeypatch):
+    """The analytic Reacher-v5 expert keeps |torque| <= MAX_TORQUE, ends with the fingertip on the target, and its
+    tuned gains earn more of the env's reward (distance + torque^2) than the first hand-set ones (KP 0.5, KD 0.1,
+    bound 1) on episodes the tuning never saw (seeds 40000+)."""
+    pytest.importorskip("mujoco")
+    from vidimit import continuous as C  # noqa: N812
+    from vidimit.envs import reacher_expert as R  # noqa: N812
+
+    env = C.make_env("Reacher-v5", {})
+    for seed in range(40000, 40003):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(50):
+            a = R.heuristic(env, obs)
+            assert np.all(np.abs(a) <= R.MAX_TORQUE + 1e-6)
+            obs, _, _, _, info = env.step(a)
+        assert -info["reward_dist"] < 0.005  # within 5 mm of the target after one episode
+    env.close()
+    tuned = C.rollout_returns(R.heuristic, "Reacher-v5", {}, 10, seed=40000)["mean_return"]
+    monkeypatch.setattr(R, "KP", 0.5)
+    monkeypatch.setattr(R, "KD", 0.1)
+    monkeypatch.setattr(R, "MAX_TORQUE", 1.0)
+    old = C.rollout_returns(R.heuristic, "Reacher-v5", {}, 10, seed=40000)["mean_return"]
+    assert tuned > old + 0.5, (tuned, old)
