@@ -200,3 +200,62 @@ def test_learn_command_one_shot_in_process(tmp_path, demos1):
                               dynamics=str(tmp_path / "dyn.pt"))
     assert learn_command(args) == 0
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["mode"] == "one-shot"
+
+
+def test_leash_ends_an_explorer_episode_when_phi_leaves_the_experts_box():
+    """A constant push to the right wall: the leashed explorer's episode ends (terminated) on the step phi
+    leaves the box, before the wall; every step up to it is in the buffer; without a leash it runs on."""
+    from vidimit.replay import ReplayBuffer, ReplayConfig
+
+    def run(leash):
+        env = C.make_env(OBST, {"n_obstacles": 1}, 200)
+        buf = ReplayBuffer(ReplayConfig(alpha=0.0))
+        w = C._make_explorer_wrapper_cls()(env, np.array(PHI_SLICE), np.zeros(12, np.float32),
+                                           np.ones(12, np.float32), buf, leash=leash)
+        obs, _ = w.reset(seed=3)
+        x0, steps = float(obs[0]), 0
+        while True:
+            obs, _, term, trunc, _ = w.step(np.array([1.0, 0.0], np.float32))
+            steps += 1
+            if term or trunc:
+                return w, buf, float(obs[0]), x0, steps, term
+
+    hi = 8.0
+    w, buf, x_end, x0, steps, term = run((np.array([0.5, 0.5]), np.array([hi, 9.5])))
+    assert x0 < hi and term and w.leashed == 1
+    assert hi < x_end <= hi + MAX_STEP + 1e-5  # the first step out of the box ends it, well before the wall at 10
+    assert len(buf) == steps == int(np.ceil((hi - x0) / MAX_STEP + 1e-9))
+    w2, buf2, *_ = run(None)
+    assert w2.leashed == 0 and len(buf2) > len(buf)  # unleashed, it drives on (into the wall or the obstacle)
+
+
+def test_leash_box_comes_from_the_demos_and_only_with_the_estimated_reward():
+    """run_algorithm1 builds the leash from the expert's phi range (widened by leash_margin) with the estimated
+    reward, and none with the true reward (where an early end could be a reward of its own)."""
+    demos = record_state_demos(OBST, {"n_obstacles": 1}, heuristic, 6, 0, PHI_SLICE, PHI_NAMES).without_actions()
+    seen = {}
+    orig = C._make_explorer_wrapper_cls
+
+    def spy():
+        cls = orig()
+
+        class Spy(cls):
+            def __init__(self, *a, leash=None, **kw):
+                seen["leash"] = leash
+                super().__init__(*a, leash=leash, **kw)
+
+        return Spy
+
+    try:
+        C._make_explorer_wrapper_cls = spy
+        cfg = C.preset("tiny", cycles=1, switching_frequency=1, leash_margin=0.1)
+        C.run_algorithm1(demos, cfg, 0, log=lambda *a: None)
+        phis = np.concatenate(demos.phis())
+        lo, hi = phis.min(0), phis.max(0)
+        assert np.allclose(seen["leash"][0], lo - 0.1 * (hi - lo))
+        assert np.allclose(seen["leash"][1], hi + 0.1 * (hi - lo))
+        C.run_algorithm1(demos, C.preset("tiny", cycles=1, switching_frequency=1, reward="true"), 0,
+                         log=lambda *a: None)
+        assert seen["leash"] is None
+    finally:
+        C._make_explorer_wrapper_cls = orig

@@ -58,6 +58,14 @@ class ContinuousConfig:
     max_episode_steps: evaluation (and explorer) episode length (None: the env's own).
     explore_episode_steps: explorer episode length; None = 1.5 x the longest demo (at most the env's own).
     env_id, env_kwargs: override the env stored in the demos file (None: the demos' own).
+    leash_margin: with the estimated reward, an explorer episode ends (terminated) as soon as phi leaves the
+    box the expert's phi spans, widened by this fraction of its range on each side (None: never). Outside
+    it f is never used (eq. 4 evaluates it at expert states only), and the heuristic reward is not to be
+    trusted there: the predictor, which never saw the expert there, finds motion along an arena wall
+    predictable, so unleashed DDPG learns to slide along walls and fills the buffer with clipped motion
+    (39% of it on the obstacle avoider) that f's 8 units then spend themselves on. Ending the episode there
+    costs the explorer its future (positive) reward, which is the incentive to stay. Not applied with the
+    true reward (an early end could then be a reward of its own).
     """
 
     policy_hidden: tuple[int, ...] = (64, 64)
@@ -92,6 +100,7 @@ class ContinuousConfig:
     explore_episode_steps: int | None = None
     env_id: str | None = None
     env_kwargs: dict[str, Any] | None = None
+    leash_margin: float | None = 0.05
 
     def __post_init__(self) -> None:
         if self.reward not in ("estimated", "true"):
@@ -387,8 +396,11 @@ def _make_explorer_wrapper_cls():
         The true returns of finished episodes are kept in `episode_returns` for the curve.
         """
 
-        def __init__(self, env, phi_slice, mean, std, buffer, predictor=None, reward_cfg=None, reward_idx=None):
+        def __init__(self, env, phi_slice, mean, std, buffer, predictor=None, reward_cfg=None, reward_idx=None,
+                     leash=None):
             super().__init__(env)
+            self.leash = leash  # (low [D], high [D]) or None: the episode ends when phi leaves this box
+            self.leashed = 0  # episodes ended by the leash
             self.phi_slice, self.mean, self.std = np.asarray(phi_slice), mean, std
             self.buffer, self.predictor = buffer, predictor
             self.reward_cfg, self.reward_idx = reward_cfg, reward_idx
@@ -427,6 +439,10 @@ def _make_explorer_wrapper_cls():
             self._raw = raw
             self._ret += float(r_true)
             self._est += r_est
+            if self.leash is not None and not (term or trunc) and (
+                    np.any(nphi < self.leash[0]) or np.any(nphi > self.leash[1])):
+                term = True
+                self.leashed += 1
             if term or trunc:
                 self.episode_returns.append(self._ret)
                 self.estimated_returns.append(self._est)
@@ -532,7 +548,13 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     if explore_steps is not None:
         env.close()
         env = make_env(demos.env_id, demos.env_kwargs, explore_steps)
-    wrapped = _make_explorer_wrapper_cls()(env, demos.phi_slice, mean, std, buffer, predictor, reward_cfg, reward_idx)
+    leash = None
+    if predictor is not None and cfg.leash_margin is not None:
+        allphi = np.concatenate(demos.phis())
+        lo, hi = allphi.min(0), allphi.max(0)
+        leash = (lo - cfg.leash_margin * (hi - lo), hi + cfg.leash_margin * (hi - lo))
+    wrapped = _make_explorer_wrapper_cls()(env, demos.phi_slice, mean, std, buffer, predictor, reward_cfg, reward_idx,
+                                           leash=leash)
     noise = NormalActionNoise(np.zeros(A), cfg.ddpg_noise * (high - low) / 2.0)
     ddpg = DDPG("MlpPolicy", wrapped, learning_rate=cfg.ddpg_lr, batch_size=cfg.ddpg_batch, gamma=cfg.ddpg_gamma,
                 learning_starts=cfg.ddpg_learning_starts, action_noise=noise, seed=seed, device="cpu", verbose=0,
@@ -583,6 +605,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
         dyn = train_dynamics(buffer.as_transitions(), replace(dcfg, steps=cfg.dynamics_final_steps), seed, model=dyn,
                              names=demos.phi_names, sample_p=buffer.probabilities(), log=log, step0=10**7)
     out.update(dynamics=dyn, explorer_episodes=len(wrapped.episode_returns), replay_size=len(buffer), ddpg=ddpg,
+               leashed_episodes=wrapped.leashed,
                buffer=buffer, explore_episode_steps=explore_steps)
     if dyn is not None:
         out["val_phi_rmse"] = phi_error(policy, dyn, s_va, p_va, n_va)
@@ -652,6 +675,7 @@ def learn_from_demos(demo_paths: Sequence[str | Path], out_dir: str | Path, cfg:
         "env_id": demos.env_id, "env_kwargs": demos.env_kwargs, "demo_episodes": len(demos.states),
         "train_episodes": res["train_episodes"], "val_episodes": res["val_episodes"],
         "dynamics": cfg.dynamics, "explorer_episodes": res.get("explorer_episodes", 0),
+        "explorer_leashed_episodes": res.get("leashed_episodes", 0),
         "val_phi_rmse": res.get("val_phi_rmse"), "eval_mean_return": ev["mean_return"],
         "eval_std_return": ev["std_return"], "eval_episodes": ev["episodes"], "eval_collisions": ev["collisions"],
         "eval_arrivals": ev["arrivals"], "curve": res["curve"], "reward_sigma": res.get("reward_sigma"),
