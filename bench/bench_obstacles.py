@@ -7,6 +7,10 @@
 3. Behaviour cloning from the TRUE actions of the same 500 demos (same network, same train split, same steps).
 4. Expert, BC and vidimit each play the same 50 two-obstacle test episodes (reset seeds 10000..10049).
 
+Steps 1-3 run once per training seed (default 5 seeds): one seed's result is mostly luck (BC alone scored 129 to
+187 across seeds on the same data, one collision costing about 6 points of the mean). The table gives the mean
+over seeds, each seed's figure, and at how many seeds vidimit >= BC (same seed = same split and initial weights).
+
 Writes bench/results/obstacles.json (expert, bc, vidimit mean returns and more) and prints a table.
 `--quick`: 200 / 100 demos and a shorter Algorithm 1 (a few minutes); the default is the paper's setting.
 """
@@ -32,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_obstacles"), help="work folder (replaced)")
     ap.add_argument("--results", default=None, help="results JSON (default bench/results/obstacles[_quick].json)")
     ap.add_argument("--episodes", type=int, default=50, help="test episodes per row")
+    ap.add_argument("--seeds", default=None, help="training seeds, comma-separated (default 0,1,2,3,4; --quick: 0)")
     args = ap.parse_args(argv)
 
     import torch
@@ -42,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     from vidimit.envs.obstacles import OBSTACLES_ID, PHI_NAMES, PHI_SLICE, heuristic
 
     n1, n2 = (200, 100) if args.quick else (1000, 500)
+    seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else ([0] if args.quick else [0, 1, 2, 3, 4])
     cfg1 = C.preset("quick" if args.quick else "default")
     work = Path(args.out)
     if work.exists():
@@ -54,56 +60,74 @@ def main(argv: list[str] | None = None) -> int:
     save_demos(work / "two.npz", record_state_demos(OBSTACLES_ID, {"n_obstacles": 2}, heuristic, n2, 100_000,
                                                     PHI_SLICE, PHI_NAMES))
     t_demos = time.time() - t0
-
-    t0 = time.time()
-    s1 = C.learn_from_demos([work / "one.npz"], work / "run1", cfg1, seed=args.seed)
-    t_alg1 = time.time() - t0
-    t0 = time.time()
-    cfg2 = C.preset("quick" if args.quick else "default", dynamics=str(work / "run1" / "dynamics.pt"),
-                    final_eval_episodes=args.episodes)
-    s2 = C.learn_from_demos([work / "two.npz"], work / "run2", cfg2, seed=args.seed)
-    t_oneshot = time.time() - t0
-    vid, _ = C.load_mlp_policy(work / "run2" / "policy.pt")
-
-    # behaviour cloning from true actions: same network, same train episodes, same number of steps
-    demos2 = load_demos(work / "two.npz", with_actions=True)
-    tr_idx, _ = C.split_episodes(len(demos2.states), cfg2.val_fraction, args.seed)
-    train = demos2.subset(tr_idx)
-    s_tr = np.concatenate([ep[:-1] for ep in train.states]).astype(np.float32)
-    a_tr = np.concatenate(train.actions).astype(np.float32)
-    mean, std = C.state_stats(train.states)
-    bc = C.make_policy(demos2.state_dim, 2, cfg2.policy_hidden, mean, std, -np.ones(2), np.ones(2), args.seed)
-    t0 = time.time()
-    bc_loss = C.train_bc(bc, s_tr, a_tr, cfg2.oneshot_steps, cfg2.mb_batch, cfg2.oneshot_lr, args.seed)
-    t_bc = time.time() - t0
-
     env2 = {"n_obstacles": 2}
-    rows = {
-        "expert": C.rollout_returns(heuristic, OBSTACLES_ID, env2, args.episodes),
-        "bc": C.rollout_returns(C.policy_actor(bc), OBSTACLES_ID, env2, args.episodes),
-        "vidimit": C.rollout_returns(C.policy_actor(vid), OBSTACLES_ID, env2, args.episodes),
-    }
-    print(f"\nTwo-obstacle one-shot transfer, {args.episodes} test episodes (reset seeds {C.EVAL_SEED}+)")
-    print(f"{'':10s} {'mean return':>12s} {'std':>8s} {'arrivals':>9s} {'collisions':>11s}")
-    for name, r in rows.items():
-        print(f"{name:10s} {r['mean_return']:12.1f} {r['std_return']:8.1f} {r['arrivals']:9d} {r['collisions']:11d}")
-    print(f"\none-obstacle Algorithm 1: {s1['explorer_episodes']} explorer episodes, its own policy "
-          f"{s1['eval_mean_return']:.1f} on 1 obstacle; val phi rmse {s1['val_phi_rmse']:.4f}")
-    print(f"times: demos {t_demos:.0f}s, Algorithm 1 {t_alg1:.0f}s, one-shot {t_oneshot:.0f}s, BC {t_bc:.0f}s")
+    expert = C.rollout_returns(heuristic, OBSTACLES_ID, env2, args.episodes)
+    demos2 = load_demos(work / "two.npz", with_actions=True)
+
+    per_seed, times = [], []
+    for seed in seeds:
+        # the whole pipeline per training seed: Algorithm 1 (f), one-shot eq. 4, and BC on that seed's split
+        t0 = time.time()
+        s1 = C.learn_from_demos([work / "one.npz"], work / f"run1_s{seed}", cfg1, seed=seed, progress=False)
+        t_alg1 = time.time() - t0
+        t0 = time.time()
+        cfg2 = C.preset("quick" if args.quick else "default", dynamics=str(work / f"run1_s{seed}" / "dynamics.pt"),
+                        final_eval_episodes=args.episodes)
+        s2 = C.learn_from_demos([work / "two.npz"], work / f"run2_s{seed}", cfg2, seed=seed, progress=False)
+        t_oneshot = time.time() - t0
+        vid, _ = C.load_mlp_policy(work / f"run2_s{seed}" / "policy.pt")
+
+        # behaviour cloning from true actions: same network, same train episodes, same number of steps
+        tr_idx, _ = C.split_episodes(len(demos2.states), cfg2.val_fraction, seed)
+        train = demos2.subset(tr_idx)
+        s_tr = np.concatenate([ep[:-1] for ep in train.states]).astype(np.float32)
+        a_tr = np.concatenate(train.actions).astype(np.float32)
+        mean, std = C.state_stats(train.states)
+        bc = C.make_policy(demos2.state_dim, 2, cfg2.policy_hidden, mean, std, -np.ones(2), np.ones(2), seed)
+        t0 = time.time()
+        bc_loss = C.train_bc(bc, s_tr, a_tr, cfg2.oneshot_steps, cfg2.mb_batch, cfg2.oneshot_lr, seed)
+        t_bc = time.time() - t0
+        rows = {"bc": C.rollout_returns(C.policy_actor(bc), OBSTACLES_ID, env2, args.episodes),
+                "vidimit": C.rollout_returns(C.policy_actor(vid), OBSTACLES_ID, env2, args.episodes)}
+        per_seed.append({
+            "seed": seed, "bc": rows["bc"]["mean_return"], "vidimit": rows["vidimit"]["mean_return"],
+            "details": {k: {kk: vv for kk, vv in v.items() if kk != "returns"} for k, v in rows.items()},
+            "algorithm1": {k: s1[k] for k in ("explorer_episodes", "eval_mean_return", "val_phi_rmse",
+                                              "reward_sigma", "train_episodes", "val_episodes")},
+            "oneshot_val_phi_rmse": s2["val_phi_rmse"], "bc_final_loss": bc_loss,
+            "seconds": {"algorithm1": t_alg1, "oneshot": t_oneshot, "bc": t_bc}})
+        times.append(t_alg1 + t_oneshot + t_bc)
+        print(f"seed {seed}: bc {rows['bc']['mean_return']:.1f} ({rows['bc']['collisions']} collisions), "
+              f"vidimit {rows['vidimit']['mean_return']:.1f} ({rows['vidimit']['collisions']} collisions); "
+              f"Algorithm 1 {t_alg1:.0f}s, one-shot {t_oneshot:.0f}s, BC {t_bc:.0f}s", flush=True)
+
+    def col(name: str, key: str) -> list[float]:
+        return [float(p["details"][name][key]) for p in per_seed]
+
+    bc_m, vid_m = (float(np.mean([p[k] for p in per_seed])) for k in ("bc", "vidimit"))
+    print(f"\nTwo-obstacle one-shot transfer, {args.episodes} test episodes (reset seeds {C.EVAL_SEED}+), "
+          f"training seeds {seeds}")
+    print(f"{'':10s} {'mean return':>12s} {'per seed':>40s} {'arrivals':>9s} {'collisions':>11s}")
+    print(f"{'expert':10s} {expert['mean_return']:12.1f} {'-':>40s} {expert['arrivals']:9d} {expert['collisions']:11d}")
+    for name, m in (("bc", bc_m), ("vidimit", vid_m)):
+        ps = " ".join(f"{p[name]:.1f}" for p in per_seed)
+        print(f"{name:10s} {m:12.1f} {ps:>40s} {np.mean(col(name, 'arrivals')):9.1f} "
+              f"{np.mean(col(name, 'collisions')):11.1f}")
+    wins = sum(p["vidimit"] >= p["bc"] for p in per_seed)
+    print(f"vidimit >= BC at {wins} of {len(seeds)} seeds; mean ratio vidimit / BC = {vid_m / bc_m:.3f}")
+    print(f"times: demos {t_demos:.0f}s, per seed {np.mean(times):.0f}s")
 
     result = {
-        "expert": rows["expert"]["mean_return"], "bc": rows["bc"]["mean_return"],
-        "vidimit": rows["vidimit"]["mean_return"],
-        "episodes": args.episodes, "quick": args.quick, "seed": args.seed,
-        "details": {k: {kk: vv for kk, vv in v.items() if kk != "returns"} for k, v in rows.items()},
+        "expert": expert["mean_return"], "bc": bc_m, "vidimit": vid_m,
+        "aggregation": "bc and vidimit: mean over training seeds of the mean return over the test episodes",
+        "vidimit_ge_bc_seeds": wins, "seeds": seeds, "per_seed": per_seed,
+        "episodes": args.episodes, "quick": args.quick,
+        "expert_details": {k: v for k, v in expert.items() if k != "returns"},
         "demos_one_obstacle": n1, "demos_two_obstacles": n2,
-        "algorithm1": {k: s1[k] for k in ("explorer_episodes", "eval_mean_return", "val_phi_rmse", "reward_sigma",
-                                          "train_episodes", "val_episodes")},
-        "oneshot_val_phi_rmse": s2["val_phi_rmse"], "bc_final_loss": bc_loss,
-        "seconds": {"demos": t_demos, "algorithm1": t_alg1, "oneshot": t_oneshot, "bc": t_bc},
+        "seconds": {"demos": t_demos, "per_seed_mean": float(np.mean(times))},
         "config": {"policy_hidden": list(cfg1.policy_hidden), "dynamics_hidden": cfg1.dynamics_hidden,
                    "switching_frequency": cfg1.switching_frequency, "cycles": cfg1.cycles,
-                   "oneshot_steps": cfg2.oneshot_steps},
+                   "oneshot_steps": cfg2.oneshot_steps, "leash_margin": cfg1.leash_margin},
         "machine": f"{platform.machine()} {platform.processor() or ''} python {sys.version.split()[0]}".strip(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }

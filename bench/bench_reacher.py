@@ -4,8 +4,9 @@ gymnasium's MuJoCo Reacher-v5 stands in for roboschool's reacher. 500 state traj
 analytic expert (envs/reacher_expert.py: inverse kinematics + PD); phi = the joint angles (as cos, sin: obs
 columns 0-3) and joint velocities (columns 6, 7). Both learners run the same loop (vidimit.continuous.
 run_algorithm1 with reward="true": DDPG, switching frequency 5 episodes, the same seed) and are evaluated after
-every 5 explorer episodes on the same 5 test episodes; vidimit additionally fits f on the replay buffer and
-applies eq. 4 to the shared actor after each 5 episodes. The explorer plays Reacher-v5's own 50-step episodes.
+every 5 explorer episodes on the same 20 test episodes (reset seeds 10000-10019; 5 were too few: the ranking of
+two policies flipped between test sets); vidimit additionally fits f on the replay buffer and applies eq. 4 to the
+shared actor after each 5 episodes. The explorer plays Reacher-v5's own 50-step episodes.
 
 Figures: ddpg_final_return (mean eval return over DDPG's last 10% of episodes), ddpg_episodes (its budget),
 vidimit_episodes_to_ddpg_final (first explorer-episode count at which vidimit's eval return, averaged over 3
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     base = {"policy_hidden": (128, 64), "dynamics_hidden": 128, "reward": "true", "switching_frequency": sw,
             "cycles": episodes // sw, "ddpg_noise": 0.1, "ddpg_gamma": 0.99, "ddpg_learning_starts": 500,
             "dynamics_first_steps": 2000, "dynamics_steps": 300, "mb_steps": 500, "mb_min_transitions": 2500,
-            "eval_episodes": 5, "final_eval_episodes": 20}
+            "eval_episodes": 20, "final_eval_episodes": 50}
     results, times = {}, {}
     vid_episodes = args.vidimit_episodes or (episodes if args.quick else episodes // 2)
     for name, mb in (("ddpg", False), ("vidimit", True)):
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     ddpg_reach = episodes_to_reach(ddpg_curve, ddpg_final)
     ratio = None if reach is None else reach / episodes
     print(f"\nReacher-v5, true reward, {episodes} DDPG / {vid_episodes} vidimit explorer episodes, eval every {sw} "
-          "episodes (5 test episodes)")
+          f"episodes ({base['eval_episodes']} test episodes)")
     print(f"{'':8s} {'final (last 10%)':>17s} {'episodes to DDPG final':>23s}")
     vid_final = float(np.mean([r for _, r in vid_curve[-max(1, len(vid_curve) // 10):]]))
     print(f"{'expert':8s} {expert['mean_return']:17.2f} {'-':>23s}")
@@ -116,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     ax.axhline(expert["mean_return"], color="gray", ls=":", label="expert")
     ax.axhline(ddpg_final, color="C0", ls="--", lw=0.8)
     ax.set_xlabel("explorer episodes")
-    ax.set_ylabel("test return (5 episodes)")
+    ax.set_ylabel(f"test return ({base['eval_episodes']} episodes)")
     ax.set_title("Reacher-v5, true reward")
     ax.legend()
     fig.tight_layout()
