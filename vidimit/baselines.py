@@ -5,6 +5,12 @@
   issue asks the learned policy to reach >= 95% of its return: this isolates what action inference costs.
 - `evaluate_expert`: the scripted expert that made the videos, played through the same rollout loop
   (same fresh env per episode, same seeds), so "% of the expert" compares like with like.
+- The model-free baselines of the paper's Figure 3(a), on the same 4x80x80 frame stack and with the same DQN
+  (vidimit.explorer: network, schedule, budget):
+  - `explorer_dqn(RUN)`, "DQN, estimated reward": the run's own explorer, played greedily. It is what
+    vidimit's exploration learned by itself from the heuristic reward of eq. 1, before any model-based step.
+  - `train_dqn_true_reward`, "DQN, true reward": the same DQN trained on the env's own reward, which vidimit
+    never sees. It is the model-free learner vidimit has to beat with fewer env steps.
 """
 
 from __future__ import annotations
@@ -96,3 +102,58 @@ def evaluate_expert(env_id: str, env_kwargs: Mapping[str, Any] | None = None, ep
         env.close()
     return rollouts(actor, None, env_id, env_kwargs, episodes=episodes, seed=seed, max_steps=max_steps,
                     progress=progress, desc="expert")
+
+
+class DQNActor:
+    """A stable-baselines3 DQN on the frame stack as a rollout Actor: greedy (its epsilon plays no part)."""
+
+    def __init__(self, model: Any, steps: int):
+        self.model, self.steps = model, int(steps)
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, stack_u8: np.ndarray, obs: Any, info: dict[str, Any]) -> int:
+        action, _ = self.model.predict(stack_u8, deterministic=True)
+        return int(action)
+
+
+def explorer_dqn(run_dir: str | Path, device: str = "cpu") -> DQNActor:
+    """RUN/checkpoint/explorer.zip (the DQN `vidimit learn` explored with, on the estimated reward) as an Actor."""
+    from vidimit.explorer import _budget_dqn_class
+
+    path = Path(run_dir) / "checkpoint" / "explorer.zip"
+    if not path.is_file():
+        raise InputError(f"{run_dir}: no explorer checkpoint {path} (a discrete `vidimit learn` run that finished "
+                         "at least one cycle has one)")
+    try:
+        model = _budget_dqn_class().load(str(path), device=device)
+    except Exception as e:
+        raise InputError(f"{path}: not a readable explorer checkpoint ({type(e).__name__})") from None
+    return DQNActor(model, model.num_timesteps)
+
+
+def train_dqn_true_reward(env_id: str, env_kwargs: Mapping[str, Any] | None, steps: int, cfg: Any = None,
+                          seed: int = 0, device: str = "cpu", progress: bool = True,
+                          on_chunk: Callable[[DQNActor], None] | None = None, chunk: int = 0) -> DQNActor:
+    """The explorer's DQN (same `ExplorerConfig`, so the same network, epsilon schedule and replay) trained for
+    `steps` env steps on the env's TRUE reward. `on_chunk(actor)` is called every `chunk` steps (a learning
+    curve for the benchmark) and after the last step."""
+    from vidimit.evaluate import make_env
+    from vidimit.explorer import Explorer, ExplorerConfig, TrueRewardEnv
+
+    if steps < 1:
+        raise InputError(f"DQN steps must be >= 1, got {steps}")
+    env = make_env(env_id, env_kwargs)
+    explorer = Explorer(TrueRewardEnv(env, env_id), cfg or ExplorerConfig(), seed, device)
+    done = 0
+    try:
+        while done < steps:
+            n = min(chunk or steps, steps - done)
+            explorer.explore(n, progress=progress, desc=f"DQN, true reward ({done}+{n} steps)")
+            done += n
+            if on_chunk is not None:
+                on_chunk(DQNActor(explorer.model, done))
+    finally:
+        env.close()
+    return DQNActor(explorer.model, done)

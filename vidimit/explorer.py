@@ -182,6 +182,26 @@ class EstimatedRewardEnv(gym.Wrapper):
         return stack, r, terminated, truncated, info
 
 
+class TrueRewardEnv(gym.Wrapper):
+    """The explorer's observation (the [4, 80, 80] uint8 frame stack of the rendered frames) with the env's TRUE
+    reward: the model-free baseline "DQN with the true reward" (paper Fig. 3a) sees exactly what the explorer
+    sees, and only the reward differs. Nothing is recorded; there is no detector or predictor."""
+
+    def __init__(self, env: Any, env_id: str = ""):
+        super().__init__(env)
+        self.observation_space = gym.spaces.Box(0, 255, (STACK, FRAME_SIZE, FRAME_SIZE), np.uint8)
+        self.env_id = env_id
+        self.stacker = FrameStacker()
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        _, info = self.env.reset(seed=seed, options=options)
+        return self.stacker.reset(render_rgb(self.env, self.env_id)), info
+
+    def step(self, action):
+        _, reward, terminated, truncated, info = self.env.step(action)
+        return self.stacker.push(render_rgb(self.env, self.env_id)), float(reward), terminated, truncated, info
+
+
 def _small_cnn_class():
     import torch
     from stable_baselines3.common.torch_layers import BaseFeaturesExtractor

@@ -20,6 +20,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--bc-true", default=None, metavar="DIR",
                    help="add BC from the true actions of the videos in DIR (needs DIR/truth/; trained with the "
                         "first policy's settings and the run's seed)")
+    p.add_argument("--dqn-estimated", action="store_true",
+                   help="add the first RUN's own explorer (DQN on the estimated reward, RUN/checkpoint/explorer.zip)")
+    p.add_argument("--dqn-true", action="store_true",
+                   help="add the same DQN trained on the env's TRUE reward (paper Fig. 3a); with the first RUN's "
+                        "explorer settings and, unless --dqn-steps, its env-step budget")
+    p.add_argument("--dqn-steps", type=int, default=None, metavar="N", help="env steps for --dqn-true")
     p.add_argument("--env", default=None, metavar="ID", help="env id (default: the first policy's)")
     p.add_argument("--env-kwargs", nargs="*", default=None, metavar="K=V", help="extra env arguments")
     p.add_argument("--episodes", type=int, default=20, help="episodes per method (default 20)")
@@ -37,14 +43,40 @@ def _train_seed(src: Path) -> int:
         return 0
 
 
+def _run_explorer_settings(src: Path | None) -> tuple[object, int | None, int]:
+    """(ExplorerConfig, env steps, seed) of a discrete learn run folder; defaults where there is none."""
+    from vidimit.explorer import ExplorerConfig
+
+    if src is None or not src.is_dir() or not (src / "config.json").is_file():
+        return ExplorerConfig(), None, _train_seed(src) if src is not None else 0
+    from vidimit.learn import config_from_dict
+
+    try:
+        d = json.loads((src / "config.json").read_text(encoding="utf-8"))
+        cfg = config_from_dict(d)
+    except (OSError, ValueError, TypeError):
+        return ExplorerConfig(), None, _train_seed(src)
+    steps = None
+    if (src / "summary.json").is_file():
+        try:
+            steps = int(json.loads((src / "summary.json").read_text(encoding="utf-8"))["env_steps"])
+        except (OSError, ValueError, KeyError, TypeError):
+            steps = None
+    return cfg.explorer, steps or cfg.budget_steps, cfg.seed
+
+
 def run(args: argparse.Namespace) -> int:
     from vidimit.baselines import bc_from_true_actions, evaluate_expert
     from vidimit.errors import InputError
     from vidimit.evaluate import DEFAULT_ENV_ID, evaluate, resolve_policy
     from vidimit.runs import parse_kv
 
-    if not args.policies and not args.expert and not args.bc_true:
-        raise InputError("nothing to compare: give RUN|POLICY arguments, --expert or --bc-true DIR")
+    if not args.policies and not args.expert and not args.bc_true and not args.dqn_true:
+        raise InputError("nothing to compare: give RUN|POLICY arguments, --expert, --bc-true DIR or --dqn-true")
+    if args.dqn_estimated and not (args.policies and Path(args.policies[0]).is_dir()):
+        raise InputError("--dqn-estimated needs a run folder as the first RUN (it plays RUN/checkpoint/explorer.zip)")
+    if args.dqn_steps is not None and args.dqn_steps < 1:
+        raise InputError(f"--dqn-steps must be >= 1, got {args.dqn_steps}")
     env_kwargs = dict(parse_kv(args.env_kwargs)) if args.env_kwargs is not None else None
     loaded = []
     for s in args.policies:
@@ -67,6 +99,25 @@ def run(args: argparse.Namespace) -> int:
         bc = bc_from_true_actions([args.bc_true], n_actions=loaded[0][2].n_actions if loaded else 2, cfg=cfg,
                                   seed=seed)
         rows.append(("bc-true", evaluate(bc, env_id, env_kwargs, progress=True, **common)))
+    if args.dqn_estimated:
+        from vidimit.baselines import explorer_dqn
+        from vidimit.evaluate import rollouts
+
+        dqn = explorer_dqn(loaded[0][1])
+        rows.append((f"dqn-estimated ({dqn.steps} steps)", rollouts(dqn, None, env_id, env_kwargs, progress=True,
+                                                                    desc="dqn-estimated", **common)))
+    if args.dqn_true:
+        from vidimit.baselines import train_dqn_true_reward
+        from vidimit.evaluate import rollouts
+
+        ecfg, steps, seed = _run_explorer_settings(loaded[0][1] if loaded else None)
+        steps = args.dqn_steps or steps
+        if steps is None:
+            raise InputError("--dqn-true without a run folder needs --dqn-steps N")
+        sys.stderr.write(f"training DQN on the true reward for {steps} env steps (seed {seed}) ...\n")
+        dqn = train_dqn_true_reward(env_id, env_kwargs, steps, ecfg, seed=seed)
+        rows.append((f"dqn-true ({steps} steps)", rollouts(dqn, None, env_id, env_kwargs, progress=True,
+                                                           desc="dqn-true", **common)))
     for name, _src, policy, _meta in loaded:
         rows.append((name, evaluate(policy, env_id, env_kwargs, progress=True, **common)))
 
