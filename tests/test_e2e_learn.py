@@ -39,8 +39,11 @@ def run(rec, tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     One learn serves every test here (the suite's time budget); tests/test_learn.py runs uninterrupted ones.
     """
     run_dir = tmp_path_factory.mktemp("runs") / "tiny"
+    # SIGINT back to its default in the child: a suite started in the background of a non-interactive shell
+    # (`make test &`) runs with SIGINT ignored, which every child inherits, and learn would then not see Ctrl-C
     p = subprocess.Popen([*VIDIMIT, "learn", str(rec), "--preset", "tiny", "--out", str(run_dir), "--seed", "0",
-                          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+                          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     state = run_dir / "state.json"
     deadline = time.time() + 240
     while time.time() < deadline and p.poll() is None:
@@ -106,6 +109,27 @@ def test_evaluate_json_on_the_run(run):
     assert e.returncode == 0, e.stderr[-2000:]
     res = json.loads(e.stdout)
     assert res["episodes"] == 2 and {"mean_return", "std_return", "mean_length"} <= set(res)
+
+
+def test_compare_adds_the_model_free_baselines(run):
+    """`compare RUN --dqn-estimated --dqn-true`: the run's own explorer (its env steps as in summary.json) and a DQN
+    trained on the true reward with the run's explorer settings; both greedy, so a second call plays the same."""
+    run_dir, r = run
+    assert r.returncode == 0
+    steps = json.loads((run_dir / "summary.json").read_text())["env_steps"]
+    args = ("compare", str(run_dir), "--dqn-estimated", "--dqn-true", "--dqn-steps", "400", "--episodes", "2",
+            "--max-steps", "80", "--json")
+    outs = []
+    for _ in range(2):
+        c = cli(*args)
+        assert c.returncode == 0, c.stderr[-2000:]
+        outs.append({m["name"]: m for m in json.loads(c.stdout)["methods"]})
+    names = list(outs[0])
+    assert names == [f"dqn-estimated ({steps} steps)", "dqn-true (400 steps)", str(run_dir)]
+    for name in names:
+        a, b = outs[0][name], outs[1][name]
+        assert a["lengths"] == b["lengths"] and a["action_rates"] == b["action_rates"], name
+        assert 1 <= a["mean_length"] <= 80
 
 
 def _one_line_exit_2(r: subprocess.CompletedProcess) -> None:
