@@ -259,3 +259,18 @@ def test_leash_box_comes_from_the_demos_and_only_with_the_estimated_reward():
         assert seen["leash"] is None
     finally:
         C._make_explorer_wrapper_cls = orig
+
+
+def test_algorithm1_ends_with_the_model_based_fit_only_for_imitation():
+    """With the estimated reward Algorithm 1's policy ends as an eq. 4 fit through the final f (by default as long
+    as a one-shot fit), which leaves it closer to the expert's next phi on held-out demos than the loop's shared
+    actor; with the true reward the default is no closing fit."""
+    demos = record_state_demos(OBST, {"n_obstacles": 1}, heuristic, 8, 0, PHI_SLICE, PHI_NAMES).without_actions()
+    assert C.final_mb_steps(C.preset("tiny")) == C.preset("tiny").oneshot_steps > 0
+    assert C.final_mb_steps(C.preset("tiny", reward="true")) == 0
+    assert C.final_mb_steps(C.preset("tiny", reward="true", final_mb_steps=7)) == 7
+    kw = {"cycles": 2, "switching_frequency": 2, "mb_min_transitions": 50}
+    plain = C.run_algorithm1(demos, C.preset("tiny", final_mb_steps=0, **kw), 0, log=lambda *a: None)
+    fitted = C.run_algorithm1(demos, C.preset("tiny", final_mb_steps=400, **kw), 0, log=lambda *a: None)
+    assert "polish_mb_loss" in fitted and "polish_mb_loss" not in plain
+    assert fitted["val_phi_rmse"] < 0.5 * plain["val_phi_rmse"], (fitted["val_phi_rmse"], plain["val_phi_rmse"])

@@ -58,6 +58,8 @@ class ContinuousConfig:
     max_episode_steps: evaluation (and explorer) episode length (None: the env's own).
     explore_episode_steps: explorer episode length; None = 1.5 x the longest demo (at most the env's own).
     env_id, env_kwargs: override the env stored in the demos file (None: the demos' own).
+    final_mb_steps: Algorithm 1 ends with this many eq. 4 steps through the final f (annealed, at oneshot_lr);
+    None = oneshot_steps with the estimated reward, 0 with the true reward (`final_mb_steps(cfg)`).
     leash_margin: with the estimated reward, an explorer episode ends (terminated) as soon as phi leaves the
     box the expert's phi spans, widened by this fraction of its range on each side (None: never). Outside
     it f is never used (eq. 4 evaluates it at expert states only), and the heuristic reward is not to be
@@ -101,6 +103,7 @@ class ContinuousConfig:
     env_id: str | None = None
     env_kwargs: dict[str, Any] | None = None
     leash_margin: float | None = 0.05
+    final_mb_steps: int | None = None
 
     def __post_init__(self) -> None:
         if self.reward not in ("estimated", "true"):
@@ -121,6 +124,15 @@ PRESETS: dict[str, dict[str, Any]] = {
              "mb_steps": 30, "oneshot_steps": 150, "predictor_steps": 20, "eval_episodes": 1,
              "final_eval_episodes": 3, "ddpg_learning_starts": 20, "max_episode_steps": 60},
 }
+
+
+def final_mb_steps(cfg: ContinuousConfig) -> int:
+    """Steps of the closing eq. 4 fit of Algorithm 1: `cfg.final_mb_steps`, or by default `oneshot_steps` with
+    the estimated reward (imitation: the policy should end as the model-based fit) and none with the true reward
+    (there DDPG may improve on the expert, and the shared actor is left as the loop made it)."""
+    if cfg.final_mb_steps is not None:
+        return int(cfg.final_mb_steps)
+    return cfg.oneshot_steps if cfg.reward == "estimated" else 0
 
 
 def preset(name: str = "default", **overrides: Any) -> ContinuousConfig:
@@ -270,13 +282,15 @@ def _phi_scale(dynamics) -> np.ndarray:
 
 def model_based_update(policy, dynamics, states: np.ndarray, phi: np.ndarray, next_phi: np.ndarray, steps: int,
                        batch: int, lr: float, rng: np.random.Generator, optimizer=None,
-                       log: Callable[[str, int, float], None] | None = None, step0: int = 0) -> float:
+                       log: Callable[[str, int, float], None] | None = None, step0: int = 0,
+                       progress: bool = False, desc: str = "eq. 4") -> float:
     """Eq. 4, first term: `steps` Adam steps on mean |(f(phi_t, pi(s_t)) - phi_{t+1}) / scale|^2 with f frozen.
 
     Only the policy's parameters move (f's are excluded from the optimiser and get no gradient).
     Returns the mean loss of the last 10% of steps.
     """
     import torch
+    from tqdm import tqdm
 
     for p in dynamics.net.parameters():
         p.requires_grad_(False)
@@ -287,7 +301,7 @@ def model_based_update(policy, dynamics, states: np.ndarray, phi: np.ndarray, ne
     s_t, p_t, n_t = (torch.as_tensor(x) for x in (states, phi, next_phi))
     scale = torch.as_tensor(_phi_scale(dynamics))
     losses = []
-    for k in range(steps):
+    for k in tqdm(range(steps), desc=desc, unit="step", disable=not progress, leave=False, mininterval=0.5):
         idx = torch.as_tensor(rng.integers(0, len(s_t), size=min(batch, len(s_t))))
         pred = dynamics.torch_forward(p_t[idx], policy(s_t[idx]))
         loss = (((pred - n_t[idx]) / scale) ** 2).sum(1).mean()
@@ -519,7 +533,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
         if dynamics.action_dim != A:
             raise InputError(f"dynamics checkpoint takes {dynamics.action_dim}-D actions; env has {A}-D actions")
         loss = model_based_update(policy, dynamics, s_tr, p_tr, n_tr, cfg.oneshot_steps, cfg.mb_batch,
-                                  cfg.oneshot_lr, rng, log=log)
+                                  cfg.oneshot_lr, rng, log=log, progress=progress, desc="one-shot eq. 4")
         out.update(dynamics=dynamics, mb_loss=loss, val_phi_rmse=phi_error(policy, dynamics, s_va, p_va, n_va))
         log("policy/val_phi_rmse", cfg.oneshot_steps, out["val_phi_rmse"])
         env.close()
@@ -604,6 +618,18 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
         # DDPG alone (mb_updates False) still leaves an f of what it explored
         dyn = train_dynamics(buffer.as_transitions(), replace(dcfg, steps=cfg.dynamics_final_steps), seed, model=dyn,
                              names=demos.phi_names, sample_p=buffer.probabilities(), log=log, step0=10**7)
+    polish = final_mb_steps(cfg)
+    if polish and cfg.mb_updates and dyn is not None:
+        # Algorithm 1's output is the model-based policy: one last eq. 4 fit through the final f, from fresh
+        # weights and annealed, exactly as a one-shot transfer with this f would fit it. Without it the policy is
+        # whatever DDPG's last updates on the heuristic reward left: on the one-obstacle task (expert 170.5, BC
+        # 148.2 / 134.0 at seeds 0 / 1) that was 37.8 / 98.2; the fit from the actor's weights gave 114.2 /
+        # 131.5, from fresh weights 143.9 / 127.1
+        fresh = make_policy(demos.state_dim, A, cfg.policy_hidden, mean, std, low, high, seed)
+        policy.load_state_dict(fresh.state_dict())
+        out["polish_mb_loss"] = model_based_update(policy, dyn, s_tr, p_tr, n_tr, polish, cfg.mb_batch,
+                                                   cfg.oneshot_lr, rng, log=log, step0=10**7, progress=progress,
+                                                   desc="final eq. 4 fit")
     out.update(dynamics=dyn, explorer_episodes=len(wrapped.episode_returns), replay_size=len(buffer), ddpg=ddpg,
                leashed_episodes=wrapped.leashed,
                buffer=buffer, explore_episode_steps=explore_steps)
@@ -641,6 +667,9 @@ def learn_from_demos(demo_paths: Sequence[str | Path], out_dir: str | Path, cfg:
     if not demos.env_id:
         raise InputError(f"{demos.source}: no env_id in the demos file; it is needed to explore and evaluate")
     frozen = load_dynamics(cfg.dynamics, names=demos.phi_names) if cfg.dynamics else None
+    # one thread: these nets are tiny (a batch of 256 through (64, 64)), so a second thread only adds
+    # synchronisation, and on a busy machine spinning threads make every step many times slower
+    torch.set_num_threads(1)
     torch.manual_seed(seed)
     atomic_write_json(run / "config.json", {"kind": "state_demos", "demos": [str(p) for p in demo_paths],
                                             "env_id": demos.env_id, "env_kwargs": demos.env_kwargs,
@@ -684,3 +713,24 @@ def learn_from_demos(demo_paths: Sequence[str | Path], out_dir: str | Path, cfg:
     summary = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in summary.items()}
     atomic_write_json(run / "summary.json", summary)
     return summary
+
+
+def format_summary(s: dict[str, Any], run: str | Path = "") -> str:
+    """summary.json of a state-demos run as the table `vidimit learn DEMOS.npz` prints."""
+    rows = [("run folder", str(run)), ("mode", f"{s['mode']} on {s['env_id']} {s['env_kwargs'] or ''}".rstrip()),
+            ("demo episodes", f"{s['demo_episodes']} ({s['train_episodes']} train / {s['val_episodes']} validation)")]
+    if s["mode"] == "one-shot":
+        rows.append(("dynamics", f"{s['dynamics']} (frozen; no exploration)"))
+    else:
+        rows.append(("explorer", f"{s['explorer_episodes']} episodes"
+                                 f" ({s.get('explorer_leashed_episodes', 0)} ended by the leash)"))
+    if s.get("val_phi_rmse") is not None:
+        rows.append(("val phi rmse", f"{s['val_phi_rmse']:.4f} (|f(phi, pi(s)) - next phi| on validation demos)"))
+    ret = f"{s['eval_mean_return']:.1f} ± {s['eval_std_return']:.1f} over {s['eval_episodes']} test episodes"
+    extra = []
+    if s.get("eval_collisions") or s.get("eval_arrivals"):
+        extra = [f"collisions {s['eval_collisions']}", f"arrivals {s['eval_arrivals']}"]
+    rows.append(("test return", ret + (f" ({', '.join(extra)})" if extra else "")))
+    rows.append(("policy", str(Path(run) / "policy.pt")))
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
