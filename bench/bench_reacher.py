@@ -26,8 +26,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-PHI_SLICE = (0, 1, 2, 3, 6, 7)
-PHI_NAMES = ("cos_q1", "cos_q2", "sin_q1", "sin_q2", "dq1", "dq2")
 
 
 def episodes_to_reach(curve: list[tuple[int, float]], level: float, window: int = 3) -> int | None:
@@ -58,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from vidimit import continuous as C  # noqa: N812
     from vidimit.demos import record_state_demos, save_demos
-    from vidimit.envs.reacher_expert import heuristic
+    from vidimit.envs.reacher_expert import DEMO_STEPS, PHI_NAMES, PHI_SLICE, heuristic
     from vidimit.runs import atomic_write_json
 
     episodes = args.episodes or (250 if args.quick else 2000)
@@ -68,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(work)
     work.mkdir(parents=True)
     t0 = time.time()
-    demos = record_state_demos("Reacher-v5", {}, heuristic, args.demos, 0, PHI_SLICE, PHI_NAMES, max_steps=100)
+    demos = record_state_demos("Reacher-v5", {}, heuristic, args.demos, 0, PHI_SLICE, PHI_NAMES,
+                               max_steps=DEMO_STEPS)
     save_demos(work / "reacher.npz", demos)
     t_demos = time.time() - t0
     expert = C.rollout_returns(heuristic, "Reacher-v5", {}, 20)
@@ -130,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         "vidimit_episodes": vid_episodes, "ddpg_episodes_to_own_final": ddpg_reach,
         "vidimit_fraction_of_ddpg_episodes": ratio, "vidimit_final_return": vid_final,
         "expert_return": expert["mean_return"], "ddpg_curve": ddpg_curve, "vidimit_curve": vid_curve,
-        "demos": args.demos, "demo_steps": 100, "quick": args.quick, "seed": args.seed,
+        "demos": args.demos, "demo_steps": DEMO_STEPS, "quick": args.quick, "seed": args.seed,
         "seconds": {"demos": t_demos, **times},
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in base.items()},
         "machine": f"{platform.machine()} python {sys.version.split()[0]}",

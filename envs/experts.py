@@ -214,3 +214,39 @@ def get_expert(env_id: str, env: Any = None) -> Expert:
     if unwrapped is not None and callable(getattr(unwrapped, "expert", None)):
         return unwrapped.expert()
     raise InputError(f"no scripted expert for env {env_id!r}; experts exist for: {', '.join(sorted(EXPERTS))}")
+
+
+@dataclass(frozen=True)
+class StateExpert:
+    """A scripted expert for STATE demonstrations (`vidimit record --demos`): `act(env, obs) -> action` on the
+    env's observation vector, and the phi the env declares (the slice of the state the action moves)."""
+
+    act: Callable[[Any, np.ndarray], np.ndarray]
+    phi_slice: tuple[int, ...]
+    phi_names: tuple[str, ...]
+    max_steps: int | None = None  # the demos' episode length when the env's own limit is not the experiment's
+
+
+def _obstacles_expert() -> StateExpert:
+    from vidimit.envs.obstacles import PHI_NAMES, PHI_SLICE, heuristic
+
+    return StateExpert(heuristic, PHI_SLICE, PHI_NAMES)
+
+
+def _reacher_expert() -> StateExpert:
+    from vidimit.envs import reacher_expert as R  # noqa: N812
+
+    return StateExpert(R.heuristic, R.PHI_SLICE, R.PHI_NAMES, max_steps=R.DEMO_STEPS)
+
+
+STATE_EXPERTS: dict[str, Callable[[], StateExpert]] = {"vidimit/Obstacles-v0": _obstacles_expert,
+                                                       "Reacher-v5": _reacher_expert}
+
+
+def get_state_expert(env_id: str) -> StateExpert:
+    """The state-demo expert for `env_id`; InputError if there is none."""
+    env_id = resolve_env_id(env_id)
+    if env_id not in STATE_EXPERTS:
+        raise InputError(f"no state-demo expert for env {env_id!r}; there are: {', '.join(sorted(STATE_EXPERTS))} "
+                         "(videos of an env with a frame expert: leave out --demos)")
+    return STATE_EXPERTS[env_id]()

@@ -28,6 +28,9 @@ KP = 0.3  # action units per radian of angle error
 KD = 0.05  # action units per rad/s
 MAX_TORQUE = 0.35  # |action| bound the expert keeps to (the env allows 1): torque is charged in the reward
 Q2_LIMIT = 3.0  # reacher.xml joint1 range
+PHI_SLICE = (0, 1, 2, 3, 6, 7)  # phi = the joint angles (as cos, sin) and joint velocities: what torque moves
+PHI_NAMES = ("cos_q1", "cos_q2", "sin_q1", "sin_q2", "dq1", "dq2")
+DEMO_STEPS = 100  # the paper's demos are 100 steps long (Reacher-v5's own episodes are 50)
 
 
 def _wrap(a: np.ndarray | float) -> np.ndarray | float:

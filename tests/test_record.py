@@ -164,3 +164,43 @@ def test_shipped_recordings_are_what_the_command_makes():
     saved = np.load(rec / "truth" / "flapper_s0000.npz")
     np.testing.assert_array_equal(saved["actions"], truth.actions)
     np.testing.assert_array_equal(saved["pos_px"][:, 1], [i["bird_y"] for i in truth.infos])
+
+
+def test_record_demos_round_trip_and_refusals(tmp_path, capsys):
+    """`record --demos`: state trajectories of the env's state expert with its declared phi, reproducible from the
+    seed, readable by `learn`'s loader; a second write needs --force; envs without a state expert, a bad
+    suffix and bad env arguments are one line, exit 2, and leave no file."""
+    from vidimit.demos import load_demo_files, load_demos
+    from vidimit.envs.obstacles import PHI_NAMES, PHI_SLICE, heuristic
+
+    out = tmp_path / "one.npz"
+    argv = ["record", "--demos", "--env", "obstacles", "--env-kwargs", "n_obstacles=2", "--episodes", "4", "--seed",
+            "7", "--out", str(out), "--quiet"]
+    assert cli.main(argv) == 0
+    assert "4 state trajectories" in capsys.readouterr().out
+    d = load_demos(out, with_actions=True)
+    assert d.env_id == "vidimit/Obstacles-v0" and d.env_kwargs == {"n_obstacles": 2}
+    assert tuple(d.phi_slice) == PHI_SLICE and d.phi_names == PHI_NAMES and len(d.states) == 4
+    assert all(s.shape[1] == 16 for s in d.states)  # 8 + 4 per obstacle
+    np.testing.assert_allclose(d.actions[0][0], heuristic(_obst_env(2), d.states[0][0]))
+    assert load_demo_files([out]).actions is None  # what learn sees: no actions
+    before = out.read_bytes()
+    assert cli.main(argv) == 2 and "--force" in capsys.readouterr().err
+    assert cli.main([*argv, "--force"]) == 0 and out.read_bytes() == before  # same seed -> same file
+    for bad, msg in ((["--env", "flapper", "--out", str(tmp_path / "f.npz")], "no state-demo expert"),
+                     (["--env", "obstacles", "--out", str(tmp_path / "f.mp4")], ".npz"),
+                     (["--env", "obstacles", "--env-kwargs", "n_obstacles=5", "--out", str(tmp_path / "f.npz")],
+                      "n_obstacles")):
+        capsys.readouterr()
+        assert cli.main(["record", "--demos", "--episodes", "1", "--quiet", *bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.npz"]
+
+
+def _obst_env(n: int):
+    from vidimit.envs import make_env
+
+    env = make_env("obstacles", render_mode=None, n_obstacles=n)
+    env.reset(seed=0)
+    return env

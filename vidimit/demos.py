@@ -242,6 +242,38 @@ def record_state_demos(env_id: str, env_kwargs: dict[str, Any], expert_fn, episo
                       actions=actions, rewards=rewards, source=f"{env_id} expert")
 
 
+def record_demos_file(out: str | Path, env_id: str, env_kwargs: dict[str, Any] | None = None, episodes: int = 100,
+                      seed: int = 0, max_steps: int | None = None, force: bool = False,
+                      progress: bool = True) -> StateDemos:
+    """`vidimit record --demos`: the env's state-demo expert for `episodes` episodes -> one demos file at `out`.
+
+    The env's declared phi (vidimit.envs.experts.STATE_EXPERTS) goes into the file; the true actions and rewards
+    are kept too (for the BC baseline; `vidimit learn` never reads them). An existing file is replaced only with
+    `force`, and atomically, so a failed or interrupted recording leaves the old file as it was.
+    """
+    from vidimit.envs import make_env, resolve_env_id
+    from vidimit.envs.experts import get_state_expert
+
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise InputError(f"{out}: a demos file is written as .npz (give --out NAME.npz)")
+    if out.exists() and not force:
+        raise InputError(f"{out} exists; pass --force to replace it")
+    if not out.parent.exists():
+        raise InputError(f"{out.parent}: no such folder for the demos file")
+    if episodes < 1:
+        raise InputError(f"--episodes must be >= 1, got {episodes}")
+    if max_steps is not None and max_steps < 1:
+        raise InputError(f"--max-steps must be >= 1, got {max_steps}")
+    env_id = resolve_env_id(env_id)
+    expert = get_state_expert(env_id)
+    make_env(env_id, render_mode=None, **dict(env_kwargs or {})).close()  # a bad id / kwargs: one line, now
+    demos = record_state_demos(env_id, dict(env_kwargs or {}), expert.act, episodes, seed, expert.phi_slice,
+                               expert.phi_names, max_steps=max_steps or expert.max_steps, progress=progress)
+    save_demos(out, demos)
+    return demos
+
+
 def learn_command(args: Any) -> int:
     """`vidimit learn DEMOS.npz [--dynamics RUN/dynamics.pt] [--out RUN] [--seed S] [--preset P] ...`.
 
@@ -294,7 +326,5 @@ def learn_command(args: Any) -> int:
                                         resume=resume, viewer=viewer, progress=not getattr(args, "quiet", False))
     finally:
         viewer.close()
-    print(f"{run}: {s['mode']} on {s['env_id']} {s['env_kwargs']}: mean return {s['eval_mean_return']:.1f} over "
-          f"{s['eval_episodes']} test episodes (collisions {s['eval_collisions']}, arrivals {s['eval_arrivals']}); "
-          f"policy {run / 'policy.pt'}")
+    print(continuous.format_summary(s, run))
     return 0
