@@ -115,6 +115,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{np.mean(col(name, 'collisions')):11.1f}")
     wins = sum(p["vidimit"] >= p["bc"] for p in per_seed)
     print(f"vidimit >= BC at {wins} of {len(seeds)} seeds; mean ratio vidimit / BC = {vid_m / bc_m:.3f}")
+    expert1 = C.rollout_returns(heuristic, OBSTACLES_ID, {"n_obstacles": 1}, cfg1.final_eval_episodes)
+    own = [p["algorithm1"]["eval_mean_return"] for p in per_seed]
+    print(f"Algorithm 1's own policy on one obstacle ({cfg1.final_eval_episodes} episodes): "
+          f"{' '.join(f'{r:.1f}' for r in own)} (expert {expert1['mean_return']:.1f})")
     print(f"times: demos {t_demos:.0f}s, per seed {np.mean(times):.0f}s")
 
     result = {
@@ -123,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         "vidimit_ge_bc_seeds": wins, "seeds": seeds, "per_seed": per_seed,
         "episodes": args.episodes, "quick": args.quick,
         "expert_details": {k: v for k, v in expert.items() if k != "returns"},
+        "expert_one_obstacle": expert1["mean_return"],
         "demos_one_obstacle": n1, "demos_two_obstacles": n2,
         "seconds": {"demos": t_demos, "per_seed_mean": float(np.mean(times))},
         "config": {"policy_hidden": list(cfg1.policy_hidden), "dynamics_hidden": cfg1.dynamics_hidden,
