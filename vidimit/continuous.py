@@ -532,8 +532,13 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     if dynamics is not None:  # one-shot transfer: f frozen, no exploration
         if dynamics.action_dim != A:
             raise InputError(f"dynamics checkpoint takes {dynamics.action_dim}-D actions; env has {A}-D actions")
-        loss = model_based_update(policy, dynamics, s_tr, p_tr, n_tr, cfg.oneshot_steps, cfg.mb_batch,
-                                  cfg.oneshot_lr, rng, log=log, progress=progress, desc="one-shot eq. 4")
+        try:
+            loss = model_based_update(policy, dynamics, s_tr, p_tr, n_tr, cfg.oneshot_steps, cfg.mb_batch,
+                                      cfg.oneshot_lr, rng, log=log, progress=progress, desc="one-shot eq. 4")
+        except KeyboardInterrupt:
+            out.update(interrupted=True, dynamics=dynamics)
+            env.close()
+            return out
         out.update(dynamics=dynamics, mb_loss=loss, val_phi_rmse=phi_error(policy, dynamics, s_va, p_va, n_va))
         log("policy/val_phi_rmse", cfg.oneshot_steps, out["val_phi_rmse"])
         env.close()
@@ -579,40 +584,48 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     mb_opt = torch.optim.Adam(policy.parameters(), lr=cfg.mb_lr)
     dcfg = DynamicsConfig(hidden=cfg.dynamics_hidden, steps=cfg.dynamics_first_steps)
     dyn = None
-    for k in tqdm(range(cfg.cycles), desc="cycles", disable=not progress):
-        # 4: explore (DDPG learns from its reward as it goes)
-        ddpg.learn(total_timesteps=10**9, reset_num_timesteps=False,
-                   callback=StopTrainingOnMaxEpisodes(cfg.switching_frequency))
-        n_eps = len(wrapped.episode_returns)
-        for j, (ret, est) in enumerate(zip(wrapped.episode_returns[-cfg.switching_frequency:],
-                                           wrapped.estimated_returns[-cfg.switching_frequency:], strict=True)):
-            ep = n_eps - cfg.switching_frequency + j
-            log("explorer/true_return", ep, ret)
-            log("explorer/estimated_return", ep, est)
+    try:
+        for k in tqdm(range(cfg.cycles), desc="cycles", disable=not progress):
+            # 4: explore (DDPG learns from its reward as it goes)
+            ddpg.learn(total_timesteps=10**9, reset_num_timesteps=False,
+                       callback=StopTrainingOnMaxEpisodes(cfg.switching_frequency))
+            n_eps = len(wrapped.episode_returns)
+            for j, (ret, est) in enumerate(zip(wrapped.episode_returns[-cfg.switching_frequency:],
+                                               wrapped.estimated_returns[-cfg.switching_frequency:], strict=True)):
+                ep = n_eps - cfg.switching_frequency + j
+                log("explorer/true_return", ep, ret)
+                log("explorer/estimated_return", ep, est)
+                if viewer is not None:
+                    viewer.explorer_return(ep, ret)
+            _copy_actor_into(policy, ddpg)
+            if cfg.mb_updates and len(buffer) >= cfg.mb_min_transitions:
+                # 5: fit f on the replay buffer (warm start after the first fit; prioritised by estimated reward)
+                tr = buffer.as_transitions()
+                warm = replace(dcfg, steps=cfg.dynamics_steps, lr=dcfg.lr * 0.3)  # a refit, not a fresh start
+                dyn = train_dynamics(tr, dcfg if dyn is None else warm, seed + k,
+                                     model=dyn, names=demos.phi_names, sample_p=buffer.probabilities(), log=log,
+                                     step0=k * 10_000)
+                # 6: eq. 4 on the expert pairs, f frozen; written back into the DDPG actor
+                loss = model_based_update(policy, dyn, s_tr, p_tr, n_tr, cfg.mb_steps, cfg.mb_batch, cfg.mb_lr, rng,
+                                          optimizer=mb_opt, log=log, step0=k * cfg.mb_steps)
+                _copy_policy_into_actor(policy, ddpg)
+                val_err = phi_error(policy, dyn, s_va, p_va, n_va)
+                log("policy/val_phi_rmse", n_eps, val_err)
+                if viewer is not None:
+                    viewer.policy_loss(k, loss)
+            ev = rollout_returns(policy_actor(policy), demos.env_id, demos.env_kwargs, cfg.eval_episodes, EVAL_SEED,
+                                 cfg.max_episode_steps)
+            out["curve"].append((n_eps, ev["mean_return"]))
+            log("eval/return", n_eps, ev["mean_return"])
             if viewer is not None:
-                viewer.explorer_return(ep, ret)
-        _copy_actor_into(policy, ddpg)
-        if cfg.mb_updates and len(buffer) >= cfg.mb_min_transitions:
-            # 5: fit f on the replay buffer (warm start after the first fit; prioritised by estimated reward)
-            tr = buffer.as_transitions()
-            warm = replace(dcfg, steps=cfg.dynamics_steps, lr=dcfg.lr * 0.3)  # a refit, not a fresh start
-            dyn = train_dynamics(tr, dcfg if dyn is None else warm, seed + k,
-                                 model=dyn, names=demos.phi_names, sample_p=buffer.probabilities(), log=log,
-                                 step0=k * 10_000)
-            # 6: eq. 4 on the expert pairs, f frozen; written back into the DDPG actor
-            loss = model_based_update(policy, dyn, s_tr, p_tr, n_tr, cfg.mb_steps, cfg.mb_batch, cfg.mb_lr, rng,
-                                      optimizer=mb_opt, log=log, step0=k * cfg.mb_steps)
-            _copy_policy_into_actor(policy, ddpg)
-            val_err = phi_error(policy, dyn, s_va, p_va, n_va)
-            log("policy/val_phi_rmse", n_eps, val_err)
-            if viewer is not None:
-                viewer.policy_loss(k, loss)
-        ev = rollout_returns(policy_actor(policy), demos.env_id, demos.env_kwargs, cfg.eval_episodes, EVAL_SEED,
-                             cfg.max_episode_steps)
-        out["curve"].append((n_eps, ev["mean_return"]))
-        log("eval/return", n_eps, ev["mean_return"])
-        if viewer is not None:
-            viewer.scalar("eval/return", n_eps, ev["mean_return"])
+                viewer.scalar("eval/return", n_eps, ev["mean_return"])
+    except KeyboardInterrupt:
+        # Ctrl-C: hand back what the cycles made so far (the shared actor, the last f); learn_from_demos saves
+        # them so the run folder can be evaluated, and re-raises
+        out.update(interrupted=True, dynamics=dyn, explorer_episodes=len(wrapped.episode_returns),
+                   replay_size=len(buffer), leashed_episodes=wrapped.leashed)
+        env.close()
+        return out
     if len(buffer) >= 2:
         # the f this run leaves behind (for one-shot transfer) gets one last, full-length fit on the whole buffer;
         # DDPG alone (mb_updates False) still leaves an f of what it explored
@@ -658,6 +671,7 @@ def learn_from_demos(demo_paths: Sequence[str | Path], out_dir: str | Path, cfg:
     run.mkdir(parents=True, exist_ok=True)
     if resume and (run / "summary.json").is_file():
         return json.loads((run / "summary.json").read_text())
+    (run / "state.json").unlink(missing_ok=True)  # an interrupted run's note; this run starts it again
     if device != "cpu":
         raise InputError(f"continuous learning runs on the CPU (tiny MLPs); got --device {device}")
     demos = load_demo_files([str(p) for p in demo_paths]).without_actions()  # learning never sees the actions
@@ -697,6 +711,13 @@ def learn_from_demos(demo_paths: Sequence[str | Path], out_dir: str | Path, cfg:
         from vidimit.predictor import save_predictor
 
         save_predictor(run / "predictor.pt", res["predictor"])
+    if res.get("interrupted"):
+        # a usable folder: the policy (and f) as they were, a state.json that says so, no summary.json (so
+        # --resume starts again instead of calling this run finished)
+        state = {"interrupted": True, "explorer_episodes": res.get("explorer_episodes", 0), "curve": res["curve"],
+                 "has_dynamics": (run / "dynamics.pt").is_file()}
+        atomic_write_json(run / "state.json", state)
+        raise KeyboardInterrupt
     ev = rollout_returns(policy_actor(policy), demos.env_id, demos.env_kwargs, cfg.final_eval_episodes, EVAL_SEED,
                          cfg.max_episode_steps, viewer=viewer)
     summary = {

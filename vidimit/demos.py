@@ -324,6 +324,14 @@ def learn_command(args: Any) -> int:
     try:
         s = continuous.learn_from_demos(inputs, run, cfg, seed=seed, device=getattr(args, "device", None) or "cpu",
                                         resume=resume, viewer=viewer, progress=not getattr(args, "quiet", False))
+    except KeyboardInterrupt:
+        import sys
+
+        saved = (run / "policy.pt").is_file() and (run / "state.json").is_file()
+        sys.stderr.write(f"\nvidimit learn: interrupted; {run} " + (
+            f"has the policy as it was (vidimit evaluate {run}); " if saved else "has no policy yet; ")
+            + f"`vidimit learn --resume {run}` starts it again\n")
+        raise
     finally:
         viewer.close()
     print(continuous.format_summary(s, run))
