@@ -333,3 +333,27 @@ def test_next_video_starts_at_the_last_start_pose_without_a_whole_frame_search(v
     d = det.detect(frame)
     assert d.found and abs(d.x - info["bird_x"]) <= 1.0 and abs(d.y - info["bird_y"]) <= 1.0
     assert searches == [None]  # elsewhere: one whole-frame search
+
+
+def test_cli_resize_finds_the_bird_in_a_video_of_another_resolution(tmp_path, videos):
+    """A 3/4-size copy of the video: `--resize env` (or 288x512) rescales each frame to the env's size before
+    detection, so the bird is found and located in the env's pixels; a bad spec is one line, exit 2."""
+    import cv2
+
+    from vidimit.video import open_video
+
+    pos = videos["day"][0]
+    small = tmp_path / "small.mp4"
+    with VideoWriter(small, 30, (216, 384)) as w:
+        for f in open_video(videos["dir"] / "day.mp4"):
+            w.write(cv2.resize(f, (216, 384), interpolation=cv2.INTER_AREA))
+    for spec in ("env", "288x512"):
+        r = vidimit(small, "--resize", spec, "--out", tmp_path / f"{spec}.npz", "--quiet")
+        assert r.returncode == 0, r.stderr
+        z = np.load(tmp_path / f"{spec}.npz")
+        err = np.linalg.norm(z["pos_px"] - pos, axis=1)
+        assert z["found"].mean() >= 0.99 and np.mean(err[z["found"]] <= 2.0) >= 0.95, np.nanmedian(err)
+        assert int(z["width"]) == 288 and int(z["height"]) == 512
+    r = vidimit(small, "--resize", "big", "--out", tmp_path / "bad.npz")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "WxH" in r.stderr
+    assert not (tmp_path / "bad.npz").exists()

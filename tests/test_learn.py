@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
@@ -73,3 +74,33 @@ def test_same_seed_same_inferred_actions_and_policy(one_video, tmp_path):
     assert a[3] == b[3] >= 600
     truth = np.load(one_video / "truth" / "flapper_s0007.npz")["actions"]
     assert len(a[0]) == len(truth) == a[4] - 1
+
+
+def test_videos_at_another_resolution_are_seen_at_the_envs_scale(one_video, tmp_path):
+    """The shipped kind of video re-encoded at 3/4 size (216x384): learn rescales its frames to the env's 288x512
+    before detection and says so in one line, so the bird is found and phi is in the env's pixels (the truth's
+    positions, within 2 px on >= 95% of frames), and the explorer, which sees the env, finds it too."""
+    import cv2
+
+    from vidimit.video import VideoWriter, open_video
+
+    src = next(one_video.glob("*.mp4"))
+    small = tmp_path / "small"
+    with VideoWriter(small / src.name, 30, (216, 384)) as w:
+        for f in open_video(src):
+            w.write(cv2.resize(f, (216, 384), interpolation=cv2.INTER_AREA))
+    assert open_video(small / src.name, resize_to=(288, 512)).read_all(2).shape == (2, 512, 288, 3)
+    cfg = _micro(0)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        summary = learn([small], cfg, tmp_path / "run", progress=False)
+    note = [ln for ln in err.getvalue().splitlines() if "rescaled" in ln]
+    assert len(note) == 1 and "216x384" in note[0] and "x1.333" in note[0], err.getvalue()[-2000:]
+    assert "warning" not in err.getvalue()
+    assert summary["detector_found_fraction"] > 0.99 and summary["replay_size"] > 100
+    from vidimit.detectors import load_track
+
+    track = load_track(tmp_path / "run" / "tracks" / f"{src.stem}.npz")
+    truth = np.load(one_video / "truth" / f"{src.stem}.npz")["pos_px"]
+    d = np.linalg.norm(np.asarray(track.pos_px, np.float64) - truth[: len(track.pos_px)], axis=1)
+    assert np.mean(d[np.isfinite(d)] <= 2.0) >= 0.95, np.nanmedian(d)

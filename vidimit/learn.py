@@ -199,14 +199,16 @@ class _ExpertFrames:
 
 def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir: Path | None,
                  progress: bool = True, viewer: Any = None,
-                 infos: Sequence[Any] | None = None) -> tuple[list[ExpertVideo], Any]:
+                 infos: Sequence[Any] | None = None,
+                 resize_to: tuple[int, int] | None = None) -> tuple[list[ExpertVideo], Any]:
     """Detect (or reload RUN/tracks/<stem>.npz), compute phi and read the 80x80 frames of every video.
 
     Returns the experts and the phi config resolved on the whole dataset (vidimit.phi.resolve_phi_config:
     the anchor is chosen once, and the explorer's OnlinePhi must use the same). A video where the detector
     fails is an InputError that names it. Nothing here reads a truth/ file. infos: the videos'
     `probe_dataset` result, if the caller has it already. Each video is decoded once (detection and the
-    80x80 frames share the pass), or once for its frames when its track is reloaded.
+    80x80 frames share the pass), or once for its frames when its track is reloaded. resize_to: (width, height)
+    every frame is rescaled to first (vidimit.video.open_video), for videos at another resolution than the env.
     """
     from tqdm import tqdm
 
@@ -225,10 +227,10 @@ def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir:
         sink = _ExpertFrames(i, viewer)
         if cached is not None and cached.is_file():
             track = load_track(cached)
-            for f in open_video(path):
+            for f in open_video(path, resize_to=resize_to):
                 sink(f)
         else:
-            track = detect_video(path, detector, progress=progress, on_frame=sink)
+            track = detect_video(open_video(path, resize_to=resize_to), detector, progress=progress, on_frame=sink)
             if cached is not None:
                 save_track(cached, track)
         f80 = sink.frames80
@@ -365,12 +367,23 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     paths = list_videos([str(v) for v in videos])
     infos = probe_dataset(paths)
     info0 = infos[0]
-    if (info0.height, info0.width) != tuple(env_frame.shape[:2]):  # legal, but the usual cause of a blind explorer
-        sys.stderr.write(f"vidimit learn: warning: the videos are {info0.width}x{info0.height} but {cfg.env_id} "
-                         f"renders {env_frame.shape[1]}x{env_frame.shape[0]}; the detector does not search over "
-                         "scale, so a sprite drawn at another scale in the env will not be found\n")
+    resize_to = None
+    env_wh = (int(env_frame.shape[1]), int(env_frame.shape[0]))
+    if (info0.width, info0.height) != env_wh:
+        from vidimit.video import same_shape_scale
+
+        scale = same_shape_scale((info0.width, info0.height), env_wh)
+        if scale is not None:  # the same picture at another resolution: see it at the env's scale
+            resize_to = env_wh
+            sys.stderr.write(f"vidimit learn: the videos are {info0.width}x{info0.height} and {cfg.env_id} renders "
+                             f"{env_wh[0]}x{env_wh[1]}: frames are rescaled x{scale:.3f} before detection, so phi "
+                             "is in the env's pixels\n")
+        else:  # legal, but the usual cause of a blind explorer
+            sys.stderr.write(f"vidimit learn: warning: the videos are {info0.width}x{info0.height} but {cfg.env_id} "
+                             f"renders {env_wh[0]}x{env_wh[1]}, another shape (cropped?); the detector does not "
+                             "search over scale, so a sprite drawn at another scale in the env will not be found\n")
     experts, phi_cfg = load_experts(paths, make_detector(cfg.detector, cfg.env_id), cfg.phi, run / "tracks",
-                                    progress, viewer, infos)
+                                    progress, viewer, infos, resize_to=resize_to)
     if phi_cfg != cfg.phi:  # config.json holds the resolved config (e.g. the anchor chosen on these videos)
         cfg = dataclasses.replace(cfg, phi=phi_cfg)
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})

@@ -106,9 +106,12 @@ class VideoReader:
     unless `allow_partial`, in which case `info` is updated and `truncated` is set.
     """
 
-    def __init__(self, path: str | os.PathLike[str], allow_partial: bool = False):
+    def __init__(self, path: str | os.PathLike[str], allow_partial: bool = False,
+                 resize_to: tuple[int, int] | None = None):
         self.path = Path(path)
         self.allow_partial = bool(allow_partial)
+        # (width, height) the frames are rescaled to as they are read; `info` keeps the file's own size
+        self.resize_to = None if resize_to is None else (int(resize_to[0]), int(resize_to[1]))
         self.truncated = False
         p = self.path
         if not p.exists():
@@ -167,7 +170,11 @@ class VideoReader:
                     raise InputError(f"{self.path}: frame {n} is {bgr.shape[1]}x{bgr.shape[0]}, the video "
                                      f"started at {w}x{h}")
                 n += 1
-                yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                if self.resize_to is not None and self.resize_to != (w, h):
+                    shrink = self.resize_to[0] * self.resize_to[1] < w * h
+                    rgb = cv2.resize(rgb, self.resize_to, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+                yield rgb
         finally:
             cap.release()
         self._finish(n)
@@ -197,9 +204,21 @@ class VideoReader:
         return np.stack(frames) if frames else np.zeros((0, self.info.height, self.info.width, 3), np.uint8)
 
 
-def open_video(path: str | os.PathLike[str], allow_partial: bool = False) -> VideoReader:
-    """Open a video for streaming; raises `InputError` for a missing, empty or undecodable file."""
-    return VideoReader(path, allow_partial=allow_partial)
+def open_video(path: str | os.PathLike[str], allow_partial: bool = False,
+               resize_to: tuple[int, int] | None = None) -> VideoReader:
+    """Open a video for streaming; raises `InputError` for a missing, empty or undecodable file.
+
+    resize_to: (width, height) to rescale every frame to (e.g. the env's render size, so a video recorded at
+    another resolution is seen at the scale the env's sprites and physics have)."""
+    return VideoReader(path, allow_partial=allow_partial, resize_to=resize_to)
+
+
+def same_shape_scale(video_wh: tuple[int, int], target_wh: tuple[int, int], tol: float = 0.01) -> float | None:
+    """The uniform scale target / video when the two sizes have the same aspect ratio (within `tol`), else None
+    (a cropped or letterboxed video cannot be undone by a resize)."""
+    (vw, vh), (tw, th) = video_wh, target_wh
+    sx, sy = tw / vw, th / vh
+    return float((sx + sy) / 2) if abs(sx / sy - 1.0) <= tol else None
 
 
 def _is_video_name(p: Path) -> bool:

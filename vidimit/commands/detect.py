@@ -26,6 +26,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--allow-partial", action="store_true",
                    help="accept a truncated video (fewer frames decode than the file announces)")
     p.add_argument("--force", action="store_true", help="write into a non-empty --out folder")
+    p.add_argument("--resize", default=None, metavar="WxH|env",
+                   help="rescale every frame to W x H (or to the env's render size: 'env') before detection, for "
+                        "videos recorded at another resolution; positions are then in those pixels")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -42,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     paths = list_videos(args.inputs)
     infos = probe_dataset(paths, allow_partial=args.allow_partial)
+    resize = _parse_resize(args.resize, args.env)
     detector = make_detector(args.detector, args.env)
     single = len(args.inputs) == 1 and not Path(args.inputs[0]).is_dir()
     out = Path(args.out)
@@ -72,10 +76,11 @@ def run(args: argparse.Namespace) -> int:
     results = []
     try:
         for i, (path, info) in enumerate(zip(paths, infos, strict=True)):
-            reader = open_video(path, allow_partial=args.allow_partial)
+            reader = open_video(path, allow_partial=args.allow_partial, resize_to=resize)
             writer = None
             if previews:
-                writer = VideoWriter(staging / f"{i}{previews[i].suffix}", info.fps, (info.width, info.height))
+                size = resize or (info.width, info.height)
+                writer = VideoWriter(staging / f"{i}{previews[i].suffix}", info.fps, size)
             t0 = time.perf_counter()
             try:
                 track = detect_video(reader, detector, progress=not args.quiet, preview=writer)
@@ -92,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
             results.append((path, reader, track, seconds))
         # all inputs were good: now write
         for (_, reader, track, _), target in zip(results, targets, strict=True):
-            save_track(target, track, fps=reader.info.fps, width=reader.info.width, height=reader.info.height,
+            w, h = resize or (reader.info.width, reader.info.height)
+            save_track(target, track, fps=reader.info.fps, width=w, height=h,
                        n_frames_announced=reader.info.n_frames_announced, truncated=reader.truncated)
         for i, target in enumerate(previews):
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -111,3 +117,30 @@ def run(args: argparse.Namespace) -> int:
         print(f"{'all':<{width}}  {total_f:6d}  {total_found / total_f:6.1%}  {total_f / total_s:5.0f}")
     print(f"wrote {targets[0] if single else out}" + (f" and previews in {args.preview}" if previews else ""))
     return 0
+
+
+def _parse_resize(spec: str | None, env_id: str | None) -> tuple[int, int] | None:
+    """--resize WxH | env -> (width, height), or None."""
+    from vidimit.errors import InputError
+
+    if spec is None:
+        return None
+    if spec == "env":
+        from vidimit.envs import make_env
+        from vidimit.explorer import render_rgb
+
+        env_id = env_id or "vidimit/Flapper-v0"
+        env = make_env(env_id)
+        try:
+            env.reset(seed=0)
+            frame = render_rgb(env, env_id)
+        finally:
+            env.close()
+        return int(frame.shape[1]), int(frame.shape[0])
+    try:
+        w, h = (int(x) for x in spec.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--resize {spec!r}: give WxH (e.g. 288x512) or 'env'") from None
+    if w < 8 or h < 8:
+        raise InputError(f"--resize {spec!r}: a frame must be at least 8x8")
+    return w, h
