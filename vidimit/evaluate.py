@@ -136,14 +136,6 @@ def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, requir
     return env
 
 
-def _render_rgb(env: Any, env_id: str) -> np.ndarray:
-    frame = env.render()
-    if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3:
-        got = type(frame).__name__ if not isinstance(frame, np.ndarray) else f"array {frame.shape}"
-        raise InputError(f"env {env_id!r} cannot render rgb_array frames (render() gave {got})")
-    return frame if frame.dtype == np.uint8 else np.clip(frame, 0, 255).astype(np.uint8)
-
-
 def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
     """A TrainedPolicy, a checkpoint file or a run folder (RUN/policy.pt) -> (policy, meta).
 
@@ -266,6 +258,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     """
     from tqdm import tqdm
 
+    from vidimit.explorer import render_rgb
     from vidimit.frames import FrameStacker
 
     if episodes < 1:
@@ -304,7 +297,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
                     limit = spec_limit or DEFAULT_MAX_STEPS
                 obs, info = env.reset(seed=seed + i)
                 actor.reset()
-                frame = _render_rgb(env, env_id)
+                frame = render_rgb(env, env_id)
                 stacker = FrameStacker()
                 stack = stacker.reset(frame)
                 if video_path is not None and writer is None:
@@ -325,7 +318,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
                     obs, reward, term, trunc, info = env.step(action)
                     ret += float(reward)
                     steps += 1
-                    frame = _render_rgb(env, env_id)  # frame t+1, what action t led to
+                    frame = render_rgb(env, env_id)  # frame t+1, what action t led to
                     stack = stacker.push(frame)
                     if term or trunc or steps >= limit:
                         truncated = bool(trunc or (steps >= limit and not term))
