@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     add("expert", evaluate_expert(env_id, env_kwargs, **common), None)
     policy, _ = resolve_policy(str(run))
     t1 = time.time()
-    bc = bc_from_true_actions([args.recordings], n_actions=policy.n_actions, cfg=policy.cfg, seed=cfg.seed)
+    bc = bc_from_true_actions([args.recordings], n_actions=policy.n_actions, cfg=policy.cfg, seed=cfg.seed,
+                              env_id=env_id, env_kwargs=env_kwargs)
     t_bc = time.time() - t1
     add("bc_true", evaluate(bc, env_id, env_kwargs, **common), None)
     add("vidimit", evaluate(policy, env_id, env_kwargs, **common), budget)

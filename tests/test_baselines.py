@@ -74,3 +74,30 @@ def test_bad_baseline_input_is_an_input_error(tmp_path):
         explorer_dqn(tmp_path)
     with pytest.raises(InputError, match="steps"):
         train_dqn_true_reward(FLAPPER, {}, 0, TINY)
+
+
+def test_bc_from_true_actions_sees_videos_of_another_resolution_as_learn_does(tmp_path, monkeypatch):
+    """learn rescales a video of the env's shape at another size to the env's size; BC from the true actions,
+    told the env, reads the frames the same way (and leaves a video of another shape alone)."""
+    import vidimit.baselines as B  # noqa: N812
+    from vidimit.explorer import env_render_size, video_resize_for_env
+
+    env_wh = env_render_size(FLAPPER)
+    assert env_wh == (288, 512)
+    assert video_resize_for_env((216, 384), env_wh) == (288, 512)
+    assert video_resize_for_env((288, 512), env_wh) is None
+    assert video_resize_for_env((300, 400), env_wh) is None  # another shape: a resize cannot undo a crop
+    from vidimit.video import VideoWriter
+
+    (tmp_path / "truth").mkdir()
+    with VideoWriter(tmp_path / "v.mp4", 30, (216, 384)) as w:
+        for k in range(5):
+            w.write(np.full((384, 216, 3), 40 * k, np.uint8))
+    np.savez(tmp_path / "truth" / "v.npz", actions=np.array([0, 1, 0, 1], np.int64))
+    seen = []
+    monkeypatch.setattr(B, "load_frames80", lambda v, resize=None: seen.append(resize) or np.zeros((5, 80, 80),
+                                                                                                    np.uint8))
+    monkeypatch.setattr(B, "train_policy", lambda *a, **k: "trained")
+    assert B.bc_from_true_actions([tmp_path], env_id=FLAPPER) == "trained"
+    assert B.bc_from_true_actions([tmp_path]) == "trained"
+    assert seen == [(288, 512), None]

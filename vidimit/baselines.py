@@ -45,21 +45,24 @@ def load_true_actions(videos: Sequence[str | Path]) -> list[np.ndarray]:
     return out
 
 
-def load_frames80(video: str | Path) -> np.ndarray:
-    """All frames of a video through the one preprocessing: [T+1, 80, 80] uint8."""
+def load_frames80(video: str | Path, resize_to: tuple[int, int] | None = None) -> np.ndarray:
+    """All frames of a video through the one preprocessing: [T+1, 80, 80] uint8. resize_to: as `learn` rescales
+    a video of another resolution (vidimit.explorer.video_resize_for_env), so BC sees the frames the run saw."""
     from vidimit.frames import preprocess
     from vidimit.video import open_video
 
-    return np.stack([preprocess(f) for f in open_video(video)])
+    return np.stack([preprocess(f) for f in open_video(video, resize_to=resize_to)])
 
 
 def bc_from_true_actions(inputs: Sequence[str | Path], n_actions: int = 2, cfg: PolicyConfig | None = None,
                          seed: int = 0, frames80: Sequence[np.ndarray] | None = None,
-                         log: Callable[[str, int, float], None] | None = None) -> TrainedPolicy:
+                         log: Callable[[str, int, float], None] | None = None,
+                         env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None) -> TrainedPolicy:
     """Behaviour cloning on the videos' frames with their TRUE actions (truth/), through `train_policy`.
 
     `inputs`: video files or folders (as for `vidimit learn`). `frames80`: the videos' preprocessed frames
-    if the caller has them already (one array per video, in `list_videos(inputs)` order).
+    if the caller has them already (one array per video, in `list_videos(inputs)` order). `env_id`: the env the
+    policy will play; videos of its shape at another resolution are then rescaled to its size first, as learn does.
     """
     from vidimit.video import list_videos
 
@@ -68,7 +71,14 @@ def bc_from_true_actions(inputs: Sequence[str | Path], n_actions: int = 2, cfg: 
         raise InputError(f"no videos in {', '.join(map(str, inputs))}")
     actions = load_true_actions(videos)
     if frames80 is None:
-        frames80 = [load_frames80(v) for v in videos]
+        resize = None
+        if env_id is not None:  # the frames learn saw: rescaled as it rescales them
+            from vidimit.explorer import env_render_size, video_resize_for_env
+            from vidimit.video import probe_dataset
+
+            info = probe_dataset(videos)[0]
+            resize = video_resize_for_env((info.width, info.height), env_render_size(env_id, dict(env_kwargs or {})))
+        frames80 = [load_frames80(v, resize) for v in videos]
     for v, f, a in zip(videos, frames80, actions, strict=True):
         if len(f) not in (len(a), len(a) + 1):
             raise InputError(f"{v}: {len(f)} frames but {len(a)} true actions in {truth_path(v)}")

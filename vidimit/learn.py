@@ -367,14 +367,13 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     paths = list_videos([str(v) for v in videos])
     infos = probe_dataset(paths)
     info0 = infos[0]
-    resize_to = None
-    env_wh = (int(env_frame.shape[1]), int(env_frame.shape[0]))
-    if (info0.width, info0.height) != env_wh:
-        from vidimit.video import same_shape_scale
+    from vidimit.explorer import video_resize_for_env
 
-        scale = same_shape_scale((info0.width, info0.height), env_wh)
-        if scale is not None:  # the same picture at another resolution: see it at the env's scale
-            resize_to = env_wh
+    env_wh = (int(env_frame.shape[1]), int(env_frame.shape[0]))
+    resize_to = video_resize_for_env((info0.width, info0.height), env_wh)
+    if (info0.width, info0.height) != env_wh:
+        if resize_to is not None:  # the same picture at another resolution: see it at the env's scale
+            scale = env_wh[0] / info0.width
             sys.stderr.write(f"vidimit learn: the videos are {info0.width}x{info0.height} and {cfg.env_id} renders "
                              f"{env_wh[0]}x{env_wh[1]}: frames are rescaled x{scale:.3f} before detection, so phi "
                              "is in the env's pixels\n")

@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         seed = _train_seed(loaded[0][1]) if loaded else 0
         sys.stderr.write(f"training BC from the true actions in {args.bc_true} (seed {seed}) ...\n")
         bc = bc_from_true_actions([args.bc_true], n_actions=loaded[0][2].n_actions if loaded else 2, cfg=cfg,
-                                  seed=seed)
+                                  seed=seed, env_id=env_id, env_kwargs=env_kwargs)
         rows.append(("bc-true", evaluate(bc, env_id, env_kwargs, progress=True, **common)))
     if args.dqn_estimated:
         from vidimit.baselines import explorer_dqn

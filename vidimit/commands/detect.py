@@ -126,17 +126,9 @@ def _parse_resize(spec: str | None, env_id: str | None) -> tuple[int, int] | Non
     if spec is None:
         return None
     if spec == "env":
-        from vidimit.envs import make_env
-        from vidimit.explorer import render_rgb
+        from vidimit.explorer import env_render_size
 
-        env_id = env_id or "vidimit/Flapper-v0"
-        env = make_env(env_id)
-        try:
-            env.reset(seed=0)
-            frame = render_rgb(env, env_id)
-        finally:
-            env.close()
-        return int(frame.shape[1]), int(frame.shape[0])
+        return env_render_size(env_id or "vidimit/Flapper-v0")
     try:
         w, h = (int(x) for x in spec.lower().split("x"))
     except ValueError:
