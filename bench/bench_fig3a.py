@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+from _stamp import stamp  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -137,8 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         "rows": rows, "dqn_true_curve": curve, "dqn_true_steps_to_vidimit": reach, "vidimit_env_steps": budget,
         "run": str(run), "episodes": args.episodes, "seed": args.seed,
         "seconds": {"learn": t_learn, "bc": t_bc, "dqn_true": t_dqn},
-        "machine": f"{platform.machine()} python {sys.version.split()[0]}",
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        **stamp(),
     })
     print(f"wrote {args.results} and {png}")
     return 0

@@ -18,7 +18,6 @@ Writes bench/results/obstacles.json (expert, bc, vidimit mean returns and more) 
 from __future__ import annotations
 
 import argparse
-import platform
 import shutil
 import sys
 import time
@@ -27,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+from _stamp import stamp  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,8 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": {"policy_hidden": list(cfg1.policy_hidden), "dynamics_hidden": cfg1.dynamics_hidden,
                    "switching_frequency": cfg1.switching_frequency, "cycles": cfg1.cycles,
                    "oneshot_steps": cfg2.oneshot_steps, "leash_margin": cfg1.leash_margin},
-        "machine": f"{platform.machine()} {platform.processor() or ''} python {sys.version.split()[0]}".strip(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        **stamp(),
     }
     res_path = Path(args.results) if args.results else ROOT / "bench" / "results" / (
         "obstacles_quick.json" if args.quick else "obstacles.json")

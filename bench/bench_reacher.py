@@ -17,7 +17,6 @@ bench/results/reacher.png. Default: 2000 DDPG episodes, 1000 vidimit episodes; `
 from __future__ import annotations
 
 import argparse
-import platform
 import shutil
 import sys
 import time
@@ -26,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+from _stamp import stamp  # noqa: E402
 
 
 def episodes_to_reach(curve: list[tuple[int, float]], level: float, window: int = 3) -> int | None:
@@ -132,8 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         "demos": args.demos, "demo_steps": DEMO_STEPS, "quick": args.quick, "seed": args.seed,
         "seconds": {"demos": t_demos, **times},
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in base.items()},
-        "machine": f"{platform.machine()} python {sys.version.split()[0]}",
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        **stamp(),
     }
     res_path = Path(args.results) if args.results else ROOT / "bench" / "results" / f"reacher{suffix}.json"
     atomic_write_json(res_path, out)

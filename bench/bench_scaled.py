@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shutil
 import sys
 import time
@@ -21,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+from _stamp import stamp  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,12 +64,15 @@ def main(argv: list[str] | None = None) -> int:
     t_encode = time.time() - t0
     print(f"re-encoded {src} at x{args.scale} ({size[0]}x{size[1]}) in {t_encode:.0f}s", flush=True)
 
+    def learn(videos: Path, out: Path) -> float:
+        t0 = time.time()
+        rc = cli(["learn", str(videos), "--out", str(out), "--seed", str(args.seed), "--rerun", "off", "--quiet"])
+        if rc != 0:
+            raise SystemExit(rc)
+        return time.time() - t0
+
     run = work / "run"
-    t0 = time.time()
-    rc = cli(["learn", str(rec), "--out", str(run), "--seed", str(args.seed), "--rerun", "off", "--quiet"])
-    if rc != 0:
-        return rc
-    t_learn = time.time() - t0
+    t_learn = learn(rec, run)
 
     def figures(run_dir: Path, videos: Path) -> dict:
         s = json.loads((run_dir / "summary.json").read_text())
@@ -94,11 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         ref = Path(args.reference)
         if args.reference == "learn":
             ref = work / "reference"
-            t0 = time.time()
-            rc = cli(["learn", str(src), "--out", str(ref), "--seed", str(args.seed), "--rerun", "off", "--quiet"])
-            if rc != 0:
-                return rc
-            t_ref = time.time() - t0
+            t_ref = learn(src, ref)
         rows["original (288x512)" if args.reference == "learn" else f"original ({ref})"] = figures(ref, src)
     print(f"\n{'videos':28s} {'found':>7s} {'median px':>10s} {'<=2 px':>7s} {'agreement':>10s} {'env steps':>10s} "
           f"{'return':>16s}")
@@ -110,8 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.results, {
         "scale": args.scale, "size": size, "rows": rows, "seed": args.seed, "episodes": args.episodes,
         "seconds": {"encode": t_encode, "learn": t_learn, "reference_learn": t_ref},
-        "machine": f"{platform.machine()} python {sys.version.split()[0]}",
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        **stamp(),
     })
     print(f"wrote {args.results}")
     return 0
