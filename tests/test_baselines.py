@@ -80,13 +80,14 @@ def test_bc_from_true_actions_sees_videos_of_another_resolution_as_learn_does(tm
     """learn rescales a video of the env's shape at another size to the env's size; BC from the true actions,
     told the env, reads the frames the same way (and leaves a video of another shape alone)."""
     import vidimit.baselines as B  # noqa: N812
-    from vidimit.explorer import env_render_size, video_resize_for_env
+    from vidimit.explorer import env_render_size
+    from vidimit.video import resize_to_match
 
     env_wh = env_render_size(FLAPPER)
     assert env_wh == (288, 512)
-    assert video_resize_for_env((216, 384), env_wh) == (288, 512)
-    assert video_resize_for_env((288, 512), env_wh) is None
-    assert video_resize_for_env((300, 400), env_wh) is None  # another shape: a resize cannot undo a crop
+    assert resize_to_match((216, 384), env_wh) == (288, 512)
+    assert resize_to_match((288, 512), env_wh) is None
+    assert resize_to_match((300, 400), env_wh) is None  # another shape: a resize cannot undo a crop
     from vidimit.video import VideoWriter
 
     (tmp_path / "truth").mkdir()

@@ -47,7 +47,7 @@ def load_true_actions(videos: Sequence[str | Path]) -> list[np.ndarray]:
 
 def load_frames80(video: str | Path, resize_to: tuple[int, int] | None = None) -> np.ndarray:
     """All frames of a video through the one preprocessing: [T+1, 80, 80] uint8. resize_to: as `learn` rescales
-    a video of another resolution (vidimit.explorer.video_resize_for_env), so BC sees the frames the run saw."""
+    a video of another resolution (vidimit.video.resize_to_match), so BC sees the frames the run saw."""
     from vidimit.frames import preprocess
     from vidimit.video import open_video
 
@@ -73,11 +73,11 @@ def bc_from_true_actions(inputs: Sequence[str | Path], n_actions: int = 2, cfg: 
     if frames80 is None:
         resize = None
         if env_id is not None:  # the frames learn saw: rescaled as it rescales them
-            from vidimit.explorer import env_render_size, video_resize_for_env
-            from vidimit.video import probe_dataset
+            from vidimit.explorer import env_render_size
+            from vidimit.video import probe_dataset, resize_to_match
 
             info = probe_dataset(videos)[0]
-            resize = video_resize_for_env((info.width, info.height), env_render_size(env_id, dict(env_kwargs or {})))
+            resize = resize_to_match((info.width, info.height), env_render_size(env_id, dict(env_kwargs or {})))
         frames80 = [load_frames80(v, resize) for v in videos]
     for v, f, a in zip(videos, frames80, actions, strict=True):
         if len(f) not in (len(a), len(a) + 1):

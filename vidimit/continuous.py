@@ -548,7 +548,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
     from stable_baselines3.common.noise import NormalActionNoise
 
-    predictor, reward_cfg, reward_idx = None, None, None
+    predictor, reward_cfg, reward_idx, leash = None, None, None, None
     if cfg.reward == "estimated":
         from vidimit.predictor import PredictorConfig, train_predictor
         from vidimit.reward import RewardConfig
@@ -556,22 +556,22 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
         pcfg = PredictorConfig(context="state", steps=cfg.predictor_steps, error_dims=None,
                                eval_every=max(cfg.predictor_steps // 5, 1), val_fraction=cfg.val_fraction)
         # the predictor's own 80/20 split is by trajectory too; it sees all demos and validates on its 20%
-        predictor = train_predictor(demos.phis(), [s.astype(np.float32) for s in demos.states], pcfg, seed,
+        phis = demos.phis()
+        predictor = train_predictor(phis, [s.astype(np.float32) for s in demos.states], pcfg, seed,
                                     names=demos.phi_names, log=log, progress=progress)
-        sigma = cfg.reward_sigma if cfg.reward_sigma is not None else _auto_sigma(demos.phis())
+        sigma = cfg.reward_sigma if cfg.reward_sigma is not None else _auto_sigma(phis)
         reward_cfg = RewardConfig(k=cfg.reward_k, sigma=sigma, dims=None)
         reward_idx = np.arange(len(demos.phi_names))
         out["predictor"], out["reward_sigma"] = predictor, sigma
+        if cfg.leash_margin is not None:  # the box the expert's phi spans, widened by the margin
+            allphi = np.concatenate(phis)
+            lo, hi = allphi.min(0), allphi.max(0)
+            leash = (lo - cfg.leash_margin * (hi - lo), hi + cfg.leash_margin * (hi - lo))
 
     buffer = ReplayBuffer(ReplayConfig(alpha=cfg.replay_alpha if predictor is not None else 0.0))
     if explore_steps is not None:
         env.close()
         env = make_env(demos.env_id, demos.env_kwargs, explore_steps)
-    leash = None
-    if predictor is not None and cfg.leash_margin is not None:
-        allphi = np.concatenate(demos.phis())
-        lo, hi = allphi.min(0), allphi.max(0)
-        leash = (lo - cfg.leash_margin * (hi - lo), hi + cfg.leash_margin * (hi - lo))
     wrapped = _make_explorer_wrapper_cls()(env, demos.phi_slice, mean, std, buffer, predictor, reward_cfg, reward_idx,
                                            leash=leash)
     noise = NormalActionNoise(np.zeros(A), cfg.ddpg_noise * (high - low) / 2.0)
@@ -753,5 +753,6 @@ def format_summary(s: dict[str, Any], run: str | Path = "") -> str:
         extra = [f"collisions {s['eval_collisions']}", f"arrivals {s['eval_arrivals']}"]
     rows.append(("test return", ret + (f" ({', '.join(extra)})" if extra else "")))
     rows.append(("policy", str(Path(run) / "policy.pt")))
-    w = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+    from vidimit.runs import format_rows
+
+    return format_rows(rows)

@@ -369,7 +369,6 @@ def format_result(res: EvalResult, title: str = "") -> str:
         ("action rates", ", ".join(f"{a}: {r:.3f}" for a, r in enumerate(res.action_rates))),
         ("time", f"{res.seconds:.1f} s"),
     ]
-    w = max(len(k) for k, _ in rows)
-    lines = [title] if title else []
-    lines += [f"{k:<{w}}  {v}" for k, v in rows]
-    return "\n".join(lines)
+    from vidimit.runs import format_rows
+
+    return (title + "\n" if title else "") + format_rows(rows)

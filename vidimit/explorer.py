@@ -105,16 +105,6 @@ def env_render_size(env_id: str, env_kwargs: dict[str, Any] | None = None) -> tu
     return int(frame.shape[1]), int(frame.shape[0])
 
 
-def video_resize_for_env(video_wh: tuple[int, int], env_wh: tuple[int, int]) -> tuple[int, int] | None:
-    """What `learn` rescales a video's frames to: the env's size when the video has its shape at another
-    resolution; None when the sizes agree or the shapes differ (then nothing can be undone by a resize)."""
-    from vidimit.video import same_shape_scale
-
-    if tuple(video_wh) == tuple(env_wh) or same_shape_scale(video_wh, env_wh) is None:
-        return None
-    return int(env_wh[0]), int(env_wh[1])
-
-
 class EstimatedRewardEnv(gym.Wrapper):
     """Observation: the [4, 80, 80] uint8 frame stack; reward: eq. (1); records transitions into `buffer`.
 

@@ -367,13 +367,13 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     paths = list_videos([str(v) for v in videos])
     infos = probe_dataset(paths)
     info0 = infos[0]
-    from vidimit.explorer import video_resize_for_env
+    from vidimit.video import resize_to_match, same_shape_scale
 
     env_wh = (int(env_frame.shape[1]), int(env_frame.shape[0]))
-    resize_to = video_resize_for_env((info0.width, info0.height), env_wh)
+    resize_to = resize_to_match((info0.width, info0.height), env_wh)
     if (info0.width, info0.height) != env_wh:
         if resize_to is not None:  # the same picture at another resolution: see it at the env's scale
-            scale = env_wh[0] / info0.width
+            scale = same_shape_scale((info0.width, info0.height), env_wh)
             sys.stderr.write(f"vidimit learn: the videos are {info0.width}x{info0.height} and {cfg.env_id} renders "
                              f"{env_wh[0]}x{env_wh[1]}: frames are rescaled x{scale:.3f} before detection, so phi "
                              "is in the env's pixels\n")
@@ -616,8 +616,9 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     if "policy_train_balanced_accuracy" in s:
         rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
     rows.append(("wall time", f"{s['wall_seconds']:.0f} s"))
-    w = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+    from vidimit.runs import format_rows
+
+    return format_rows(rows)
 
 
 LogFn = Callable[[str, int, float], None]

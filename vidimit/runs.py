@@ -216,3 +216,9 @@ def parse_kv(pairs: list[str] | None) -> Mapping[str, Any]:
             value = raw
         out[key.strip()] = value
     return out
+
+
+def format_rows(rows: Sequence[tuple[str, str]]) -> str:
+    """(label, value) pairs as the two-column table every command prints its summary in."""
+    w = max((len(k) for k, _ in rows), default=0)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

@@ -161,6 +161,9 @@ class VideoReader:
         cap = self._open()
         n = 0
         h, w = self.info.height, self.info.width
+        resize = self.resize_to if self.resize_to not in (None, (w, h)) else None
+        if resize is not None:
+            interp = cv2.INTER_AREA if resize[0] * resize[1] < w * h else cv2.INTER_LINEAR
         try:
             while True:
                 ok, bgr = cap.read()
@@ -171,9 +174,8 @@ class VideoReader:
                                      f"started at {w}x{h}")
                 n += 1
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                if self.resize_to is not None and self.resize_to != (w, h):
-                    shrink = self.resize_to[0] * self.resize_to[1] < w * h
-                    rgb = cv2.resize(rgb, self.resize_to, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+                if resize is not None:
+                    rgb = cv2.resize(rgb, resize, interpolation=interp)
                 yield rgb
         finally:
             cap.release()
@@ -276,3 +278,12 @@ def probe_dataset(paths: Iterable[str | os.PathLike[str]], allow_partial: bool =
     if not infos:
         raise InputError("no video given; pass a video file or a folder of videos")
     return infos
+
+
+def resize_to_match(video_wh: tuple[int, int], target_wh: tuple[int, int], tol: float = 0.01) -> tuple[int, int] | None:
+    """What a video's frames are rescaled to so they are seen at the target's scale (`learn`, and BC from the
+    true actions, with the env's render size): the target size when the video has its shape at another
+    resolution; None when the sizes agree or the shapes differ (a resize cannot undo a crop)."""
+    if tuple(video_wh) == tuple(target_wh) or same_shape_scale(video_wh, target_wh, tol) is None:
+        return None
+    return int(target_wh[0]), int(target_wh[1])
