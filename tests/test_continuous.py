@@ -279,29 +279,16 @@ def test_algorithm1_ends_with_the_model_based_fit_only_for_imitation():
 def test_ctrl_c_leaves_a_usable_state_demos_run(tmp_path, demos1):
     """SIGINT during Algorithm 1's cycles: exit 130, the policy and f as they were (evaluate plays the run), a
     state.json that says so, and no summary.json (the run is not taken for finished)."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
+    from _cli import interrupt_cli
 
     save_demos(tmp_path / "one.npz", demos1)
     run = tmp_path / "run"
-    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
-    p = subprocess.Popen([sys.executable, "-m", "vidimit.cli", "learn", str(tmp_path / "one.npz"), "--out", str(run),
-                          "--preset", "tiny", "--set", "cycles=500", "mb_min_transitions=50", "--rerun", "off",
-                          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     metrics = run / "metrics.jsonl"
-    deadline = time.time() + 120
-    while time.time() < deadline and p.poll() is None:
-        if metrics.is_file() and metrics.read_text().count("eval/return") >= 3:
-            break
-        time.sleep(0.1)
-    assert p.poll() is None, "learn ended before the test could interrupt it"
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
-    assert p.returncode == 130, err[-2000:]
+    rc, err = interrupt_cli(["learn", tmp_path / "one.npz", "--out", run, "--preset", "tiny", "--set", "cycles=500",
+                             "mb_min_transitions=50", "--rerun", "off", "--quiet"],
+                            lambda: metrics.is_file() and metrics.read_text().count("eval/return") >= 3,
+                            timeout=120, poll=0.1)
+    assert rc == 130, err[-2000:]
     assert "interrupted" in err and "vidimit evaluate" in err
     state = json.loads((run / "state.json").read_text())
     assert state["interrupted"] and len(state["curve"]) >= 3 and state["has_dynamics"]

@@ -4,18 +4,15 @@ and --resume. The tests read truth/ to score the inferred actions; `learn` itsel
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _cli import ENV, interrupt_cli
 
 VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
-ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy", "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
 
 
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -39,21 +36,10 @@ def run(rec, tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     One learn serves every test here (the suite's time budget); tests/test_learn.py runs uninterrupted ones.
     """
     run_dir = tmp_path_factory.mktemp("runs") / "tiny"
-    # SIGINT back to its default in the child: a suite started in the background of a non-interactive shell
-    # (`make test &`) runs with SIGINT ignored, which every child inherits, and learn would then not see Ctrl-C
-    p = subprocess.Popen([*VIDIMIT, "learn", str(rec), "--preset", "tiny", "--out", str(run_dir), "--seed", "0",
-                          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     state = run_dir / "state.json"
-    deadline = time.time() + 240
-    while time.time() < deadline and p.poll() is None:
-        if state.is_file() and json.loads(state.read_text()).get("cycle", 0) >= 1:
-            break
-        time.sleep(0.2)
-    assert p.poll() is None, "learn ended before the test could interrupt it"
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
-    assert p.returncode == 130, err[-2000:]
+    rc, err = interrupt_cli(["learn", rec, "--preset", "tiny", "--out", run_dir, "--seed", "0", "--quiet"],
+                            lambda: state.is_file() and json.loads(state.read_text()).get("cycle", 0) >= 1)
+    assert rc == 130, err[-2000:]
     assert "interrupted" in err
     # What Ctrl-C left: the first cycle complete, the second not started as far as the files go.
     st = json.loads(state.read_text())

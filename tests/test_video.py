@@ -53,22 +53,23 @@ def test_missing_empty_folder_and_not_a_video(tmp_path):
         open_video(tmp_path / "text.mp4")
 
 
-def test_truncated_mp4_loses_its_index(tmp_path):
-    p = tmp_path / "v.mp4"
-    write_video(p, n=40)
+def half_of_a_video(tmp_path: Path, suffix: str, n: int) -> Path:
+    """The first half of the bytes of an n-frame video: a file cut short, as by an interrupted download."""
+    p = tmp_path / f"v{suffix}"
+    write_video(p, n=n)
     data = p.read_bytes()
-    cut = tmp_path / "cut.mp4"
+    cut = tmp_path / f"cut{suffix}"
     cut.write_bytes(data[: len(data) // 2])
+    return cut
+
+
+def test_truncated_mp4_loses_its_index(tmp_path):
     with pytest.raises(InputError, match="cut short"):
-        open_video(cut)
+        open_video(half_of_a_video(tmp_path, ".mp4", 40))
 
 
 def test_truncated_avi_names_counts_and_allow_partial(tmp_path):
-    p = tmp_path / "v.avi"
-    write_video(p, n=60)
-    data = p.read_bytes()
-    cut = tmp_path / "cut.avi"
-    cut.write_bytes(data[: len(data) // 2])
+    cut = half_of_a_video(tmp_path, ".avi", 60)
     r = open_video(cut)
     with pytest.raises(InputError, match=r"decoded \d+ of 60 announced frames.*--allow-partial"):
         for _ in r:

@@ -1,0 +1,33 @@
+"""The vidimit CLI as a user runs it, for the tests that need a real process: a subprocess that gets Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy", "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
+
+
+def interrupt_cli(args: Sequence[str], ready: Callable[[], bool], timeout: float = 240,
+                  poll: float = 0.2) -> tuple[int, str]:
+    """Start `vidimit ARGS`, wait until `ready()` says the moment has come, send SIGINT; -> (exit code, stderr).
+
+    SIGINT goes back to its default in the child: a suite started in the background of a non-interactive shell
+    (`make test &`) runs with SIGINT ignored, which every child inherits, and the CLI would then not see Ctrl-C.
+    """
+    p = subprocess.Popen([sys.executable, "-m", "vidimit.cli", *map(str, args)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=ENV,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + timeout
+    while time.time() < deadline and p.poll() is None:
+        if ready():
+            break
+        time.sleep(poll)
+    assert p.poll() is None, "the command ended before the test could interrupt it"
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    return p.returncode, err
