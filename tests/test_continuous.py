@@ -294,3 +294,25 @@ def test_ctrl_c_leaves_a_usable_state_demos_run(tmp_path, demos1):
     assert state["interrupted"] and len(state["curve"]) >= 3 and state["has_dynamics"]
     assert (run / "policy.pt").is_file() and (run / "dynamics.pt").is_file() and not (run / "summary.json").exists()
     assert main(["evaluate", str(run), "--episodes", "1", "--json", "--quiet"]) == 0
+
+
+def test_demos_that_do_not_fit_are_refused_before_any_run_folder_is_touched(tmp_path, demos1, capsys):
+    """Several demos files are one set (and must agree); demos the env cannot take are refused before a folder is
+    made, and before --force-new replaces an existing run: one line, exit 2, the old run intact."""
+    two = record_state_demos(OBST, {"n_obstacles": 2}, heuristic, 3, 0, PHI_SLICE, PHI_NAMES)
+    save_demos(tmp_path / "one.npz", demos1)
+    save_demos(tmp_path / "two.npz", two)
+    tail = ["--preset", "tiny", "--rerun", "off", "--quiet", "--seed", "0"]
+    run = tmp_path / "run"
+    assert main(["learn", str(tmp_path / "one.npz"), str(tmp_path / "two.npz"), "--out", str(run), *tail]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "16 columns" in err[0] and "12" in err[0], err
+    assert not run.exists()
+    assert main(["learn", str(tmp_path / "one.npz"), "--out", str(run), *tail]) == 0
+    before = sorted(p.name for p in run.iterdir())
+    capsys.readouterr()
+    assert main(["learn", str(tmp_path / "one.npz"), "--out", str(run), "--force-new", "--env", OBST,
+                 "--env-kwargs", "n_obstacles=2", *tail]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "observes (16,)" in err[0], err
+    assert sorted(p.name for p in run.iterdir()) == before and (run / "summary.json").is_file()

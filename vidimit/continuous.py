@@ -485,6 +485,28 @@ def _auto_sigma(phis: Sequence[np.ndarray]) -> float:
     return float(max(0.5 * np.median(steps), 1e-3))
 
 
+def _check_state_width(env, demos: StateDemos) -> None:
+    if env.observation_space.shape != (demos.state_dim,):
+        raise InputError(f"{demos.source}: states have {demos.state_dim} columns, but env {demos.env_id} "
+                         f"{demos.env_kwargs} observes {env.observation_space.shape}")
+
+
+def demos_for_run(demos: StateDemos, cfg: ContinuousConfig) -> StateDemos:
+    """The demos with `cfg`'s env override applied, checked against that env (it must exist and observe states
+    as wide as the demos'), so `vidimit learn` can refuse them before it makes or replaces a run folder."""
+    if cfg.env_id is not None or cfg.env_kwargs is not None:
+        demos = replace(demos, env_id=cfg.env_id or demos.env_id,
+                        env_kwargs=cfg.env_kwargs if cfg.env_kwargs is not None else demos.env_kwargs)
+    if not demos.env_id:
+        raise InputError(f"{demos.source}: no env_id in the demos file; it is needed to explore and evaluate")
+    env = make_env(demos.env_id, demos.env_kwargs)
+    try:
+        _check_state_width(env, demos)
+    finally:
+        env.close()
+    return demos
+
+
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Episode indices (train, validation), shuffled by seed; validation gets round(val_fraction * n) (>= 1 if n>1)."""
     perm = np.random.default_rng(seed).permutation(n)
@@ -519,9 +541,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
         env_limit = env.spec.max_episode_steps if env.spec is not None else None
         explore_steps = math.ceil(1.5 * max(len(ep) - 1 for ep in demos.states))
         explore_steps = min(explore_steps, env_limit) if env_limit else explore_steps
-    if env.observation_space.shape != (demos.state_dim,):
-        raise InputError(f"{demos.source}: states have {demos.state_dim} columns, but env {demos.env_id} "
-                         f"{demos.env_kwargs} observes {env.observation_space.shape}")
+    _check_state_width(env, demos)
     A = int(env.action_space.shape[0])
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
     mean, std = state_stats(train.states)
@@ -674,12 +694,8 @@ def learn_from_demos(demo_paths: Sequence[str | Path], out_dir: str | Path, cfg:
     (run / "state.json").unlink(missing_ok=True)  # an interrupted run's note; this run starts it again
     if device != "cpu":
         raise InputError(f"continuous learning runs on the CPU (tiny MLPs); got --device {device}")
-    demos = load_demo_files([str(p) for p in demo_paths]).without_actions()  # learning never sees the actions
-    if cfg.env_id is not None or cfg.env_kwargs is not None:
-        demos = replace(demos, env_id=cfg.env_id or demos.env_id,
-                        env_kwargs=cfg.env_kwargs if cfg.env_kwargs is not None else demos.env_kwargs)
-    if not demos.env_id:
-        raise InputError(f"{demos.source}: no env_id in the demos file; it is needed to explore and evaluate")
+    # learning never sees the actions
+    demos = demos_for_run(load_demo_files([str(p) for p in demo_paths]).without_actions(), cfg)
     frozen = load_dynamics(cfg.dynamics, names=demos.phi_names) if cfg.dynamics else None
     # one thread: these nets are tiny (a batch of 256 through (64, 64)), so a second thread only adds
     # synchronisation, and on a busy machine spinning threads make every step many times slower

@@ -277,8 +277,9 @@ def record_demos_file(out: str | Path, env_id: str, env_kwargs: dict[str, Any] |
 def learn_command(args: Any) -> int:
     """`vidimit learn DEMOS.npz [--dynamics RUN/dynamics.pt] [--out RUN] [--seed S] [--preset P] ...`.
 
-    Called by vidimit/commands/learn.py for a single `.npz` input. With `--dynamics` the dynamics model is loaded
-    frozen and the policy is learned by eq. 4 alone (one-shot transfer: no predictor, no exploration).
+    Called by vidimit/commands/learn.py when every input is a `.npz` (several files are one demo set). With
+    `--dynamics` the dynamics model is loaded frozen and the policy is learned by eq. 4 alone (one-shot transfer:
+    no predictor, no exploration).
     `--env`/`--env-kwargs` override the env stored in the demos file. Runs vidimit.continuous.learn_from_demos.
     """
     import dataclasses
@@ -313,11 +314,13 @@ def learn_command(args: Any) -> int:
 
             load_dynamics(cfg.dynamics, names=demos.phi_names)
         seed = int(args.seed) if getattr(args, "seed", None) is not None else 0
-        run = _new_run_dir(getattr(args, "out", None), bool(getattr(args, "force_new", False)))
     if getattr(args, "env", None):
         cfg = dataclasses.replace(cfg, env_id=args.env)
     if getattr(args, "env_kwargs", None):
         cfg = dataclasses.replace(cfg, env_kwargs=dict(parse_kv(args.env_kwargs)))
+    if not resume:  # the env must take these states before a run folder is made (or --force-new replaces one)
+        continuous.demos_for_run(demos, cfg)
+        run = _new_run_dir(getattr(args, "out", None), bool(getattr(args, "force_new", False)))
     from vidimit.viewer import make_viewer_from_args
 
     viewer = make_viewer_from_args(args, run)

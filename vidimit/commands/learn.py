@@ -15,7 +15,7 @@ read). Interrupt with Ctrl-C at any time; `--resume RUN` goes on from the last c
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("learn", help="learn a policy from expert videos (Algorithm 1)", description=DESCRIPTION)
     p.add_argument("inputs", nargs="*", metavar="VIDEO|DIR",
-                   help="expert videos or folders of them (or one state-trajectory DEMOS.npz)")
+                   help="expert videos or folders of them (or state-trajectory DEMOS.npz files)")
     p.add_argument("--env", default=None, metavar="ID",
                    help="gymnasium env id, or module:ID (default vidimit/Flapper-v0)")
     p.add_argument("--env-kwargs", nargs="*", default=None, metavar="K=V",
@@ -84,7 +84,7 @@ def _demos_hook(args: argparse.Namespace) -> int | None:
 
     from vidimit.errors import InputError
 
-    demos_input = len(args.inputs) == 1 and str(args.inputs[0]).endswith(".npz")
+    demos_input = bool(args.inputs) and all(str(i).endswith(".npz") for i in args.inputs)
     demos_resume = False
     if args.resume and not args.inputs:
         import json
