@@ -1,8 +1,12 @@
 """Position detectors behind one small protocol (`base.Detector`), chosen by a spec string.
 
 Specs:
-    flapper[:THEME]              the default for the built-in Flapper env (the template detector on its own sprites)
+    NAME[:VARIANT]               an env's own detector, by its short name (flapper, flapper:night, catcher): the
+                                 template detector on the sprites the env declares (detectors/env.py)
+    env:ID                       the same for any env id that declares its sprites (module:ID too)
     template:PATH[,PATH...]      sprite image(s), alpha = mask, one per animation frame (or a folder of PNGs)
+
+No spec means the env's own detector, for an env that declares its sprites.
 
 `detect_video` streams a video through a detector into a `vidimit.types.Track`; `save_track` /
 `load_track` are its file format (what `vidimit detect --out` writes).
@@ -32,24 +36,28 @@ __all__ = [
     "save_track",
 ]
 
-SPEC_HELP = "flapper[:THEME] | template:PATH[,PATH...]"
-_FLAPPER_IDS = ("flapper", "vidimit/Flapper-v0", "vidimit.envs:vidimit/Flapper-v0")
+SPEC_HELP = "NAME[:VARIANT] (an env's own, e.g. flapper, flapper:night, catcher) | env:ID | template:PATH[,PATH...]"
 
 
 def make_detector(spec: str | None, env_id: str | None = None) -> Detector:
-    """Build a detector from its spec; no spec means the env's default (`flapper` for the Flapper env)."""
-    if spec is None or not str(spec).strip() or str(spec).strip() == "auto":
-        if env_id is None or env_id in _FLAPPER_IDS or "Flapper" in str(env_id):
-            spec = "flapper"
-        else:
-            raise InputError(f"no default detector for env {env_id!r}; pass --detector {SPEC_HELP}")
-    spec = str(spec).strip()
-    kind, sep, arg = spec.partition(":")
-    kind = kind.strip().lower()
-    if kind == "flapper":
-        from vidimit.detectors.flapper import make_flapper_detector
+    """Build a detector from its spec; no spec means the env's own (env_id None: vidimit's default env)."""
+    from vidimit.detectors.env import declared_sprites, make_env_detector
+    from vidimit.envs import DEFAULT_ENV_ID, ENV_ALIASES, resolve_env_id
 
-        return make_flapper_detector(arg.strip() if sep else "")
+    if spec is None or not str(spec).strip() or str(spec).strip() == "auto":
+        env_id = resolve_env_id(env_id or DEFAULT_ENV_ID)
+        if declared_sprites(env_id) is None:
+            raise InputError(f"no default detector for env {env_id!r} (it declares no agent_sprites); "
+                             f"pass --detector {SPEC_HELP}")
+        short = {v: k for k, v in ENV_ALIASES.items()}.get(env_id)
+        return make_env_detector(env_id, name=short)
+    spec = str(spec).strip()
+    kind, _, arg = spec.partition(":")
+    kind = kind.strip().lower()
+    if kind in ENV_ALIASES and declared_sprites(ENV_ALIASES[kind]) is not None:
+        return make_env_detector(ENV_ALIASES[kind], arg.strip(), name=spec)
+    if kind == "env" and arg.strip():
+        return make_env_detector(arg.strip())
     if kind == "template":
         from vidimit.detectors.template import make_template_detector
 

@@ -13,8 +13,11 @@ import gymnasium
 
 FLAPPER_ID = "vidimit/Flapper-v0"
 FLAPPER_MAX_STEPS = 1000
+CATCHER_ID = "vidimit/Catcher-v0"
+CATCHER_MAX_STEPS = 1000
 
-ENV_ALIASES = {"flapper": FLAPPER_ID}
+ENV_ALIASES = {"flapper": FLAPPER_ID, "catcher": CATCHER_ID}
+DEFAULT_ENV_ID = FLAPPER_ID  # what `learn` and `detect` use without --env
 
 
 def _register(env_id: str, entry_point: str, **kwargs: Any) -> None:
@@ -23,6 +26,7 @@ def _register(env_id: str, entry_point: str, **kwargs: Any) -> None:
 
 
 _register(FLAPPER_ID, "vidimit.envs.flapper:FlapperEnv", max_episode_steps=FLAPPER_MAX_STEPS)
+_register(CATCHER_ID, "vidimit.envs.catcher:CatcherEnv", max_episode_steps=CATCHER_MAX_STEPS)
 # Other envs: add one `_register(...)` line and, if it has a short name, an ENV_ALIASES entry.
 
 
@@ -39,7 +43,7 @@ def make_env(env_id: str, render_mode: str | None = "rgb_array", **kwargs: Any) 
     try:
         return gymnasium.make(env_id, render_mode=render_mode, **kwargs)
     except gymnasium.error.Error as e:  # NameNotFound, VersionNotFound, NamespaceNotFound, ...
-        known = ", ".join([*sorted(ENV_ALIASES), FLAPPER_ID])
+        known = ", ".join([*sorted(ENV_ALIASES), FLAPPER_ID, CATCHER_ID])
         raise InputError(f"unknown env {env_id!r} ({e}); try one of: {known}, or module:EnvId") from None
     except ModuleNotFoundError as e:
         raise InputError(f"env {env_id!r}: cannot import module {e.name!r}") from None

@@ -16,7 +16,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from vidimit.envs import FLAPPER_ID, resolve_env_id
+from vidimit.envs import CATCHER_ID, FLAPPER_ID, resolve_env_id
+from vidimit.envs import catcher as C  # noqa: N812
 from vidimit.envs import flapper as F  # noqa: N812  (F.CONSTANT reads like the spec)
 from vidimit.errors import InputError
 
@@ -194,7 +195,94 @@ def _bird_extent() -> tuple[np.ndarray, np.ndarray]:
     return top, bottom
 
 
-EXPERTS: dict[str, Callable[[], Expert]] = {FLAPPER_ID: FlapperExpert}
+_REACH_PX = (C.PADDLE_W + C.OBJ_W) / 2 - 1  # 8: the paddle catches an object whose centre is this close to its own
+
+
+def _settled_centre(info: dict[str, Any]) -> float:
+    """Where the paddle centre will be once the last press has finished (the walls stop it too)."""
+    x = min(max(float(info["paddle_x"]) + float(info["pending_dx"]), 0.0), float(C.PADDLE_X_MAX))
+    return x + (C.PADDLE_W - 1) / 2
+
+
+@dataclass
+class CatcherExpert:
+    """Put the paddle under the object that lands first, leaning towards the one after it.
+
+    The rule, from what the frames show (the paddle, its motion, the falling objects):
+
+    - **Which object.** The objects still above the paddle's bottom row, lowest (= landing soonest)
+      first; one that the paddle can no longer reach at full speed before it lands is given up.
+    - **Where.** The paddle centre's target is the first object's centre, moved towards the second
+      object's centre by up to `lean_px` (the first stays caught: the paddle overlaps an object whose
+      centre is within 8 px of its own), so the paddle is already on its way to the next one.
+    - **How.** The controls lag (a press moves 3 px now and 3 px on the next step), so the rule
+      compares the target with where the paddle will be once the last press has finished
+      (`paddle_x + pending_dx`): RIGHT if the target is more than `dead_px` to the right, LEFT if
+      more than `dead_px` to the left, else NOOP (unless the first object would not be caught from
+      there, which happens when it falls at a wall). No object: NOOP. The target is clipped to where
+      the paddle can be, so a press almost never pushes into a wall (where it would do nothing).
+
+    Deterministic and stateless: the decision uses only the current state.
+    """
+
+    lean_px: float = 5.0
+    dead_px: float = 2.0
+    name: str = "CatcherExpert"
+
+    def reset(self) -> None:
+        """Stateless: the decision uses only the current state."""
+
+    def targets(self, info: dict[str, Any]) -> list[tuple[float, float]]:
+        """(object centre x, steps until it reaches the paddle's rows) of the objects still catchable, soonest first."""
+        objs = np.asarray(info["objects"], np.float32).reshape(-1, 2)
+        out = []
+        for x, y in objs:
+            if y >= C.PADDLE_Y + C.PADDLE_H:
+                continue  # below the paddle's bottom: it can only be missed now
+            k = max(0.0, float(np.ceil((C.PADDLE_Y - C.OBJ_H + 1 - y) / C.OBJ_VY)))
+            out.append((float(x) + (C.OBJ_W - 1) / 2, k))
+        out.sort(key=lambda o: o[1])
+        return out
+
+    def _plan(self, info: dict[str, Any]) -> tuple[float, float] | None:
+        """(target paddle centre, the first object's centre), or None without an object to catch."""
+        centre = _settled_centre(info)
+        objs = [(c, k) for c, k in self.targets(info) if abs(c - centre) - _REACH_PX <= C.PADDLE_SPEED * k]
+        if not objs:
+            return None
+        first = objs[0][0]
+        target = first
+        if len(objs) > 1:
+            target = float(np.clip(objs[1][0], first - self.lean_px, first + self.lean_px))
+        lo, hi = (C.PADDLE_W - 1) / 2, C.PADDLE_X_MAX + (C.PADDLE_W - 1) / 2
+        return float(np.clip(target, lo, hi)), first
+
+    def target_x(self, info: dict[str, Any]) -> float | None:
+        """Where the paddle centre should go (frame column), or None without an object to catch."""
+        plan = self._plan(info)
+        return None if plan is None else plan[0]
+
+    def rule(self, info: dict[str, Any]) -> int:
+        plan = self._plan(info)
+        if plan is None:
+            return C.NOOP
+        target, first = plan
+        centre = _settled_centre(info)
+        d = target - centre
+        # close enough: NOOP, unless the first object would not be caught from here (its centre at a wall)
+        if abs(d) <= self.dead_px and abs(first - centre) < _REACH_PX:
+            return C.NOOP
+        if d > 0:
+            return C.RIGHT
+        if d < 0:
+            return C.LEFT
+        return C.NOOP
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
+        return self.rule(info)
+
+
+EXPERTS: dict[str, Callable[[], Expert]] = {FLAPPER_ID: FlapperExpert, CATCHER_ID: CatcherExpert}
 
 
 def register_expert(env_id: str, factory: Callable[[], Expert]) -> None:

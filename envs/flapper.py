@@ -384,6 +384,14 @@ class FlapperEnv(gym.Env):
         self._clock: Any = None
         self._init_state(np.random.default_rng(0))
 
+    @staticmethod
+    def agent_sprites(variant: str = "") -> list[np.ndarray]:
+        """The agent's look for the env's own detector (vidimit.detectors): the bird's wing frames; `variant` is
+        a theme preset name ("" = the default)."""
+        if variant and variant not in THEMES:
+            raise ValueError(f"unknown theme {variant!r}; presets: {', '.join(THEMES)}")
+        return bird_sprites(variant or None)
+
     # -- state ---------------------------------------------------------------------------------
     def _new_gap_top(self, rng: np.random.Generator) -> int:
         return GAP_Y_MIN + int(rng.integers(0, GAP_Y_RANGE))

@@ -17,9 +17,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "folder (--out is a folder, one <stem>.npz per video). Prints the detection rate and speed.")
     p.add_argument("inputs", nargs="+", metavar="VIDEO|DIR", help="video file(s) or folder(s) of videos")
     p.add_argument("--detector", default=None, metavar="SPEC",
-                   help="flapper[:THEME] (default for the Flapper env) | template:PATH[,PATH...] (sprite PNGs, "
+                   help="NAME[:VARIANT] (an env's own detector: flapper, flapper:night, catcher; the default for "
+                        "an env that declares its sprites) | env:ID | template:PATH[,PATH...] (sprite PNGs, "
                         "alpha = mask, one per animation frame, or a folder of PNGs)")
-    p.add_argument("--env", default=None, metavar="ID", help="env whose default detector to use (default: flapper)")
+    p.add_argument("--env", default=None, metavar="ID",
+                   help="env whose own detector to use (default: vidimit/Flapper-v0)")
     p.add_argument("--out", required=True, metavar="PATH", help="track.npz for one video; a folder for several")
     p.add_argument("--preview", default=None, metavar="PATH",
                    help="also write the video(s) with the detection drawn (a file for one video, else a folder)")
