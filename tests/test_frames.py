@@ -59,3 +59,15 @@ def test_stacks_match_between_offline_and_online(episode):
     assert np.abs(offline.astype(int) - online.astype(int)).mean() < 2.5
     # the first stack repeats the first frame in both worlds
     assert (offline[0] == offline[0, -1]).all() and (online[0] == online[0, -1]).all()
+
+
+@pytest.mark.parametrize("game, min_fraction", [("catcher", 0.3), ("flapper", 0.15)])
+def test_a_2x4_object_survives_preprocessing(game, min_fraction):
+    """Issue 11, item 6: at the worst of every resize phase, a 2x4-px object still changes the 80x80 input by a
+    good share of its contrast (Catcher 160x210: 77 of 200 grey levels; Flapper 288x512: 14 of 68;
+    bench/bench_small_objects.py), and never by less than an exact area resize shows it."""
+    from _small_objects import small_object_visibility
+
+    r = small_object_visibility(game)
+    assert r["worst"] >= min_fraction * r["contrast"]
+    assert r["worst"] >= r["area_worst"]

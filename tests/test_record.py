@@ -11,7 +11,7 @@ import pytest
 
 from vidimit import cli
 from vidimit.envs import FLAPPER_ID
-from vidimit.record import RecordConfig, episode_stem, record, run_episode
+from vidimit.record import RecordConfig, _pos_px, episode_stem, record, run_episode
 
 REPO = Path(__file__).resolve().parents[1]
 MANIFEST_KEYS = {"env_id", "env_kwargs", "seeds", "fps", "size", "expert", "vidimit_version", "episodes", "timing"}
@@ -149,21 +149,24 @@ def test_interrupted_recording_leaves_only_whole_files(tmp_path, monkeypatch):
     assert _count_frames(tmp_path / "flapper_s0000.mp4") == 11
 
 
-def test_shipped_recordings_are_what_the_command_makes():
-    rec = REPO / "recordings" / "flapper"
+@pytest.mark.parametrize("game", ["flapper", "catcher"])
+def test_shipped_recordings_are_what_the_command_makes(game):
+    import gymnasium as gym
+
+    from vidimit.envs import resolve_env_id
+    from vidimit.envs.experts import get_expert
+
+    env_id = resolve_env_id(game)
+    rec = REPO / "recordings" / game
     manifest = json.loads((rec / "manifest.json").read_text())
-    assert manifest["env_id"] == FLAPPER_ID and manifest["seeds"] == list(range(10))
+    assert manifest["env_id"] == env_id and manifest["seeds"] == list(range(10))
     assert all(e["length"] == 1000 and not e["terminated"] for e in manifest["episodes"])
     assert sum(p.stat().st_size for p in rec.rglob("*") if p.is_file()) < 40e6
     assert (rec / "README.md").is_file()
-    import gymnasium as gym
-
-    from vidimit.envs.experts import FlapperExpert
-
-    truth = run_episode(gym.make(FLAPPER_ID, render_mode="rgb_array"), FlapperExpert(), 0, None)
-    saved = np.load(rec / "truth" / "flapper_s0000.npz")
+    truth = run_episode(gym.make(env_id, render_mode="rgb_array"), get_expert(env_id), 0, None)
+    saved = np.load(rec / "truth" / f"{game}_s0000.npz")
     np.testing.assert_array_equal(saved["actions"], truth.actions)
-    np.testing.assert_array_equal(saved["pos_px"][:, 1], [i["bird_y"] for i in truth.infos])
+    np.testing.assert_array_equal(saved["pos_px"], [_pos_px(i) for i in truth.infos])
 
 
 def test_record_demos_round_trip_and_refusals(tmp_path, capsys):
