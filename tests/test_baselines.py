@@ -8,8 +8,8 @@ import pytest
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.baselines import explorer_dqn, train_dqn_true_reward
 from vidimit.errors import InputError
-from vidimit.evaluate import make_env, rollouts
-from vidimit.explorer import ExplorerConfig, TrueRewardEnv
+from vidimit.evaluate import rollouts
+from vidimit.explorer import ExplorerConfig, TrueRewardEnv, make_env
 from vidimit.frames import FrameStacker
 
 FLAPPER = "vidimit/Flapper-v0"

@@ -15,7 +15,8 @@ import torch
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.cli import main
 from vidimit.errors import InputError
-from vidimit.evaluate import evaluate, format_result, make_env
+from vidimit.evaluate import evaluate, format_result
+from vidimit.explorer import make_env
 from vidimit.policy import CnnPolicy, PolicyConfig, TrainedPolicy, save_policy
 
 FLAPPER = "vidimit/Flapper-v0"

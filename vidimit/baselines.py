@@ -103,7 +103,7 @@ class ExpertActor:
 def evaluate_expert(env_id: str, env_kwargs: Mapping[str, Any] | None = None, episodes: int = 20, seed: int = 0,
                     max_steps: int | None = None, progress: bool = True) -> EvalResult:
     """The scripted expert's episode statistics on the same seeds and env setup that `evaluate` uses."""
-    from vidimit.evaluate import make_env
+    from vidimit.explorer import make_env
 
     env = make_env(env_id, env_kwargs)
     try:
@@ -149,8 +149,7 @@ def train_dqn_true_reward(env_id: str, env_kwargs: Mapping[str, Any] | None, ste
     """The explorer's DQN (same `ExplorerConfig`, so the same network, epsilon schedule and replay) trained for
     `steps` env steps on the env's TRUE reward. `on_chunk(actor)` is called every `chunk` steps (a learning
     curve for the benchmark) and after the last step."""
-    from vidimit.evaluate import make_env
-    from vidimit.explorer import Explorer, ExplorerConfig, TrueRewardEnv
+    from vidimit.explorer import Explorer, ExplorerConfig, TrueRewardEnv, make_env
 
     if steps < 1:
         raise InputError(f"DQN steps must be >= 1, got {steps}")

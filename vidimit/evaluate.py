@@ -118,24 +118,6 @@ def default_viewer() -> Any:
     return NullViewer()
 
 
-def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, require_discrete: bool = True) -> Any:
-    """`gymnasium.make(env_id, render_mode="rgb_array", **env_kwargs)` with one-line InputErrors.
-
-    `env_id` may be `module:Id` (gymnasium imports the module first) or a short name of vidimit.envs
-    ("flapper"). vidimit's own envs are registered on import of vidimit.envs. The frame-stack policy needs
-    a Discrete action space; a state-vector policy (`require_discrete=False`) plays any.
-    """
-    import gymnasium as gym
-
-    from vidimit.envs import make_env as _make
-
-    env = _make(env_id, render_mode="rgb_array", **dict(env_kwargs or {}))
-    if require_discrete and not isinstance(env.action_space, gym.spaces.Discrete):
-        env.close()
-        raise InputError(f"env {env_id!r} has action space {env.action_space}; vidimit's policy needs Discrete")
-    return env
-
-
 def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
     """A TrainedPolicy, a checkpoint file or a run folder (RUN/policy.pt) -> (policy, meta).
 
@@ -258,7 +240,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     """
     from tqdm import tqdm
 
-    from vidimit.explorer import render_rgb
+    from vidimit.explorer import make_env, render_rgb
     from vidimit.frames import FrameStacker
 
     if episodes < 1:

@@ -30,7 +30,7 @@ The DQN sees the frame stack and r_t; the env's own reward is kept in info["env_
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,6 +82,22 @@ def check_env(env: Any, env_id: str) -> int:
     if getattr(env, "render_mode", None) != "rgb_array":
         raise InputError(f"env {env_id!r} was not made with render_mode='rgb_array'")
     return int(env.action_space.n)
+
+
+def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, require_discrete: bool = True) -> Any:
+    """`gymnasium.make(env_id, render_mode="rgb_array", **env_kwargs)` with one-line InputErrors.
+
+    `env_id` may be `module:Id` (gymnasium imports the module first) or a short name of vidimit.envs
+    ("flapper"). vidimit's own envs are registered on import of vidimit.envs. The frame-stack policy needs
+    a Discrete action space; a state-vector policy (`require_discrete=False`) plays any.
+    """
+    from vidimit.envs import make_env as _make
+
+    env = _make(env_id, render_mode="rgb_array", **dict(env_kwargs or {}))
+    if require_discrete and not isinstance(env.action_space, gym.spaces.Discrete):
+        env.close()
+        raise InputError(f"env {env_id!r} has action space {env.action_space}; vidimit's policy needs Discrete")
+    return env
 
 
 def render_rgb(env: Any, env_id: str = "") -> np.ndarray:

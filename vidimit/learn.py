@@ -43,6 +43,8 @@ import numpy as np
 from vidimit.dynamics import DynamicsConfig
 from vidimit.errors import InputError
 from vidimit.explorer import ExplorerConfig
+from vidimit.phi import PhiConfig
+from vidimit.policy import PolicyConfig
 from vidimit.predictor import PredictorConfig
 from vidimit.replay import ReplayConfig
 from vidimit.reward import RewardConfig
@@ -50,18 +52,6 @@ from vidimit.reward import RewardConfig
 DEFAULT_ENV = "vidimit/Flapper-v0"
 STATE_FILE = "state.json"
 LEARN_FORMAT = 1
-
-
-def _policy_config_cls():
-    from vidimit.policy import PolicyConfig
-
-    return PolicyConfig
-
-
-def _phi_config_cls():
-    from vidimit.phi import PhiConfig
-
-    return PhiConfig
 
 
 @dataclass(frozen=True)
@@ -95,8 +85,8 @@ class LearnConfig:
     explorer: ExplorerConfig = field(default_factory=ExplorerConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
-    policy: Any = field(default_factory=lambda: _policy_config_cls()())
-    phi: Any = field(default_factory=lambda: _phi_config_cls()())
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    phi: PhiConfig = field(default_factory=PhiConfig)
 
     def __post_init__(self) -> None:
         if self.budget_steps < 1 or self.steps_per_cycle < 1:
@@ -111,16 +101,13 @@ def preset(name: str, **overrides: Any) -> LearnConfig:
     if name == "default":
         cfg = LearnConfig()
     elif name == "tiny":
-        pc = _policy_config_cls()
-        policy_fields = {f.name for f in dataclasses.fields(pc)}
-        pkw = {k: v for k, v in {"epochs": 2, "evals_per_epoch": 1}.items() if k in policy_fields}
         cfg = LearnConfig(
             budget_steps=2_000, steps_per_cycle=1_000, min_cycles=2,
             predictor=PredictorConfig(steps=40, eval_every=20, hidden=32),
             explorer=ExplorerConfig(learning_starts=300, buffer_size=2_000, eps_decay_steps=1_500,
                                     target_update_interval=250, train_freq=8),
             dynamics=DynamicsConfig(steps=2_500),
-            policy=pc(**pkw),
+            policy=PolicyConfig(epochs=2, evals_per_epoch=1),
         )
     else:
         raise InputError(f"unknown --preset {name!r}; choose one of {', '.join(PRESETS)}")
@@ -149,7 +136,7 @@ def config_from_dict(d: dict[str, Any]) -> LearnConfig:
     d.pop("format", None)
     d.pop("videos", None)
     sub = {"predictor": PredictorConfig, "reward": RewardConfig, "explorer": ExplorerConfig, "replay": ReplayConfig,
-           "dynamics": DynamicsConfig, "policy": _policy_config_cls(), "phi": _phi_config_cls()}
+           "dynamics": DynamicsConfig, "policy": PolicyConfig, "phi": PhiConfig}
     for k, cls in sub.items():
         if k in d:
             d[k] = _sub(cls, d[k])
@@ -331,8 +318,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
 
     from vidimit.detectors import make_detector
     from vidimit.dynamics import load_dynamics, save_dynamics, train_dynamics
-    from vidimit.evaluate import make_env
-    from vidimit.explorer import EstimatedRewardEnv, Explorer, check_env, render_rgb
+    from vidimit.explorer import EstimatedRewardEnv, Explorer, check_env, make_env, render_rgb
     from vidimit.inference import changed_fraction, infer_actions
     from vidimit.phi import OnlinePhi
     from vidimit.policy import save_policy, train_policy

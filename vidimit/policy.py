@@ -24,18 +24,21 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import nn
 
 from vidimit.errors import InputError
 from vidimit.frames import FRAME_SIZE, PREPROCESS_VERSION, STACK
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
 
 POLICY_FORMAT = "vidimit-policy"
 POLICY_FORMAT_VERSION = 1
@@ -88,64 +91,84 @@ class TrainStats:
     seconds: float
 
 
-class CnnPolicy(nn.Module):
-    """[B, 4, 80, 80] uint8 frame stacks -> logits [B, n_actions].
+@functools.cache
+def _net_classes() -> dict[str, type]:
+    """The policy's torch modules, defined on first use so that importing this module (and `PolicyConfig`, which
+    `vidimit.learn` needs) does not import torch."""
+    import torch
+    from torch import nn
 
-    The input is standardised with the training frames' mean and std (kept as buffers, so they travel
-    with the checkpoint): game frames are low in contrast (std ~30 of 255), and on raw x/255 the net
-    did not learn at all in 8 epochs, while standardised it fit within one.
-    """
+    class CnnPolicy(nn.Module):
+        """[B, 4, 80, 80] uint8 frame stacks -> logits [B, n_actions].
 
-    def __init__(self, n_actions: int, channels: Sequence[int] = (16, 32, 32), hidden: int = 256,
-                 dropout: float = 0.0):
-        super().__init__()
-        c1, c2, c3 = (int(c) for c in channels)
-        self.n_actions = int(n_actions)
-        self.features = nn.Sequential(
-            nn.Conv2d(STACK, c1, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(c1, c2, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(c2, c3, 3, stride=1), nn.ReLU(),
-            nn.Flatten(),
-        )
-        with torch.no_grad():
-            n_flat = self.features(torch.zeros(1, STACK, FRAME_SIZE, FRAME_SIZE)).shape[1]
-        self.head = nn.Sequential(
-            nn.Linear(n_flat, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, self.n_actions)
-        )
-        # of x / 255 over the training frames: the mean image [80, 80] (or its scalar mean) and the std
-        self.register_buffer("in_mean", torch.full((FRAME_SIZE, FRAME_SIZE), 0.5))
-        self.register_buffer("in_std", torch.tensor(0.25))
+        The input is standardised with the training frames' mean and std (kept as buffers, so they travel
+        with the checkpoint): game frames are low in contrast (std ~30 of 255), and on raw x/255 the net
+        did not learn at all in 8 epochs, while standardised it fit within one.
+        """
 
-    def set_input_stats(self, frames_u8: np.ndarray, per_pixel: bool = True) -> None:
-        """Per pixel, the mean image removes the static backdrop (sky, clouds, skyline): what is left is
-        what moves (the bird, the pipes), with the same contrast whatever is behind it."""
-        x = np.asarray(frames_u8, np.float64) / 255.0
-        mean = x.mean(axis=0) if per_pixel else np.full(x.shape[1:], x.mean())
-        self.in_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
-        self.in_std.fill_(max(float((x - mean).std()), 1e-3))
+        def __init__(self, n_actions: int, channels: Sequence[int] = (16, 32, 32), hidden: int = 256,
+                     dropout: float = 0.0):
+            super().__init__()
+            c1, c2, c3 = (int(c) for c in channels)
+            self.n_actions = int(n_actions)
+            self.features = nn.Sequential(
+                nn.Conv2d(STACK, c1, 8, stride=4), nn.ReLU(),
+                nn.Conv2d(c1, c2, 4, stride=2), nn.ReLU(),
+                nn.Conv2d(c2, c3, 3, stride=1), nn.ReLU(),
+                nn.Flatten(),
+            )
+            with torch.no_grad():
+                n_flat = self.features(torch.zeros(1, STACK, FRAME_SIZE, FRAME_SIZE)).shape[1]
+            self.head = nn.Sequential(
+                nn.Linear(n_flat, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, self.n_actions)
+            )
+            # of x / 255 over the training frames: the mean image [80, 80] (or its scalar mean) and the std
+            self.register_buffer("in_mean", torch.full((FRAME_SIZE, FRAME_SIZE), 0.5))
+            self.register_buffer("in_std", torch.tensor(0.25))
 
-    def forward(self, stacks: torch.Tensor) -> torch.Tensor:
-        """uint8 stacks, or float stacks already divided by 255 (augmented batches)."""
-        x = stacks.float() / 255.0 if stacks.dtype == torch.uint8 else stacks
-        return self.head(self.features((x - self.in_mean) / self.in_std))
+        def set_input_stats(self, frames_u8: np.ndarray, per_pixel: bool = True) -> None:
+            """Per pixel, the mean image removes the static backdrop (sky, clouds, skyline): what is left is
+            what moves (the bird, the pipes), with the same contrast whatever is behind it."""
+            x = np.asarray(frames_u8, np.float64) / 255.0
+            mean = x.mean(axis=0) if per_pixel else np.full(x.shape[1:], x.mean())
+            self.in_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
+            self.in_std.fill_(max(float((x - mean).std()), 1e-3))
+
+        def forward(self, stacks: torch.Tensor) -> torch.Tensor:
+            """uint8 stacks, or float stacks already divided by 255 (augmented batches)."""
+            x = stacks.float() / 255.0 if stacks.dtype == torch.uint8 else stacks
+            return self.head(self.features((x - self.in_mean) / self.in_std))
 
 
-class CnnEnsemble(nn.Module):
-    """Several `CnnPolicy` nets whose logits are averaged: the same interface as one net."""
+    class CnnEnsemble(nn.Module):
+        """Several `CnnPolicy` nets whose logits are averaged: the same interface as one net."""
 
-    def __init__(self, members: Sequence[CnnPolicy]):
-        super().__init__()
-        self.members = nn.ModuleList(members)
-        self.n_actions = members[0].n_actions
+        def __init__(self, members: Sequence[CnnPolicy]):
+            super().__init__()
+            self.members = nn.ModuleList(members)
+            self.n_actions = members[0].n_actions
 
-    def forward(self, stacks: torch.Tensor) -> torch.Tensor:
-        return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
+        def forward(self, stacks: torch.Tensor) -> torch.Tensor:
+            return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
+
+    for cls in (CnnPolicy, CnnEnsemble):
+        cls.__qualname__ = cls.__name__  # vidimit.policy.CnnPolicy, as if defined at the top
+    return {"CnnPolicy": CnnPolicy, "CnnEnsemble": CnnEnsemble}
+
+
+def __getattr__(name: str) -> Any:
+    """`vidimit.policy.CnnPolicy` and `.CnnEnsemble`: the torch modules of `_net_classes`."""
+    if name in ("CnnPolicy", "CnnEnsemble"):
+        return _net_classes()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def build_model(n_actions: int, cfg: PolicyConfig) -> nn.Module:
     """The (untrained) network `cfg` describes: one CnnPolicy, or a CnnEnsemble of cfg.ensemble of them."""
-    nets = [CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout) for _ in range(max(1, int(cfg.ensemble)))]
-    return nets[0] if len(nets) == 1 else CnnEnsemble(nets)
+    classes = _net_classes()
+    nets = [classes["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+            for _ in range(max(1, int(cfg.ensemble)))]
+    return nets[0] if len(nets) == 1 else classes["CnnEnsemble"](nets)
 
 
 class TrainedPolicy:
@@ -158,13 +181,17 @@ class TrainedPolicy:
         self.bias = np.zeros(self.n_actions, np.float32) if bias is None else np.asarray(bias, np.float32)
         self.cfg = cfg or PolicyConfig()
         self.stats = stats
+        import torch
+
         self._bias_t = torch.from_numpy(self.bias.copy())
 
-    @torch.no_grad()
     def logits(self, stacks_u8: np.ndarray) -> np.ndarray:
         """[B, 4, 80, 80] uint8 -> calibrated logits [B, n_actions] (float32)."""
-        x = torch.from_numpy(np.ascontiguousarray(stacks_u8))
-        return (self.model(x) + self._bias_t).numpy()
+        import torch
+
+        with torch.no_grad():
+            x = torch.from_numpy(np.ascontiguousarray(stacks_u8))
+            return (self.model(x) + self._bias_t).numpy()
 
     def probs(self, stacks_u8: np.ndarray) -> np.ndarray:
         """Softmax over the calibrated logits, [B, n_actions]."""
@@ -274,6 +301,8 @@ class _Samples:
 
 def _augment(x: np.ndarray, cfg: PolicyConfig, rng: np.random.Generator) -> torch.Tensor:
     """Random shift (the same for the 4 frames of a stack) and brightness jitter; uint8 [B,4,80,80] -> float."""
+    import torch
+
     B = len(x)
     sx = int(cfg.shift_px)
     sy = int(cfg.shift_px if cfg.shift_y_px is None else cfg.shift_y_px)
@@ -290,20 +319,25 @@ def _augment(x: np.ndarray, cfg: PolicyConfig, rng: np.random.Generator) -> torc
     return out
 
 
-@torch.no_grad()
 def _predict_logits(model: nn.Module, samples: _Samples, sel: np.ndarray, batch: int = 512) -> np.ndarray:
+    import torch
+
     model.eval()
-    out = [model(torch.from_numpy(samples.stacks(sel[i:i + batch]))).numpy() for i in range(0, len(sel), batch)]
+    with torch.no_grad():
+        out = [model(torch.from_numpy(samples.stacks(sel[i:i + batch]))).numpy() for i in range(0, len(sel), batch)]
     return np.concatenate(out) if out else np.zeros((0, model.n_actions), np.float32)
 
 
 def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_actions: int, cfg: PolicyConfig,
          seed: int, weights: np.ndarray, log: LogFn | None, n_steps: int | None = None
-         ) -> tuple[CnnPolicy, int, float, int]:
+         ) -> tuple[nn.Module, int, float, int]:
     """One training run. Returns (model at the best held-out evaluation, best step, best val bal. acc., steps)."""
+    import torch
+    from torch import nn
+
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = CnnPolicy(n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+    model = _net_classes()["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout)
     model.set_input_stats(samples.frames[::3], per_pixel=cfg.pixel_mean)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
@@ -367,6 +401,8 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
     """
     import time
 
+    import torch
+
     t0 = time.perf_counter()
     if n_actions < 2:
         raise ValueError(f"n_actions must be >= 2, got {n_actions}")
@@ -399,7 +435,7 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
             members.append(member)
             accs.append(best_acc)
             steps += n
-        model: nn.Module = members[0] if len(members) == 1 else CnnEnsemble(members)
+        model: nn.Module = members[0] if len(members) == 1 else _net_classes()["CnnEnsemble"](members)
         if len(members) > 1 and len(val_sel):
             best_acc = balanced_accuracy(_predict_logits(model, samples, val_sel).argmax(axis=1),
                                          samples.labels[val_sel], n_actions)

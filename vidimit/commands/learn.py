@@ -220,8 +220,7 @@ def _apply_set(cfg, pairs: list[str] | None):
 
 def _probe_env(env_id: str, env_kwargs: dict) -> None:
     """Make the env once before the run folder exists: a bad --env / --env-kwargs leaves nothing behind."""
-    from vidimit.evaluate import make_env
-    from vidimit.explorer import check_env, render_rgb
+    from vidimit.explorer import check_env, make_env, render_rgb
 
     env = make_env(env_id, env_kwargs)
     try:
