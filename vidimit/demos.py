@@ -285,7 +285,7 @@ def learn_command(args: Any) -> int:
     import dataclasses
 
     from vidimit import continuous
-    from vidimit.runs import parse_kv
+    from vidimit.runs import new_run_dir, parse_kv
 
     if getattr(args, "steps", None) is not None:
         raise InputError("--steps does not apply to state demos (the explorer budget is cycles x switching "
@@ -301,8 +301,6 @@ def learn_command(args: Any) -> int:
         cc = d["continuous"]
         cfg = continuous.ContinuousConfig(**{**cc, "policy_hidden": tuple(cc["policy_hidden"])})
     else:
-        from vidimit.commands.learn import _new_run_dir
-
         inputs = [str(p) for p in args.inputs]
         demos = load_demo_files(inputs)  # a bad file fails here, before a run folder is made
         overrides = dict(parse_kv(getattr(args, "set", None)))
@@ -320,7 +318,7 @@ def learn_command(args: Any) -> int:
         cfg = dataclasses.replace(cfg, env_kwargs=dict(parse_kv(args.env_kwargs)))
     if not resume:  # the env must take these states before a run folder is made (or --force-new replaces one)
         continuous.demos_for_run(demos, cfg)
-        run = _new_run_dir(getattr(args, "out", None), bool(getattr(args, "force_new", False)))
+        run = new_run_dir(getattr(args, "out", None), bool(getattr(args, "force_new", False)))
     from vidimit.viewer import make_viewer_from_args
 
     viewer = make_viewer_from_args(args, run)

@@ -11,6 +11,11 @@
        until the env-step budget is spent, or the inferred actions stop changing
        (fewer than `converge_tol` of them changed for `converge_patience` cycles in a row).
 
+`learn` is that loop, top to bottom, and each of its steps is a function below it with the step's name:
+open_env, read_experts, fit_predictor, make_explorer, then per cycle explore, fit_dynamics, (infer_actions),
+log_inference, save_cycle, clone_policy, and at the end log_inferred_actions and summarise. The run folder's
+resume state and checkpoint commit are vidimit.runs'; reading the expert videos is vidimit.expert_data's.
+
 `steps_per_cycle` is the paper's switching frequency between the model-free and model-based parts. The policy
 does not feed back into exploration (the explorer is its own DQN, as in the paper), so training it every cycle
 would only cost time: by default (`policy_every = 0`) it is trained once, after the last cycle, on the final
@@ -29,8 +34,6 @@ Learning never reads truth/ (nor the env's `info`): phi comes from the detector 
 from __future__ import annotations
 
 import dataclasses
-import json
-import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -42,15 +45,27 @@ import numpy as np
 
 from vidimit.dynamics import DynamicsConfig
 from vidimit.errors import InputError
+from vidimit.expert_data import ExpertVideo, load_experts
 from vidimit.explorer import ExplorerConfig
 from vidimit.phi import PhiConfig
 from vidimit.policy import PolicyConfig
 from vidimit.predictor import PredictorConfig
 from vidimit.replay import ReplayConfig
 from vidimit.reward import RewardConfig
+from vidimit.runs import (
+    MetricsLog,
+    atomic_path,
+    atomic_save_npz,
+    atomic_write_json,
+    commit_checkpoint,
+    format_rows,
+    load_npz,
+    read_metrics,
+    resume_state,
+    write_state,
+)
 
 DEFAULT_ENV = "vidimit/Flapper-v0"
-STATE_FILE = "state.json"
 LEARN_FORMAT = 1
 
 
@@ -144,101 +159,6 @@ def config_from_dict(d: dict[str, Any]) -> LearnConfig:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Expert data: videos -> tracks -> phi, and the 80x80 frames the predictor and the policy see.
-
-
-@dataclass(frozen=True)
-class ExpertVideo:
-    """One expert video. frames80: [T+1, 80, 80] uint8 (vidimit.frames.preprocess); phi: T+1 steps."""
-
-    path: Path
-    stem: str
-    track: Any
-    phi: Any
-    frames80: np.ndarray
-
-
-def _stems(paths: Sequence[Path]) -> list[str]:
-    """Unique file stems (a clash gets the index appended): the names of tracks/ and inferred/ files."""
-    seen: dict[str, int] = {}
-    out = []
-    for i, p in enumerate(paths):
-        s = p.stem
-        out.append(s if s not in seen else f"{s}-{i}")
-        seen[s] = i
-    return out
-
-
-class _ExpertFrames:
-    """Collects one video's 80x80 frames (and hands each full frame to the viewer) as it is decoded."""
-
-    def __init__(self, video_idx: int, viewer: Any):
-        from vidimit.frames import preprocess
-
-        self.video_idx, self.viewer, self._preprocess = video_idx, viewer, preprocess
-        self.frames80: list[np.ndarray] = []
-
-    def __call__(self, frame_rgb: np.ndarray) -> None:
-        if self.viewer is not None:
-            self.viewer.video_frame(self.video_idx, len(self.frames80), frame_rgb)
-        self.frames80.append(self._preprocess(frame_rgb))
-
-
-def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir: Path | None,
-                 progress: bool = True, viewer: Any = None,
-                 infos: Sequence[Any] | None = None,
-                 resize_to: tuple[int, int] | None = None) -> tuple[list[ExpertVideo], Any]:
-    """Detect (or reload RUN/tracks/<stem>.npz), compute phi and read the 80x80 frames of every video.
-
-    Returns the experts and the phi config resolved on the whole dataset (vidimit.phi.resolve_phi_config:
-    the anchor is chosen once, and the explorer's OnlinePhi must use the same). A video where the detector
-    fails is an InputError that names it. Nothing here reads a truth/ file. infos: the videos'
-    `probe_dataset` result, if the caller has it already. Each video is decoded once (detection and the
-    80x80 frames share the pass), or once for its frames when its track is reloaded. resize_to: (width, height)
-    every frame is rescaled to first (vidimit.video.open_video), for videos at another resolution than the env.
-    """
-    from tqdm import tqdm
-
-    from vidimit.detectors import detect_video, load_track, save_track
-    from vidimit.phi import phi_from_track, resolve_phi_config
-    from vidimit.video import open_video, probe_dataset
-
-    stems = _stems(paths)
-    if viewer is not None:  # declare every video first, so the viewer spreads its frame budget evenly over them
-        for i, (info, stem) in enumerate(zip(infos or probe_dataset(paths), stems, strict=True)):
-            viewer.video_start(i, max(info.n_frames, info.n_frames_announced), name=stem)
-    tracks, frames = [], []
-    for i, (path, stem) in enumerate(tqdm(list(zip(paths, stems, strict=True)), desc="videos", unit="video",
-                                          disable=not progress, leave=False)):
-        cached = tracks_dir / f"{stem}.npz" if tracks_dir is not None else None
-        sink = _ExpertFrames(i, viewer)
-        if cached is not None and cached.is_file():
-            track = load_track(cached)
-            for f in open_video(path, resize_to=resize_to):
-                sink(f)
-        else:
-            track = detect_video(open_video(path, resize_to=resize_to), detector, progress=progress, on_frame=sink)
-            if cached is not None:
-                save_track(cached, track)
-        f80 = sink.frames80
-        if len(f80) != len(track):
-            raise InputError(f"{path}: decoded {len(f80)} frames but the track has {len(track)}")
-        if len(f80) < 3:
-            raise InputError(f"{path}: only {len(f80)} frames; an expert video needs at least 3")
-        tracks.append(track)
-        frames.append(np.stack(f80))
-    phi_cfg = resolve_phi_config(tracks, phi_cfg)
-    out = []
-    for path, stem, track, f80 in zip(paths, stems, tracks, frames, strict=True):
-        try:
-            phi = phi_from_track(track, phi_cfg)
-        except InputError as e:
-            raise InputError(f"{path}: {e}") from None
-        out.append(ExpertVideo(path=Path(path), stem=stem, track=track, phi=phi, frames80=f80))
-    return out, phi_cfg
-
-
-# ---------------------------------------------------------------------------------------------------------------
 # The loop.
 
 
@@ -261,49 +181,6 @@ class _Log:
             v.scalar(metric, step, value)
 
 
-def _read_state(run_dir: Path) -> dict[str, Any]:
-    p = run_dir / STATE_FILE
-    if not p.is_file():
-        return {}
-    try:
-        return json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: unreadable resume state ({e}); start a new run with another --out") from None
-
-
-def _write_state(run_dir: Path, **state: Any) -> None:
-    from vidimit.runs import atomic_write_json
-
-    atomic_write_json(run_dir / STATE_FILE, state)
-
-
-def _commit_checkpoint(run: Path, buffer: Any, explorer: Any, cycle_state: dict[str, Any]) -> None:
-    from vidimit.runs import atomic_write_json
-
-    ckpt, new, old = run / "checkpoint", run / "checkpoint.new", run / "checkpoint.old"
-    shutil.rmtree(new, ignore_errors=True)
-    new.mkdir()
-    buffer.save(new / "replay.npz")
-    explorer.save(new / "explorer.zip")
-    atomic_write_json(new / STATE_FILE, cycle_state)
-    shutil.rmtree(old, ignore_errors=True)
-    if ckpt.exists():
-        ckpt.rename(old)
-    new.rename(ckpt)
-    shutil.rmtree(old, ignore_errors=True)
-
-
-def _resume_state(run: Path) -> dict[str, Any]:
-    """The last completed stage: the checkpoint's own state if a cycle completed, else RUN/state.json."""
-    ckpt, old = run / "checkpoint", run / "checkpoint.old"
-    if not ckpt.exists() and old.exists():  # interrupted between the two renames of a commit
-        old.rename(ckpt)
-    if (ckpt / STATE_FILE).is_file():
-        return _read_state(ckpt)
-    st = _read_state(run)
-    return {"stage": st.get("stage", "start"), "cycle": 0, "wall_seconds": st.get("wall_seconds", 0.0)} if st else {}
-
-
 def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *, resume: bool = False,
           viewer: Any = None, progress: bool = True, out: Any = None,
           truth_dir: str | Path | None = None) -> dict[str, Any]:
@@ -313,18 +190,13 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     out: where the summary table is printed (default sys.stdout; progress bars go to stderr).
     truth_dir: diagnosis only (`learn --truth DIR`): after learning has finished, DIR/<stem>.npz's true actions
         are logged beside the inferred ones and their agreement goes into the summary. Nothing learned reads it.
+
+    The loop reads top to bottom; each step is a function of this module with the same name.
     """
     import torch
 
-    from vidimit.detectors import make_detector
-    from vidimit.dynamics import load_dynamics, save_dynamics, train_dynamics
-    from vidimit.explorer import EstimatedRewardEnv, Explorer, check_env, make_env, render_rgb
+    from vidimit.dynamics import load_dynamics
     from vidimit.inference import changed_fraction, infer_actions
-    from vidimit.phi import OnlinePhi
-    from vidimit.policy import save_policy, train_policy
-    from vidimit.predictor import load_predictor, save_predictor, train_predictor
-    from vidimit.replay import ReplayBuffer
-    from vidimit.runs import MetricsLog, atomic_save_npz, atomic_write_json
     from vidimit.viewer import NullViewer
 
     t_start = time.perf_counter()
@@ -332,29 +204,129 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     run.mkdir(parents=True, exist_ok=True)
     viewer = viewer if viewer is not None else NullViewer()
     torch.set_num_threads(max(1, int(cfg.threads)))
-    state = _resume_state(run) if resume else {}
-    wall_before = float(state.get("wall_seconds", 0.0))
+    state = resume_state(run) if resume else {}
+    wall_before = float(state.get("wall_seconds", 0.0))  # a resumed run's clock goes on from where it stopped
     if not resume:
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
     metrics = MetricsLog(run / "metrics.jsonl")
     log = _Log(metrics, viewer)
-    seed = cfg.seed
 
     # The env first: a bad --env / --env-kwargs should fail before minutes of detection.
+    env, n_actions, env_frame = open_env(cfg)
+
+    # 1. Expert videos -> tracks -> phi (+ the 80x80 frames). cfg comes back with phi's anchor resolved.
+    experts, cfg = read_experts(videos, cfg, run, env_frame, viewer, log, progress)
+    names = tuple(experts[0].phi.names)
+
+    # 2. The next-phi predictor (once).
+    reload_predictor = resume and (run / "predictor.pt").is_file()
+    predictor = fit_predictor(experts, cfg, run, names, reload_predictor, viewer, log, progress)
+    if not reload_predictor:
+        write_state(run, stage="predictor", cycle=0, env_steps=0, stable=0, done=False,
+                    wall_seconds=wall_before + time.perf_counter() - t_start)
+
+    # 3. The explorer in the env, with its prioritised replay buffer (a resumed run reloads the last cycle's).
+    cycle = int(state.get("cycle", 0)) if resume else 0
+    buffer, explorer = make_explorer(env, cfg, run, predictor, names, cycle, viewer, log)
+    dynamics = load_dynamics(run / "dynamics.pt", names=names) if cycle > 0 else None
+    prev_actions = [_load_inferred(run, e.stem)[0] for e in experts] if cycle > 0 else []
+    stable = int(state.get("stable", 0)) if resume else 0  # cycles in a row with (almost) no action changed
+    done = bool(state.get("done", False)) if resume else False
+    policy_trained_at = int(state.get("policy_cycle", -1)) if resume else -1
+    inferred = None
+
+    # 4. The cycles: explore, fit f, infer the expert's actions, (clone the policy), checkpoint.
+    while not done:
+        cycle += 1
+        t_cycle = time.perf_counter()
+        explore(explorer, buffer, cfg, cycle, viewer, log, progress)
+        t_dyn = time.perf_counter()
+        dynamics = fit_dynamics(buffer, dynamics, cfg, cycle, names, n_actions, log)
+        inferred = [infer_actions(e.phi, dynamics) for e in experts]
+        actions = [inf.actions for inf in inferred]
+        changed = changed_fraction(prev_actions, actions)
+        stable = stable + 1 if changed < cfg.converge_tol else 0
+        prev_actions = actions
+        converged = stable >= cfg.converge_patience and cycle >= cfg.min_cycles
+        done = explorer.steps >= cfg.budget_steps or converged
+        log_inference(inferred, changed, cycle, len(buffer), log)
+        log("dynamics/seconds", cycle, time.perf_counter() - t_dyn)
+
+        # Write this cycle's outputs, then its checkpoint, then the state that points at them (last).
+        save_cycle(run, dynamics, experts, inferred)
+        if done or (cfg.policy_every and cycle % cfg.policy_every == 0):
+            clone_policy(experts, inferred, n_actions, cfg, run, cycle, log)
+            policy_trained_at = cycle
+        # The checkpoint folder is committed by one rename; its own state.json is the source of truth for
+        # --resume, and RUN/state.json (written after it) is a copy for people and tools.
+        cycle_state = {"stage": "cycle", "cycle": cycle, "env_steps": explorer.steps, "stable": stable,
+                       "done": done, "policy_cycle": policy_trained_at, "converged": bool(converged),
+                       "wall_seconds": wall_before + time.perf_counter() - t_start}
+        commit_checkpoint(run, {"replay.npz": buffer.save, "explorer.zip": explorer.save}, cycle_state)
+        log("cycle/seconds", cycle, time.perf_counter() - t_cycle)
+        write_state(run, **cycle_state)
+        if progress:
+            sys.stderr.write(f"cycle {cycle}: {explorer.steps} env steps, {len(buffer)} transitions, "
+                             f"inferred actions changed {100 * changed:.2f}%, action-1 rate "
+                             f"{100 * float(np.mean(np.concatenate(actions) == 1)):.1f}%\n")
+
+    # 5. Summary (also after a resume of a finished run: it is rebuilt from the files).
+    if inferred is None:
+        inferred_arrays = [_load_inferred(run, e.stem) for e in experts]
+    else:
+        inferred_arrays = [(inf.actions, inf.confidence) for inf in inferred]
+    truths = _load_truth(truth_dir, experts) if truth_dir is not None else [None] * len(experts)
+    log_inferred_actions(inferred_arrays, truths, viewer)
+    st = resume_state(run)
+    summary = summarise(cfg, experts, names, predictor, inferred_arrays, n_actions, st,
+                        env_steps=explorer.steps, cycle=cycle, replay_size=len(buffer),
+                        wall_seconds=wall_before + time.perf_counter() - t_start, resumed=resume)
+    if truth_dir is not None:  # diagnosis only; computed after everything learned was written
+        agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
+        summary["truth_agreement"] = float(np.mean(agree))
+        log("inference/truth_agreement", int(summary["cycles"]), summary["truth_agreement"])
+    last = {m: v[-1][1] for m, v in read_metrics(run / "metrics.jsonl").items() if v}
+    for key in ("dynamics/val_rmse", "policy/train_balanced_accuracy"):
+        if key in last:
+            summary[key.replace("/", "_")] = last[key]
+    metrics.close()
+    plot_metrics(run)
+    summary["wall_seconds"] = wall_before + time.perf_counter() - t_start
+    atomic_write_json(run / "summary.json", summary)
+    write_state(run, **{**st, "wall_seconds": summary["wall_seconds"]})
+    env.close()
+    print(format_summary(summary, run), file=out or sys.stdout)
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The steps of `learn`, in the order it calls them.
+
+
+def open_env(cfg: LearnConfig) -> tuple[Any, int, np.ndarray]:
+    """The env of `cfg`, checked (Discrete actions, rgb_array frames): (env, n_actions, its first frame)."""
+    from vidimit.explorer import check_env, make_env, render_rgb
+
     env = make_env(cfg.env_id, cfg.env_kwargs)
     n_actions = check_env(env, cfg.env_id)
-    env.reset(seed=seed)
-    env_frame = render_rgb(env, cfg.env_id)
+    env.reset(seed=cfg.seed)
+    return env, n_actions, render_rgb(env, cfg.env_id)
 
-    # 1. Expert videos -> tracks -> phi (+ the 80x80 frames).
+
+def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_frame: np.ndarray, viewer: Any,
+                 log: LogFn, progress: bool) -> tuple[list[ExpertVideo], LearnConfig]:
+    """Detect the agent in every video (or reload RUN/tracks/), at the env's scale: (experts, cfg with phi resolved).
+
+    Videos of the env's shape at another resolution are rescaled to the env's size (one line says so); another
+    shape gets a one-line warning. When phi's resolved config differs from cfg's, config.json is rewritten.
+    """
+    from vidimit.detectors import make_detector
+    from vidimit.video import list_videos, probe_dataset, resize_to_match, same_shape_scale
+
     t0 = time.perf_counter()
-    from vidimit.video import list_videos, probe_dataset
-
     paths = list_videos([str(v) for v in videos])
     infos = probe_dataset(paths)
     info0 = infos[0]
-    from vidimit.video import resize_to_match, same_shape_scale
-
     env_wh = (int(env_frame.shape[1]), int(env_frame.shape[0]))
     resize_to = resize_to_match((info0.width, info0.height), env_wh)
     if (info0.width, info0.height) != env_wh:
@@ -380,151 +352,143 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     for i, e in enumerate(experts):
         for t in range(len(e.phi)):
             viewer.video_phi(i, t, e.track.pos_px[t] if e.track.found[t] else None, "agent")
+    return experts, cfg
 
-    # 2. The next-phi predictor (once).
+
+def fit_predictor(experts: Sequence[ExpertVideo], cfg: LearnConfig, run: Path, names: tuple[str, ...],
+                  reload: bool, viewer: Any, log: LogFn, progress: bool) -> Any:
+    """The next-phi predictor on the experts' (phi, frame) histories, saved as RUN/predictor.pt (or reloaded).
+
+    Its predictions and their error are drawn on the expert videos in the viewer.
+    """
+    from vidimit.predictor import load_predictor, save_predictor, train_predictor
+
+    if reload:
+        return load_predictor(run / "predictor.pt", names=names)
     t0 = time.perf_counter()
-    if (run / "predictor.pt").is_file() and resume:
-        predictor = load_predictor(run / "predictor.pt", names=names)
-    else:
-        predictor = train_predictor([e.phi.values for e in experts], [e.frames80 for e in experts], cfg.predictor,
-                                    seed, names=names, valid=[~e.phi.filled for e in experts], log=log,
-                                    progress=progress)
-        save_predictor(run / "predictor.pt", predictor)
-        log("predictor/seconds", 0, time.perf_counter() - t0)
-        for i, e in enumerate(experts):
-            pred = predictor.predict_sequence(e.phi.values, e.frames80)
-            err = np.linalg.norm(pred[:-1, :2] - e.phi.values[1:, :2], axis=1)
-            for t in range(len(err)):
-                viewer.predictor_next_phi(i, t + 1, pred[t, :2], float(err[t]))
-        _write_state(run, stage="predictor", cycle=0, env_steps=0, stable=0, done=False,
-                     wall_seconds=wall_before + time.perf_counter() - t_start)
+    predictor = train_predictor([e.phi.values for e in experts], [e.frames80 for e in experts], cfg.predictor,
+                                cfg.seed, names=names, valid=[~e.phi.filled for e in experts], log=log,
+                                progress=progress)
+    save_predictor(run / "predictor.pt", predictor)
+    log("predictor/seconds", 0, time.perf_counter() - t0)
+    for i, e in enumerate(experts):
+        pred = predictor.predict_sequence(e.phi.values, e.frames80)
+        err = np.linalg.norm(pred[:-1, :2] - e.phi.values[1:, :2], axis=1)
+        for t in range(len(err)):
+            viewer.predictor_next_phi(i, t + 1, pred[t, :2], float(err[t]))
+    return predictor
 
-    # 3. The explorer in the env, with its prioritised replay buffer.
+
+def make_explorer(env: Any, cfg: LearnConfig, run: Path, predictor: Any, names: tuple[str, ...], cycle: int,
+                  viewer: Any, log: LogFn) -> tuple[Any, Any]:
+    """(replay buffer, DQN explorer) on the env wrapped with the estimated reward; after cycle > 0 (a resumed
+    run) both are reloaded from RUN/checkpoint/. The wrapper runs the experts' detector on the env's frames."""
+    from vidimit.detectors import make_detector
+    from vidimit.explorer import EstimatedRewardEnv, Explorer
+    from vidimit.phi import OnlinePhi
+    from vidimit.replay import ReplayBuffer
+
     ckpt = run / "checkpoint"
-    cycle = int(state.get("cycle", 0)) if resume else 0
     buffer = ReplayBuffer.load(ckpt / "replay.npz", cfg.replay) if cycle > 0 else ReplayBuffer(cfg.replay)
     wrapped = EstimatedRewardEnv(env, make_detector(cfg.detector, cfg.env_id), OnlinePhi(cfg.phi), predictor,
                                  cfg.reward, buffer, names, env_id=cfg.env_id, viewer=viewer, log=log,
                                  frame_log_every=cfg.explorer.frame_log_every,
                                  lost_patience=cfg.explorer.lost_patience)
-    explorer = Explorer(wrapped, cfg.explorer, seed, cfg.device,
+    explorer = Explorer(wrapped, cfg.explorer, cfg.seed, cfg.device,
                         model_path=(ckpt / "explorer.zip") if cycle > 0 else None)
-    dynamics = load_dynamics(run / "dynamics.pt", names=names) if cycle > 0 else None
-    prev_actions = [_load_inferred(run, e.stem)[0] for e in experts] if cycle > 0 else []
-    stable = int(state.get("stable", 0)) if resume else 0
-    done = bool(state.get("done", False)) if resume else False
-    policy_trained_at = int(state.get("policy_cycle", -1)) if resume else -1
-    inferred = None
+    return buffer, explorer
 
-    # 4. The cycles.
-    while not done:
-        cycle += 1
-        t_cycle = time.perf_counter()
-        n = min(cfg.steps_per_cycle, cfg.budget_steps - explorer.steps)
-        if n > 0:
-            explorer.explore(n, log=log, viewer=viewer, progress=progress, desc=f"cycle {cycle}: explore")
-        if len(buffer) < 2:
-            raise InputError(f"the explorer recorded {len(buffer)} usable transitions in {explorer.steps} steps: "
-                             "the detector does not find the agent in the env's frames (check --detector/--env)")
-        t_dyn = time.perf_counter()
-        dynamics = train_dynamics(buffer.as_transitions(), cfg.dynamics, seed + cycle, model=dynamics, names=names,
-                                  n_actions=n_actions, sample_p=buffer.probabilities(), log=log,
-                                  step0=(cycle - 1) * cfg.dynamics.steps)
-        inferred = [infer_actions(e.phi, dynamics) for e in experts]
-        actions = [inf.actions for inf in inferred]
-        changed = changed_fraction(prev_actions, actions)
-        stable = stable + 1 if changed < cfg.converge_tol else 0
-        prev_actions = actions
-        budget_spent = explorer.steps >= cfg.budget_steps
-        converged = stable >= cfg.converge_patience and cycle >= cfg.min_cycles
-        done = budget_spent or converged
-        all_a = np.concatenate(actions)
-        all_c = np.concatenate([inf.confidence for inf in inferred])
-        log("inference/changed_fraction", cycle, changed)
-        log("inference/action1_rate", cycle, float(np.mean(all_a == 1)))
-        log("inference/mean_confidence", cycle, float(np.mean(all_c)))
-        log("inference/low_confidence_fraction", cycle, float(np.mean(all_c < 1.0)))
-        log("replay/size", cycle, len(buffer))
-        log("dynamics/seconds", cycle, time.perf_counter() - t_dyn)
 
-        # Write this cycle's outputs, then its checkpoint, then the state that points at them (last).
-        save_dynamics(run / "dynamics.pt", dynamics)
-        for e, inf in zip(experts, inferred, strict=True):
-            atomic_save_npz(run / "inferred" / f"{e.stem}.npz", actions=inf.actions, confidence=inf.confidence,
-                            valid=inf.valid)
-        if done or (cfg.policy_every and cycle % cfg.policy_every == 0):
-            t_pol = time.perf_counter()
-            policy = train_policy([e.frames80 for e in experts], actions,
-                                  [inf.valid & (inf.confidence >= cfg.min_confidence) for inf in inferred],
-                                  n_actions, cfg.policy, seed, device=cfg.device, log=log)
-            save_policy(run / "policy.pt", policy, {"env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs),
-                                                    "detector": cfg.detector, "source": "vidimit learn",
-                                                    "cycle": cycle})
-            policy_trained_at = cycle
-            log("policy/seconds", cycle, time.perf_counter() - t_pol)
-        # The checkpoint folder is committed by one rename; its own state.json is the source of truth for
-        # --resume, and RUN/state.json (written after it) is a copy for people and tools.
-        cycle_state = {"stage": "cycle", "cycle": cycle, "env_steps": explorer.steps, "stable": stable,
-                       "done": done, "policy_cycle": policy_trained_at, "converged": bool(converged),
-                       "wall_seconds": wall_before + time.perf_counter() - t_start}
-        _commit_checkpoint(run, buffer, explorer, cycle_state)
-        log("cycle/seconds", cycle, time.perf_counter() - t_cycle)
-        _write_state(run, **cycle_state)
-        if progress:
-            sys.stderr.write(f"cycle {cycle}: {explorer.steps} env steps, {len(buffer)} transitions, "
-                             f"inferred actions changed {100 * changed:.2f}%, action-1 rate "
-                             f"{100 * float(np.mean(all_a == 1)):.1f}%\n")
+def explore(explorer: Any, buffer: Any, cfg: LearnConfig, cycle: int, viewer: Any, log: LogFn,
+            progress: bool) -> None:
+    """This cycle's env steps (at most what is left of the budget); refuses a buffer the detector left empty."""
+    n = min(cfg.steps_per_cycle, cfg.budget_steps - explorer.steps)
+    if n > 0:
+        explorer.explore(n, log=log, viewer=viewer, progress=progress, desc=f"cycle {cycle}: explore")
+    if len(buffer) < 2:
+        raise InputError(f"the explorer recorded {len(buffer)} usable transitions in {explorer.steps} steps: "
+                         "the detector does not find the agent in the env's frames (check --detector/--env)")
 
-    # 5. Summary (also after a resume of a finished run: it is rebuilt from the files).
-    if inferred is None:
-        inferred_arrays = [_load_inferred(run, e.stem) for e in experts]
-    else:
-        inferred_arrays = [(inf.actions, inf.confidence) for inf in inferred]
-    truths = _load_truth(truth_dir, experts) if truth_dir is not None else [None] * len(experts)
-    for i, ((a, c), true_a) in enumerate(zip(inferred_arrays, truths, strict=True)):
+
+def fit_dynamics(buffer: Any, dynamics: Any, cfg: LearnConfig, cycle: int, names: tuple[str, ...], n_actions: int,
+                 log: LogFn) -> Any:
+    """f(phi, a) -> phi' on the whole buffer, sampled by priority; warm-started from last cycle's f."""
+    from vidimit.dynamics import train_dynamics
+
+    return train_dynamics(buffer.as_transitions(), cfg.dynamics, cfg.seed + cycle, model=dynamics, names=names,
+                          n_actions=n_actions, sample_p=buffer.probabilities(), log=log,
+                          step0=(cycle - 1) * cfg.dynamics.steps)
+
+
+def log_inference(inferred: Sequence[Any], changed: float, cycle: int, replay_size: int, log: LogFn) -> None:
+    """The cycle's inference figures: how many actions changed, the action-1 rate, the margins, the buffer."""
+    all_a = np.concatenate([inf.actions for inf in inferred])
+    all_c = np.concatenate([inf.confidence for inf in inferred])
+    log("inference/changed_fraction", cycle, changed)
+    log("inference/action1_rate", cycle, float(np.mean(all_a == 1)))
+    log("inference/mean_confidence", cycle, float(np.mean(all_c)))
+    log("inference/low_confidence_fraction", cycle, float(np.mean(all_c < 1.0)))
+    log("replay/size", cycle, replay_size)
+
+
+def save_cycle(run: Path, dynamics: Any, experts: Sequence[ExpertVideo], inferred: Sequence[Any]) -> None:
+    """RUN/dynamics.pt and RUN/inferred/<stem>.npz of this cycle (atomically)."""
+    from vidimit.dynamics import save_dynamics
+    save_dynamics(run / "dynamics.pt", dynamics)
+    for e, inf in zip(experts, inferred, strict=True):
+        atomic_save_npz(run / "inferred" / f"{e.stem}.npz", actions=inf.actions, confidence=inf.confidence,
+                        valid=inf.valid)
+
+
+def clone_policy(experts: Sequence[ExpertVideo], inferred: Sequence[Any], n_actions: int, cfg: LearnConfig,
+                 run: Path, cycle: int, log: LogFn) -> Any:
+    """The CNN policy cloned from the expert frames and the inferred actions (confident ones only), saved as
+    RUN/policy.pt with the env it plays in its meta."""
+    from vidimit.policy import save_policy, train_policy
+
+    t0 = time.perf_counter()
+    policy = train_policy([e.frames80 for e in experts], [inf.actions for inf in inferred],
+                          [inf.valid & (inf.confidence >= cfg.min_confidence) for inf in inferred],
+                          n_actions, cfg.policy, cfg.seed, device=cfg.device, log=log)
+    save_policy(run / "policy.pt", policy, {"env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs),
+                                            "detector": cfg.detector, "source": "vidimit learn", "cycle": cycle})
+    log("policy/seconds", cycle, time.perf_counter() - t0)
+    return policy
+
+
+def log_inferred_actions(inferred: Sequence[tuple[np.ndarray, np.ndarray]], truths: Sequence[np.ndarray | None],
+                         viewer: Any) -> None:
+    """The final inferred actions (and margins) on the expert videos, with the true ones beside them if given."""
+    for i, ((a, c), true_a) in enumerate(zip(inferred, truths, strict=True)):
         for t in range(len(a)):
             viewer.inference_action(i, t, int(a[t]), float(c[t]),
                                     true_action=None if true_a is None else int(true_a[t]))
-    st = _resume_state(run)
-    all_a = np.concatenate([a for a, _ in inferred_arrays])
-    all_c = np.concatenate([c for _, c in inferred_arrays])
-    summary = {
-        "env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs), "detector": cfg.detector, "seed": seed,
+
+
+def summarise(cfg: LearnConfig, experts: Sequence[ExpertVideo], names: tuple[str, ...], predictor: Any,
+              inferred: Sequence[tuple[np.ndarray, np.ndarray]], n_actions: int, state: dict[str, Any], *,
+              env_steps: int, cycle: int, replay_size: int, wall_seconds: float, resumed: bool) -> dict[str, Any]:
+    """summary.json's figures; `state` (the last committed cycle) wins over this process's own counters."""
+    all_a = np.concatenate([a for a, _ in inferred])
+    all_c = np.concatenate([c for _, c in inferred])
+    return {
+        "env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs), "detector": cfg.detector, "seed": cfg.seed,
         "n_videos": len(experts), "n_frames": int(sum(len(e.phi) for e in experts)), "phi_names": list(names),
         "detector_found_fraction": float(np.mean([e.track.found_fraction for e in experts])),
-        "env_steps": int(st.get("env_steps", explorer.steps)), "cycles": int(st.get("cycle", cycle)),
-        "converged": bool(st.get("converged", False)), "replay_size": len(buffer),
+        "env_steps": int(state.get("env_steps", env_steps)), "cycles": int(state.get("cycle", cycle)),
+        "converged": bool(state.get("converged", False)), "replay_size": replay_size,
         "predictor_val_error": predictor.val_error_px, "predictor_val_error_px": predictor.val_error_px,
         "predictor_val_error_const_vel_px": predictor.val_error_const_vel_px,
         "inferred_action_rates": [float(np.mean(all_a == k)) for k in range(n_actions)],
         "inferred_flap_rate": float(np.mean(all_a == 1)),
         "inferred_mean_confidence": float(np.mean(all_c)),
         "inferred_low_confidence_fraction": float(np.mean(all_c < 1.0)),
-        "wall_seconds": float(st.get("wall_seconds", wall_before + time.perf_counter() - t_start)),
-        "resumed": bool(resume),
+        "wall_seconds": float(state.get("wall_seconds", wall_seconds)),
+        "resumed": bool(resumed),
     }
-    if truth_dir is not None:  # diagnosis only; computed after everything learned was written
-        agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
-        summary["truth_agreement"] = float(np.mean(agree))
-        log("inference/truth_agreement", int(summary["cycles"]), summary["truth_agreement"])
-    last = {m: v[-1][1] for m, v in _read_metrics(run).items() if v}
-    for key in ("dynamics/val_rmse", "policy/train_balanced_accuracy"):
-        if key in last:
-            summary[key.replace("/", "_")] = last[key]
-    metrics.close()
-    plot_metrics(run)
-    summary["wall_seconds"] = wall_before + time.perf_counter() - t_start
-    atomic_write_json(run / "summary.json", summary)
-    _write_state(run, **{**st, "wall_seconds": summary["wall_seconds"]})
-    env.close()
-    print(format_summary(summary, run), file=out or sys.stdout)
-    return summary
-
 
 def _load_truth(truth_dir: str | Path, experts: Sequence[ExpertVideo]) -> list[np.ndarray]:
     """The true actions of every expert video from DIR/<stem>.npz (a recordings folder or its truth/)."""
-    from vidimit.runs import load_npz
-
     d = Path(truth_dir)
     if (d / "truth").is_dir():
         d = d / "truth"
@@ -539,15 +503,11 @@ def _load_truth(truth_dir: str | Path, experts: Sequence[ExpertVideo]) -> list[n
 
 
 def _load_inferred(run: Path, stem: str) -> tuple[np.ndarray, np.ndarray]:
-    from vidimit.runs import load_npz
-
     d = load_npz(run / "inferred" / f"{stem}.npz", required=("actions", "confidence"))
     return d["actions"], d["confidence"]
 
 
 def _read_metrics(run: Path) -> dict[str, list[tuple[int, float]]]:
-    from vidimit.runs import read_metrics
-
     return read_metrics(run / "metrics.jsonl")
 
 
@@ -558,10 +518,8 @@ def plot_metrics(run: str | Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vidimit.runs import atomic_path
-
     run = Path(run)
-    metrics = _read_metrics(run)
+    metrics = read_metrics(run / "metrics.jsonl")
     by_stage: dict[str, list[str]] = {}
     for m, rows in metrics.items():
         if len(rows) >= 2 and not m.endswith("/seconds"):
@@ -602,8 +560,6 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     if "policy_train_balanced_accuracy" in s:
         rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
     rows.append(("wall time", f"{s['wall_seconds']:.0f} s"))
-    from vidimit.runs import format_rows
-
     return format_rows(rows)
 
 

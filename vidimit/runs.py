@@ -3,6 +3,10 @@
 Everything vidimit writes goes through these helpers so that an interrupted run (Ctrl-C, a crash,
 a full disk) never leaves a half-written file where a good one stood: each file is written to a
 temporary name in the same folder, flushed, and renamed over the target (rename is atomic on POSIX).
+
+The run folder's life is here too, for every kind of run (videos and state demos): `new_run_dir` (a new
+one, or --force-new over an old run), `read_run_config` (what --resume continues), and the resume state:
+`write_state` / `resume_state` (RUN/state.json) and `commit_checkpoint` (RUN/checkpoint/, one rename).
 """
 
 from __future__ import annotations
@@ -11,15 +15,18 @@ import contextlib
 import io
 import json
 import os
+import shutil
 import tempfile
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from vidimit.errors import InputError
+
+STATE_FILE = "state.json"  # the last completed stage of a run, written last (atomically)
 
 
 @contextlib.contextmanager
@@ -222,3 +229,86 @@ def format_rows(rows: Sequence[tuple[str, str]]) -> str:
     """(label, value) pairs as the two-column table every command prints its summary in."""
     w = max((len(k) for k, _ in rows), default=0)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The run folder: new, force-new, resume.
+
+
+def new_run_dir(out: str | os.PathLike[str] | None, force_new: bool = False) -> Path:
+    """The folder of a new run: `out`, or runs/<timestamp>. An existing non-empty folder is refused, unless
+    `force_new` and it holds a vidimit run (config.json): then it is deleted first. Checked writable."""
+    run = Path(out) if out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    if run.exists() and not run.is_dir():
+        raise InputError(f"{run} exists and is not a folder; choose another --out")
+    if run.is_dir() and any(run.iterdir()):
+        if not force_new:
+            raise InputError(f"{run} already exists; pass --resume {run} to continue it, --force-new to replace it, "
+                             "or choose another --out")
+        if not (run / "config.json").is_file():
+            raise InputError(f"{run} is not a vidimit run folder (no config.json); --force-new will not delete it")
+        shutil.rmtree(run)
+    return check_output_dir(run)
+
+
+def read_run_config(run: str | os.PathLike[str]) -> dict[str, Any]:
+    """RUN/config.json of a run to --resume; one-line InputErrors for a folder that is not a run or a corrupt file."""
+    run = Path(run)
+    cfg_path = run / "config.json"
+    if not cfg_path.is_file():
+        raise InputError(f"{run}: not a vidimit run folder (no config.json) to resume")
+    try:
+        d = json.loads(cfg_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise InputError(f"{cfg_path}: corrupt run config ({type(e).__name__}: {e})") from None
+    if not isinstance(d, dict):
+        raise InputError(f"{cfg_path}: corrupt run config (not a JSON object)")
+    return d
+
+
+def read_state(run: str | os.PathLike[str]) -> dict[str, Any]:
+    """RUN/state.json, or {} when there is none."""
+    p = Path(run) / STATE_FILE
+    if not p.is_file():
+        return {}
+    try:
+        return json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"{p}: unreadable resume state ({e}); start a new run with another --out") from None
+
+
+def write_state(run: str | os.PathLike[str], **state: Any) -> None:
+    atomic_write_json(Path(run) / STATE_FILE, state)
+
+
+def commit_checkpoint(run: str | os.PathLike[str], writers: Mapping[str, Callable[[Path], None]],
+                      state: dict[str, Any]) -> None:
+    """RUN/checkpoint/ = {name: writer(path)} + state.json, replaced as a whole by one rename.
+
+    The files are written to checkpoint.new/, the old checkpoint is moved to checkpoint.old/ and the new one
+    renamed into place, so a Ctrl-C at any point leaves one complete checkpoint (`resume_state` finds it).
+    """
+    run = Path(run)
+    ckpt, new, old = run / "checkpoint", run / "checkpoint.new", run / "checkpoint.old"
+    shutil.rmtree(new, ignore_errors=True)
+    new.mkdir()
+    for name, write in writers.items():
+        write(new / name)
+    atomic_write_json(new / STATE_FILE, state)
+    shutil.rmtree(old, ignore_errors=True)
+    if ckpt.exists():
+        ckpt.rename(old)
+    new.rename(ckpt)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def resume_state(run: str | os.PathLike[str]) -> dict[str, Any]:
+    """The last completed stage: the checkpoint's own state if a cycle completed, else RUN/state.json."""
+    run = Path(run)
+    ckpt, old = run / "checkpoint", run / "checkpoint.old"
+    if not ckpt.exists() and old.exists():  # interrupted between the two renames of a commit
+        old.rename(ckpt)
+    if (ckpt / STATE_FILE).is_file():
+        return read_state(ckpt)
+    st = read_state(run)
+    return {"stage": st.get("stage", "start"), "cycle": 0, "wall_seconds": st.get("wall_seconds", 0.0)} if st else {}

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 DESCRIPTION = """Learn a policy from expert videos that carry no actions: detect the agent, predict the expert's
@@ -58,25 +57,6 @@ def _check_cuda(device: str | None) -> None:
             raise InputError("--device cuda: no CUDA device is available here; use --device cpu")
 
 
-def _new_run_dir(out: str | None, force_new: bool) -> Path:
-    import shutil
-
-    from vidimit.errors import InputError
-    from vidimit.runs import check_output_dir
-
-    run = Path(out) if out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
-    if run.exists() and not run.is_dir():
-        raise InputError(f"{run} exists and is not a folder; choose another --out")
-    if run.is_dir() and any(run.iterdir()):
-        if not force_new:
-            raise InputError(f"{run} already exists; pass --resume {run} to continue it, --force-new to replace it, "
-                             "or choose another --out")
-        if not (run / "config.json").is_file():
-            raise InputError(f"{run} is not a vidimit run folder (no config.json); --force-new will not delete it")
-        shutil.rmtree(run)
-    return check_output_dir(run)
-
-
 def _demos_hook(args: argparse.Namespace) -> int | None:
     """`vidimit learn DEMOS.npz`: state trajectories go to engineer E's vidimit.demos, if this install has it."""
     import importlib
@@ -108,10 +88,8 @@ def _demos_hook(args: argparse.Namespace) -> int | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
     from vidimit.errors import InputError
-    from vidimit.runs import parse_kv
+    from vidimit.runs import new_run_dir, parse_kv, read_run_config
 
     if args.truth is not None and not Path(args.truth).is_dir():
         raise InputError(f"--truth {args.truth}: no such folder (give a recordings folder or its truth/)")
@@ -132,15 +110,12 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--resume continues the run with its own settings (RUN/config.json); drop "
                              f"{', '.join(clash)}")
         run_dir = Path(args.resume)
-        cfg_path = run_dir / "config.json"
-        if not cfg_path.is_file():
-            raise InputError(f"{run_dir}: not a vidimit run folder (no config.json) to resume")
+        d = read_run_config(run_dir)
         try:
-            d = json.loads(cfg_path.read_text())
             videos = d["videos"]
             cfg = config_from_dict(d)
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise InputError(f"{cfg_path}: corrupt run config ({type(e).__name__}: {e})") from None
+        except (ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{run_dir / 'config.json'}: corrupt run config ({type(e).__name__}: {e})") from None
         if args.device:
             import dataclasses
 
@@ -170,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
             overrides["budget_steps"] = args.steps
         cfg = _apply_set(preset(args.preset or "default", **overrides), args.set)
         _probe_env(cfg.env_id, cfg.env_kwargs)
-        run_dir = _new_run_dir(args.out, args.force_new)
+        run_dir = new_run_dir(args.out, args.force_new)
         viewer_name = "run"
     torch.set_num_threads(max(1, cfg.threads))
     viewer = make_viewer_from_args(args, run_dir, name=viewer_name)
