@@ -110,6 +110,28 @@ def test_train_policy_deterministic() -> None:
     assert not np.array_equal(a.logits(x), c.logits(x))
 
 
+def test_train_policy_fine_tunes_from_init_and_leaves_it_alone() -> None:
+    """`init` (vidimit.refine): training starts from the given net, its input standardisation included; the
+    given policy is not changed. A near-zero learning rate keeps the weights; new data with another background
+    would have moved a fresh net's input mean."""
+    frames, actions = _square_task(n_videos=2, T=60)
+    cfg = TINY.__class__(**{**TINY.__dict__, "epochs": 1, "shift_px": 0, "brightness": 0.0})
+    base = train_policy(frames, actions, None, 2, cfg, seed=3)
+    before = {k: v.clone() for k, v in base.model.state_dict().items()}
+    brighter = [f // 2 + 100 for f in frames]
+    still = TINY.__class__(**{**cfg.__dict__, "lr": 1e-12, "val_fraction": 0.0})
+    ft = train_policy(brighter, actions, None, 2, still, seed=5, init=base)
+    for k, v in ft.model.state_dict().items():
+        torch.testing.assert_close(v, before[k], atol=1e-6, rtol=0)  # started from init (and barely moved)
+        assert torch.equal(base.model.state_dict()[k], before[k])  # init itself untouched
+    fresh = train_policy(brighter, actions, None, 2, still, seed=5)
+    assert not torch.equal(fresh.model.in_mean, base.model.in_mean)
+    logged: list[str] = []
+    train_policy(frames, actions, None, 2, still, seed=5, init=base, log=lambda m, s, v: logged.append(m),
+                 log_prefix="refine_policy")
+    assert logged and all(m.startswith("refine_policy/") for m in logged)
+
+
 def test_bad_training_input() -> None:
     frames, actions = _square_task(n_videos=1, T=20)
     with pytest.raises(ValueError, match="frames"):

@@ -329,16 +329,23 @@ def _predict_logits(model: nn.Module, samples: _Samples, sel: np.ndarray, batch:
 
 
 def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_actions: int, cfg: PolicyConfig,
-         seed: int, weights: np.ndarray, log: LogFn | None, n_steps: int | None = None
-         ) -> tuple[nn.Module, int, float, int]:
-    """One training run. Returns (model at the best held-out evaluation, best step, best val bal. acc., steps)."""
+         seed: int, weights: np.ndarray, log: LogFn | None, n_steps: int | None = None,
+         init: nn.Module | None = None, step0: int = 0) -> tuple[nn.Module, int, float, int]:
+    """One training run. Returns (model at the best held-out evaluation, best step, best val bal. acc., steps).
+
+    init: start from a copy of this net, its input standardisation included (fine-tuning), instead of fresh weights.
+    step0: offset of the logged steps (so fine-tuning rounds follow one another in metrics.jsonl).
+    """
     import torch
     from torch import nn
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = _net_classes()["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout)
-    model.set_input_stats(samples.frames[::3], per_pixel=cfg.pixel_mean)
+    if init is not None:
+        model = copy.deepcopy(init)
+    else:
+        model = _net_classes()["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+        model.set_input_stats(samples.frames[::3], per_pixel=cfg.pixel_mean)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
     loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights), label_smoothing=cfg.label_smoothing)
@@ -373,12 +380,12 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
                     pe.mul_(cfg.ema).add_(pm, alpha=1 - cfg.ema)
         kept = ema_model if ema_model is not None else model
         if log is not None and (step % 20 == 0 or step == total):
-            log("policy/loss", step, loss.item())
+            log("policy/loss", step0 + step, loss.item())
         if len(val_sel) and (step % eval_every == 0 or step == total):
             pred = _predict_logits(kept, samples, val_sel).argmax(axis=1)
             acc = balanced_accuracy(pred, samples.labels[val_sel], n_actions)
             if log is not None:
-                log("policy/balanced_accuracy", step, acc)
+                log("policy/balanced_accuracy", step0 + step, acc)
             if acc >= best_acc:  # on a tie the later (longer trained) model
                 best_state, best_step, best_acc = copy.deepcopy(kept.state_dict()), step, acc
     model = ema_model if ema_model is not None else model
@@ -392,12 +399,16 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
 
 def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
                  valid: Sequence[np.ndarray] | None, n_actions: int, cfg: PolicyConfig = PolicyConfig(),
-                 seed: int = 0, device: str = "cpu", log: LogFn | None = None) -> TrainedPolicy:
+                 seed: int = 0, device: str = "cpu", log: LogFn | None = None, init: TrainedPolicy | None = None,
+                 log_prefix: str = "policy", step0: int = 0) -> TrainedPolicy:
     """Behaviour cloning on expert videos: frames80[i] [T+1, 80, 80] uint8, actions[i] [T] int64.
 
     Samples where `valid[i]` is False (a gap-filled phi, an unsure inferred action) are left out.
     Same seed and thread count -> the same policy. `device` is accepted for the CLI's sake; training runs on
     the CPU unless it is "cuda" and CUDA exists.
+    init: fine-tune this policy's network (vidimit.refine) instead of training fresh weights; its input
+    standardisation is kept, so what it learned about the frames still applies, and the decision bias is
+    calibrated anew on the new training labels. log_prefix / step0: where the curves go in metrics.jsonl.
     """
     import time
 
@@ -429,9 +440,16 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
         weights = class_weights(samples.labels[train_sel], n_actions, cfg.class_balance)
         members, accs = [], []
         steps = 0
-        for k in range(max(1, int(cfg.ensemble))):
+        inits: list[nn.Module | None] = [None] * max(1, int(cfg.ensemble))
+        if init is not None:
+            if init.n_actions != n_actions:
+                raise ValueError(f"init policy has {init.n_actions} actions, the data {n_actions}")
+            m = init.model
+            inits = list(m.members) if isinstance(m, _net_classes()["CnnEnsemble"]) else [m]
+        plog = None if log is None else (log if log_prefix == "policy" else _prefixed(log, log_prefix))
+        for k, init_k in enumerate(inits):
             member, best_step, best_acc, n = _fit(samples, train_sel, val_sel, n_actions, cfg, seed + k, weights,
-                                                  log if k == 0 else None)
+                                                  plog if k == 0 else None, init=init_k, step0=step0)
             members.append(member)
             accs.append(best_acc)
             steps += n
@@ -444,7 +462,7 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
             weights = class_weights(samples.labels, n_actions, cfg.class_balance)
             n_steps = max(1, round(best_step * len(all_sel) / max(1, len(train_sel))))
             model, _, _, steps2 = _fit(samples, all_sel, np.zeros(0, np.int64), n_actions, cfg, seed + 1,
-                                       weights, log, n_steps=n_steps)
+                                       weights, plog, n_steps=n_steps)
             steps += steps2
             train_sel = all_sel
         label_rates = np.bincount(samples.labels[train_sel], minlength=n_actions) / len(train_sel)
@@ -453,8 +471,8 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
         pred = (logits + bias).argmax(axis=1)
         pred_rates = np.bincount(pred, minlength=n_actions) / len(train_sel)
         train_acc = balanced_accuracy(pred, samples.labels[train_sel], n_actions)
-        if log is not None:
-            log("policy/train_balanced_accuracy", steps, train_acc)
+        if plog is not None:
+            plog("policy/train_balanced_accuracy", step0 + steps, train_acc)
         stats = TrainStats(
             n_train=len(train_sel), n_val=len(val_sel), label_rates=tuple(float(r) for r in label_rates),
             class_weights=tuple(float(w) for w in weights), best_step=int(best_step),
@@ -465,6 +483,14 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
         return TrainedPolicy(model, bias, cfg, stats)
     finally:
         torch.set_num_threads(prev_threads)
+
+
+def _prefixed(log: LogFn, prefix: str) -> LogFn:
+    """`log` with the metrics' leading "policy/" replaced by `prefix/` (fine-tuning curves of another stage)."""
+    def out(metric: str, step: int, value: float) -> None:
+        log(prefix + metric[len("policy"):] if metric.startswith("policy/") else metric, step, value)
+
+    return out
 
 
 def _config_from_dict(d: dict[str, Any]) -> PolicyConfig:

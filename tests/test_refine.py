@@ -1,0 +1,150 @@
+"""vidimit.refine: what a played episode keeps, that refine never reads the env's reward, its budget, selection and
+bad settings. In-process on a tiny clone of the Flapper expert (the CLI path is in tests/test_e2e_refine.py)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import vidimit  # noqa: F401  (headless SDL before pygame)
+from vidimit.baselines import ExpertActor
+from vidimit.errors import InputError
+from vidimit.evaluate import make_env
+from vidimit.frames import FrameStacker
+from vidimit.policy import PolicyConfig, train_policy
+from vidimit.refine import Episode, RefineConfig, play_episode, refine_policy, selection_seeds
+
+FLAPPER = "vidimit/Flapper-v0"
+TINY_POLICY = PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2, evals_per_epoch=1)
+TINY = RefineConfig(env_steps=3_000, rounds=2, play_episodes=2, select_episodes=2, max_episode_steps=120,
+                    epochs=1.0, explore=0.05, horizon=10)
+
+
+class NaNReward(gym.Wrapper):
+    """The env with its reward replaced by NaN and its info emptied: what refine must not notice."""
+
+    def step(self, action):
+        obs, _, term, trunc, _ = self.env.step(action)
+        return obs, float("nan"), term, trunc, {}
+
+    def reset(self, **kw):
+        obs, _ = self.env.reset(**kw)
+        return obs, {}
+
+
+def _expert_data(episodes: int = 2, steps: int = 150) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The scripted expert's 80x80 frames and true actions (what a clone is trained on), played in-process."""
+    frames, actions = [], []
+    for i in range(episodes):
+        env = make_env(FLAPPER)
+        actor = ExpertActor(FLAPPER, env)
+        obs, info = env.reset(seed=50 + i)
+        actor.reset()
+        st = FrameStacker()
+        f, a = [st.reset(env.render())[-1]], []
+        for _ in range(steps):
+            act = actor.act(None, obs, info)
+            obs, _, term, trunc, info = env.step(act)
+            a.append(act)
+            f.append(st.push(env.render())[-1])
+            if term or trunc:
+                break
+        env.close()
+        frames.append(np.stack(f))
+        actions.append(np.asarray(a, np.int64))
+    return frames, actions
+
+
+@pytest.fixture(scope="module")
+def clone():
+    torch.set_num_threads(1)
+    frames, actions = _expert_data()
+    return train_policy(frames, actions, None, 2, TINY_POLICY, seed=0), frames, actions
+
+
+def _state(policy) -> dict[str, np.ndarray]:
+    return {k: v.detach().numpy().copy() for k, v in policy.model.state_dict().items()}
+
+
+def test_kept_drops_the_steps_before_a_termination_only():
+    e = Episode(seed=0, frames80=None, actions=np.zeros(50, np.int64), terminated=True)
+    keep = e.kept(10)
+    assert keep[:40].all() and not keep[40:].any()
+    assert Episode(seed=0, frames80=None, actions=np.zeros(50, np.int64), terminated=False).kept(10).all()
+    assert not Episode(seed=0, frames80=None, actions=np.zeros(5, np.int64), terminated=True).kept(10).any()
+
+
+def test_play_episode_explores_at_the_asked_rate_and_ignores_reward_and_info(clone):
+    policy = clone[0]
+    greedy = play_episode(policy, make_env(FLAPPER), 7, 200)
+    again = play_episode(policy, NaNReward(make_env(FLAPPER)), 7, 200)
+    np.testing.assert_array_equal(greedy.actions, again.actions)
+    np.testing.assert_array_equal(greedy.frames80, again.frames80)
+    assert greedy.frames80.shape == (greedy.length + 1, 80, 80) and greedy.terminated == again.terminated
+    # With explore = 0.5, about half the steps take the other action than the greedy policy's on that frame.
+    e = play_episode(policy, make_env(FLAPPER), 7, 200, explore=0.5, rng=np.random.default_rng(0))
+    st = np.stack([e.frames80[np.clip(np.arange(t - 3, t + 1), 0, None)] for t in range(e.length)])
+    flipped = np.mean(policy.act_batch(st) != e.actions)
+    assert 0.3 < flipped < 0.7, flipped
+
+
+def test_refine_never_reads_the_env_reward_bit_identical(clone):
+    """The issue's test: the env's reward replaced by NaN (and info emptied) -> the same refined policy, bit for bit."""
+    policy, frames, actions = clone
+    a = refine_policy(policy, make_env(FLAPPER), frames, actions, None, TINY, seed=1, progress=False)
+    b = refine_policy(policy, NaNReward(make_env(FLAPPER)), frames, actions, None, TINY, seed=1, progress=False)
+    assert a.rounds == b.rounds and a.best_round == b.best_round and a.env_steps == b.env_steps
+    sa, sb = _state(a.policy), _state(b.policy)
+    assert sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa)
+    np.testing.assert_array_equal(a.policy.bias, b.policy.bias)
+    # and it did something: two rounds were trained and scored, within the budget
+    assert [r["round"] for r in a.rounds] == [0, 1, 2] and 0 < a.env_steps <= TINY.env_steps
+
+
+def test_refine_keeps_the_best_by_episode_length_and_reports_each_new_best(clone):
+    policy, frames, actions = clone
+    seen: list[tuple[int, float]] = []
+    logged: dict[str, list[tuple[int, float]]] = {}
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, TINY, seed=2, progress=False,
+                        on_best=lambda p, row: seen.append((row["round"], row["mean_length"])),
+                        log=lambda m, s, v: logged.setdefault(m, []).append((s, v)))
+    assert seen[0][0] == 0  # the clone is the first best
+    lengths = {r["round"]: r["mean_length"] for r in res.rounds}
+    assert res.best_round == max(lengths, key=lambda k: (lengths[k], -k))  # ties: the earlier candidate
+    assert [k for k, _ in seen] == [r["round"] for r in res.rounds if r.get("best")]
+    assert res.improved == (res.best_round > 0)
+    # the refine curve: one point per candidate, against refine's env steps
+    assert [s for s, _ in logged["refine/mean_length"]] == [r["env_steps"] for r in res.rounds]
+    assert "refine_policy/loss" in logged
+
+
+def test_refine_budget_is_never_exceeded_and_zero_is_off(clone):
+    policy, frames, actions = clone
+    small = RefineConfig(**{**TINY.__dict__, "env_steps": 2 * 120 + 1})  # room for the clone's score, not a round
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, small, seed=0, progress=False)
+    assert res.best_round == 0 and res.policy is policy and [r["round"] for r in res.rounds] == [0]
+    assert res.env_steps <= small.env_steps
+    off = refine_policy(policy, make_env(FLAPPER), frames, actions, None,
+                        RefineConfig(**{**TINY.__dict__, "env_steps": 0}), seed=0, progress=False)
+    assert off.policy is policy and off.env_steps == 0 and off.rounds == []
+
+
+def test_selection_seeds_are_refines_own():
+    seeds = selection_seeds(RefineConfig(), 0) + selection_seeds(RefineConfig(), 2)
+    assert min(seeds) >= 100_000 and len(set(seeds)) == len(seeds)
+
+
+@pytest.mark.parametrize("kw", [{"env_steps": -1}, {"method": "gail"}, {"explore": 1.0}, {"play_episodes": 0},
+                                {"max_episode_steps": 0}])
+def test_bad_refine_settings_are_input_errors(kw):
+    with pytest.raises(InputError):
+        RefineConfig(**kw)
+
+
+def test_dagger_needs_the_model(clone):
+    policy, frames, actions = clone
+    with pytest.raises(ValueError, match="dynamics"):
+        refine_policy(policy, make_env(FLAPPER), frames, actions, None,
+                      RefineConfig(**{**TINY.__dict__, "method": "dagger"}), progress=False)

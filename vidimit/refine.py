@@ -1,0 +1,414 @@
+"""Refine: improve the cloned CNN policy by playing the env, with no reward and no actions (issue 10).
+
+Behaviour cloning from 10 videos is a ceiling: the clone meets states the expert never showed (it drifted a
+little low, a little late) and does not know what to do there. Refine lets the clone play and learns from that
+play, using only what `learn` already has: the expert frames and their inferred actions, the env's rendered
+frames, the env's own episode ends (terminated = it failed, truncated = it reached the time limit) and, where a
+method needs them, the detector on the env's frames, phi, the predictor, the heuristic reward (eq. 1) and the
+dynamics f. It never reads the env's reward, its `info`, or truth/.
+
+Methods (`RefineConfig.method`; figures with seeds in BENCHMARKS.md):
+- "self_imitation" (the default), filtered self-imitation: the policy plays `play_episodes` episodes with a
+  little exploration (with probability `explore` a step takes a random other action); the steps that were not
+  followed by the episode's termination within `horizon` steps are kept as (frame stack, action taken), and the
+  policy is fine-tuned on the expert's samples plus every round's kept steps. A random action that did not
+  lead to a crash is evidence for it; a stretch that ended in one is left out.
+- "dagger", model-based DAgger: the policy plays; each state it visits is labelled with the action the model
+  says the expert would take there, argmin_a |f(phi_t, a) - predictor's next phi| (the inference of
+  vidimit.inference, with the predictor's expert-like next phi in place of an observed one); labels whose
+  margin is under `dagger_min_margin` are left out; the data are aggregated and the policy fine-tuned on them.
+
+Selection: every candidate (the clone first, then one per round) plays the same `select_episodes` greedy
+episodes, on seeds of their own (`selection_seeds`: from `seed_base` up, never an evaluation seed below it),
+and the one with the longest mean episode is kept (ties: the higher mean estimated reward; ties again: the
+earlier one, so the clone unless something beat it). Rounds fine-tune the best policy so far. Episode length
+is what a failure-ends-the-episode game rewards and the only outcome refine may see; the estimated reward
+(how expert-like the motion is) ranks candidates that all reach the time limit.
+
+Budget: `env_steps` counts every env step refine takes (play and selection). A round starts only if its
+worst case (all its episodes to the limit) still fits, so refine never exceeds it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vidimit.errors import InputError
+from vidimit.frames import FrameStacker
+from vidimit.policy import TrainedPolicy, train_policy
+from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
+
+METHODS = ("self_imitation", "dagger")
+LogFn = Callable[[str, int, float], None]
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Refine settings. The defaults fit the issue's budgets: <= 120,000 env steps and ~5 min on 2 CPU cores for
+    1000-step episodes; shorter episodes cost less.
+
+    env_steps: the whole env-step budget of refine (play + selection); 0 turns refine off.
+    rounds: at most this many play-and-fine-tune rounds (fewer when the budget runs out).
+    play_episodes / select_episodes: episodes per round that are played for data / to score a candidate.
+    explore: per-step probability of a random other action while playing for data (never in selection).
+    horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them).
+    epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
+    max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
+    seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
+    """
+
+    method: str = "self_imitation"
+    env_steps: int = 120_000
+    rounds: int = 3
+    play_episodes: int = 20
+    select_episodes: int = 20
+    explore: float = 0.03
+    horizon: int = 30
+    epochs: float = 2.0
+    lr: float = 3e-4
+    aggregate: bool = True  # train on every round's play (else only the latest round's)
+    dagger_min_margin: float = 0.5  # phi units, as inference confidence
+    max_episode_steps: int | None = None
+    seed_base: int = 100_000
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise InputError(f"refine method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.env_steps < 0:
+            raise InputError(f"--refine-steps must be >= 0, got {self.env_steps}")
+        if self.rounds < 0 or self.play_episodes < 1 or self.select_episodes < 1:
+            raise InputError("refine needs rounds >= 0, play_episodes >= 1 and select_episodes >= 1")
+        if not 0.0 <= self.explore < 1.0:
+            raise InputError(f"refine explore must be in [0, 1), got {self.explore}")
+        if self.horizon < 0 or self.epochs <= 0 or self.lr <= 0:
+            raise InputError("refine needs horizon >= 0, epochs > 0 and lr > 0")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise InputError(f"refine max_episode_steps must be >= 1, got {self.max_episode_steps}")
+
+
+@dataclass
+class Signals:
+    """What refine may observe beyond the frames: the detector on the env's frames, phi, the predictor and eq. 1,
+    and (for DAgger) the dynamics f. The same chain as `vidimit.explorer.EstimatedRewardEnv`, one frame at a time.
+
+    detector: vidimit.detectors Detector; online_phi: vidimit.phi.OnlinePhi; predictor: vidimit.predictor.Predictor
+    (context "frame"); phi_names: phi's component names; dynamics: vidimit.dynamics.Dynamics or None.
+    """
+
+    detector: Any
+    online_phi: Any
+    predictor: Any
+    phi_names: tuple[str, ...]
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    dynamics: Any = None
+
+    def __post_init__(self) -> None:
+        self._dims = reward_dims(self.phi_names, self.reward)
+
+    def reset(self, frame_rgb: np.ndarray, frame80: np.ndarray) -> None:
+        """The episode's first frame: phi_0 and the predictor's phi_1."""
+        self.detector.reset()
+        self.online_phi.reset()
+        self.predictor.reset()
+        self._observe(frame_rgb, first=True)
+        self.pred_next = self.predictor.step(self.phi, frame80)
+
+    def _observe(self, frame_rgb: np.ndarray, first: bool) -> bool:
+        det = self.detector.detect(frame_rgb)
+        self.phi = np.asarray(self.online_phi.update(det), np.float32)
+        found = bool(det.found)
+        self.filled = bool(getattr(self.online_phi, "last_filled", not found)) or first
+        return found
+
+    def label(self) -> tuple[int, float]:
+        """(the action f says leads from phi_t closest to the predictor's expert-like phi_{t+1}, its margin);
+        margin -1 where phi_t is gap-filled (no label)."""
+        if self.dynamics is None:
+            raise ValueError("Signals.label needs the dynamics f")
+        pred = self.dynamics.predict_all(self.phi[None])[0]  # [n_actions, D]
+        err = np.linalg.norm(pred - self.pred_next[None, :], axis=1)
+        order = np.argsort(err, kind="stable")
+        margin = float(err[order[1]] - err[order[0]]) if len(err) > 1 else float("inf")
+        return int(order[0]), (-1.0 if self.filled else margin)
+
+    def step(self, frame_rgb: np.ndarray, frame80: np.ndarray) -> float:
+        """Frame t+1 arrived: r_t of eq. 1 (0 where the detector missed the agent), then the next prediction."""
+        found = self._observe(frame_rgb, first=False)
+        d = self._dims
+        r = float(heuristic_reward(self.pred_next[d], self.phi[d], self.reward)) if found else 0.0
+        self.pred_next = self.predictor.step(self.phi, frame80)
+        return r
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One played episode. frames80: [T+1, 80, 80] uint8 (frame t before action t); actions: [T] taken;
+    est_reward: [T] eq. 1 (None without signals); labels / margins: [T] DAgger labels (None unless asked)."""
+
+    seed: int
+    frames80: np.ndarray | None
+    actions: np.ndarray
+    terminated: bool
+    est_reward: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    margins: np.ndarray | None = None
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+    def kept(self, horizon: int) -> np.ndarray:
+        """[T] bool: the steps not followed by the episode's termination within `horizon` steps."""
+        keep = np.ones(self.length, bool)
+        if self.terminated:
+            keep[max(0, self.length - horizon):] = False
+        return keep
+
+
+def render_frame(env: Any) -> np.ndarray:
+    """The env's rgb_array frame as uint8 [H, W, 3] (as vidimit.explorer.render_rgb)."""
+    from vidimit.explorer import render_rgb
+
+    return render_rgb(env, getattr(getattr(env, "spec", None), "id", "") or "")
+
+
+def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, explore: float = 0.0,
+                 rng: np.random.Generator | None = None, signals: Signals | None = None, dagger: bool = False,
+                 keep_frames: bool = True, budget: int | None = None) -> Episode:
+    """One episode from `env.reset(seed=seed)`: greedy on the policy's calibrated logits, except that with
+    probability `explore` a step takes a uniformly random other action. Reads only the rendered frames and the
+    env's terminated / truncated flags (its reward and info are discarded). `budget`: stop after this many steps
+    even if the episode goes on (it then counts as not terminated)."""
+    n = int(policy.n_actions)
+    env.reset(seed=int(seed))
+    frame = render_frame(env)
+    stacker = FrameStacker()
+    stack = stacker.reset(frame)
+    frames = [stack[-1]] if keep_frames else None
+    if signals is not None:
+        signals.reset(frame, stack[-1])
+    actions, rewards, labels, margins = [], [], [], []
+    terminated = False
+    limit = max_steps if budget is None else min(max_steps, budget)
+    while len(actions) < limit:
+        a = int(policy.act_batch(stack[None])[0])
+        if explore > 0 and rng is not None and rng.random() < explore:
+            a = int((a + rng.integers(1, n)) % n)  # a random OTHER action
+        if dagger and signals is not None:
+            lab, m = signals.label()
+            labels.append(lab)
+            margins.append(m)
+        _, _reward, term, trunc, _info = env.step(a)  # the env's reward and info are never used
+        actions.append(a)
+        frame = render_frame(env)
+        stack = stacker.push(frame)
+        if frames is not None:
+            frames.append(stack[-1])
+        if signals is not None:
+            rewards.append(signals.step(frame, stack[-1]))
+        if term or trunc:
+            terminated = bool(term)
+            break
+    return Episode(
+        seed=int(seed), frames80=None if frames is None else np.stack(frames), actions=np.asarray(actions, np.int64),
+        terminated=terminated, est_reward=np.asarray(rewards, np.float32) if signals is not None else None,
+        labels=np.asarray(labels, np.int64) if dagger and signals is not None else None,
+        margins=np.asarray(margins, np.float32) if dagger and signals is not None else None,
+    )
+
+
+def selection_seeds(cfg: RefineConfig, seed: int) -> list[int]:
+    """The seeds every candidate is scored on: the same for all candidates of a run, disjoint from play's."""
+    base = cfg.seed_base + 10_000 * (int(seed) % 1000)
+    return [base + i for i in range(cfg.select_episodes)]
+
+
+def play_seeds(cfg: RefineConfig, seed: int, round_: int) -> list[int]:
+    base = cfg.seed_base + 10_000 * (int(seed) % 1000) + 1_000 + round_ * cfg.play_episodes
+    return [base + i for i in range(cfg.play_episodes)]
+
+
+@dataclass(frozen=True)
+class Score:
+    """A candidate's selection episodes: what refine may judge a policy by."""
+
+    mean_length: float
+    terminated: int  # episodes ended by the env's termination (a crash in a game that ends on failure)
+    est_reward: float  # mean eq. 1 reward per step (NaN without signals)
+    env_steps: int
+
+    def key(self) -> tuple[float, float]:
+        return (self.mean_length, -np.inf if np.isnan(self.est_reward) else self.est_reward)
+
+
+def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
+                 signals: Signals | None = None) -> Score:
+    """Greedy play on `seeds` -> Score."""
+    eps = [play_episode(policy, env, s, max_steps, signals=signals, keep_frames=False) for s in seeds]
+    rewards = [e.est_reward for e in eps if e.est_reward is not None and len(e.est_reward)]
+    est = float(np.mean(np.concatenate(rewards))) if rewards else float("nan")
+    return Score(mean_length=float(np.mean([e.length for e in eps])), terminated=sum(e.terminated for e in eps),
+                 est_reward=est, env_steps=int(sum(e.length for e in eps)))
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """policy: the best candidate (the clone itself when nothing beat it); best_round: 0 = the clone.
+    rounds: one dict per scored candidate (round, env_steps so far, mean_length, terminated, est_reward, ...)."""
+
+    policy: TrainedPolicy
+    best_round: int
+    env_steps: int
+    rounds: list[dict[str, Any]]
+    seconds: float
+    train_seconds: float
+    play_seconds: float
+
+    @property
+    def improved(self) -> bool:
+        return self.best_round > 0
+
+
+def episode_limit(env: Any, expert_frames: Sequence[np.ndarray], cfg: RefineConfig) -> int:
+    """The cap on one episode: cfg's, else the env's time limit, else the longest expert video."""
+    if cfg.max_episode_steps is not None:
+        return int(cfg.max_episode_steps)
+    spec_limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+    if spec_limit:
+        return int(spec_limit)
+    return max(len(f) - 1 for f in expert_frames)
+
+
+def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.ndarray],
+                  expert_actions: Sequence[np.ndarray], expert_valid: Sequence[np.ndarray] | None,
+                  cfg: RefineConfig = RefineConfig(), seed: int = 0, *, signals: Signals | None = None,
+                  log: LogFn | None = None, on_best: Callable[[TrainedPolicy, dict[str, Any]], None] | None = None,
+                  progress: bool = True) -> RefineResult:
+    """Improve the cloned `policy` by playing `env` (module docstring); returns the best candidate.
+
+    env: a gymnasium env made with render_mode="rgb_array" (reset with refine's own seeds each episode).
+    expert_frames / expert_actions / expert_valid: what the clone was trained on (train_policy's arguments).
+    signals: the detector / predictor chain (needed by "dagger"; else only for the estimated-reward signal).
+    log(metric, env_steps, value): the refine curve (`refine/...`) against refine's env steps.
+    on_best(policy, row): called whenever a candidate becomes the best (the clone first), so a caller can save it
+    at once and a Ctrl-C leaves the best so far. Same seed, same machine -> the same result.
+    """
+    import torch
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    if cfg.method == "dagger" and (signals is None or signals.dynamics is None):
+        raise ValueError("refine method 'dagger' needs signals with the dynamics f")
+    n = int(policy.n_actions)
+    env_n = getattr(getattr(env, "action_space", None), "n", None)
+    if env_n is not None and int(env_n) != n:
+        raise InputError(f"the env has {env_n} actions, the policy {n}")
+    limit = episode_limit(env, expert_frames, cfg)
+    ft_cfg = dataclasses.replace(policy.cfg, epochs=cfg.epochs, lr=cfg.lr, val_fraction=0.0, early_stop=False,
+                                 threads=cfg.threads)
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    sel = selection_seeds(cfg, seed)
+    rows: list[dict[str, Any]] = []
+    steps = 0
+    train_s = 0.0
+    play_s = 0.0
+    bar = tqdm(total=cfg.env_steps, desc="refine", unit="step", disable=not progress, leave=False, mininterval=0.5)
+
+    def scored(cand: TrainedPolicy, round_: int, extra: dict[str, Any]) -> tuple[Score, dict[str, Any]]:
+        nonlocal steps, play_s
+        tp = time.perf_counter()
+        sc = score_policy(cand, env, sel, limit, signals)
+        play_s += time.perf_counter() - tp
+        steps += sc.env_steps
+        bar.update(sc.env_steps)
+        row = {"round": round_, "env_steps": steps, "mean_length": sc.mean_length, "terminated": sc.terminated,
+               "est_reward": None if np.isnan(sc.est_reward) else sc.est_reward, **extra}
+        rows.append(row)
+        if log is not None:
+            log("refine/mean_length", steps, sc.mean_length)
+            log("refine/terminated_fraction", steps, sc.terminated / len(sel))
+            if not np.isnan(sc.est_reward):
+                log("refine/estimated_reward", steps, sc.est_reward)
+        return sc, row
+
+    try:
+        if cfg.env_steps < len(sel) * limit:  # not even the clone's score fits: refine is off
+            return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0)
+        best, best_round = policy, 0
+        best_score, row = scored(policy, 0, {})
+        row["best"] = True
+        if on_best is not None:
+            on_best(best, row)
+        if log is not None:
+            log("refine/best_mean_length", steps, best_score.mean_length)
+        kept_frames: list[np.ndarray] = []
+        kept_actions: list[np.ndarray] = []
+        kept_valid: list[np.ndarray] = []
+        for r in range(1, cfg.rounds + 1):
+            worst_case = (cfg.play_episodes + len(sel)) * limit
+            if steps + worst_case > cfg.env_steps:
+                break
+            # Play for data: the best policy so far, a little exploration, seeds of this round.
+            tp = time.perf_counter()
+            eps = []
+            dagger = cfg.method == "dagger"
+            for i, s in enumerate(play_seeds(cfg, seed, r)):
+                rng = np.random.default_rng([int(seed) % (2**32), r, i])
+                e = play_episode(best, env, s, limit, cfg.explore, rng, signals if dagger else None, dagger=dagger)
+                eps.append(e)
+                steps += e.length
+                bar.update(e.length)
+            play_s += time.perf_counter() - tp
+            if dagger:
+                new_actions = [e.labels for e in eps]
+                new_valid = [e.margins >= cfg.dagger_min_margin for e in eps]
+                agree = float(np.mean(np.concatenate([e.labels == e.actions for e in eps])))
+            else:
+                new_actions = [e.actions for e in eps]
+                new_valid = [e.kept(cfg.horizon) for e in eps]
+                agree = float("nan")
+            if not cfg.aggregate:
+                kept_frames, kept_actions, kept_valid = [], [], []
+            kept_frames += [e.frames80 for e in eps]
+            kept_actions += new_actions
+            kept_valid += new_valid
+            n_kept = int(sum(v.sum() for v in new_valid))
+            play_len = float(np.mean([e.length for e in eps]))
+            if log is not None:
+                log("refine/play_mean_length", steps, play_len)
+                log("refine/kept_steps", steps, n_kept)
+                if dagger:
+                    log("refine/dagger_agreement", steps, agree)
+            # Fine-tune the best policy so far on the expert's samples and the kept play.
+            tt = time.perf_counter()
+            ev = list(expert_valid) if expert_valid is not None else [np.ones(len(a), bool) for a in expert_actions]
+            frames = [*expert_frames, *kept_frames]
+            actions = [*expert_actions, *kept_actions]
+            valid = [*ev, *kept_valid]
+            if sum(int(v.sum()) for v in kept_valid) == 0:
+                cand = best  # nothing to learn from this round's play
+            else:
+                cand = train_policy(frames, actions, valid, n, ft_cfg, seed=int(seed) * 100 + r, log=log,
+                                    init=best, log_prefix="refine_policy", step0=(r - 1) * 100_000)
+            train_s += time.perf_counter() - tt
+            sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept})
+            if sc.key() > best_score.key():
+                best, best_score, best_round = cand, sc, r
+                row["best"] = True
+                if on_best is not None:
+                    on_best(best, row)
+            if log is not None:
+                log("refine/best_mean_length", steps, best_score.mean_length)
+    finally:
+        bar.close()
+        torch.set_num_threads(prev_threads)
+    return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s)
+
