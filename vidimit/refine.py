@@ -56,6 +56,8 @@ class RefineConfig:
     env_steps: the whole env-step budget of refine (play + selection); 0 turns refine off.
     rounds: at most this many play-and-fine-tune rounds (fewer when the budget runs out).
     play_episodes / select_episodes: episodes per round that are played for data / to score a candidate.
+    signal_episodes: the first this many selection episodes also run the detector and the predictor for the
+    estimated reward (the tie-break and a curve; the detector costs more than the policy and the env together).
     explore: per-step probability of a random other action while playing for data (never in selection).
     horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them).
     epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
@@ -68,6 +70,7 @@ class RefineConfig:
     rounds: int = 3
     play_episodes: int = 20
     select_episodes: int = 20
+    signal_episodes: int = 5  # of the selection episodes, those that also measure the estimated reward
     explore: float = 0.03
     horizon: int = 30
     epochs: float = 2.0
@@ -249,9 +252,11 @@ class Score:
 
 
 def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
-                 signals: Signals | None = None) -> Score:
-    """Greedy play on `seeds` -> Score."""
-    eps = [play_episode(policy, env, s, max_steps, signals=signals, keep_frames=False) for s in seeds]
+                 signals: Signals | None = None, signal_episodes: int | None = None) -> Score:
+    """Greedy play on `seeds` -> Score; the estimated reward over the first `signal_episodes` (None: all)."""
+    n_sig = len(seeds) if signal_episodes is None else signal_episodes
+    eps = [play_episode(policy, env, s, max_steps, signals=signals if i < n_sig else None, keep_frames=False)
+           for i, s in enumerate(seeds)]
     rewards = [e.est_reward for e in eps if e.est_reward is not None and len(e.est_reward)]
     est = float(np.mean(np.concatenate(rewards))) if rewards else float("nan")
     return Score(mean_length=float(np.mean([e.length for e in eps])), terminated=sum(e.terminated for e in eps),
@@ -325,7 +330,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     def scored(cand: TrainedPolicy, round_: int, extra: dict[str, Any]) -> tuple[Score, dict[str, Any]]:
         nonlocal steps, play_s
         tp = time.perf_counter()
-        sc = score_policy(cand, env, sel, limit, signals)
+        sc = score_policy(cand, env, sel, limit, signals, cfg.signal_episodes)
         play_s += time.perf_counter() - tp
         steps += sc.env_steps
         bar.update(sc.env_steps)
