@@ -11,7 +11,7 @@ import torch
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.baselines import ExpertActor
 from vidimit.errors import InputError
-from vidimit.evaluate import make_env
+from vidimit.explorer import make_env
 from vidimit.frames import FrameStacker
 from vidimit.policy import PolicyConfig, train_policy
 from vidimit.refine import Episode, RefineConfig, play_episode, refine_policy, selection_seeds
