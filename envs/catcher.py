@@ -272,10 +272,3 @@ class CatcherEnv(gym.Env):
             pygame.quit()
             self._window = None
             self._clock = None
-
-
-def heuristic(info: dict[str, Any]) -> int:
-    """The scripted expert's rule (vidimit.envs.experts.CatcherExpert), as gymnasium's envs offer one."""
-    from vidimit.envs.experts import CatcherExpert
-
-    return CatcherExpert().rule(info)

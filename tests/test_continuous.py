@@ -1,6 +1,5 @@
 """Continuous actions from state demos: gradient inference, eq. 4 through the dynamics, the demos format, the CLI."""
 
-import argparse
 import json
 
 import numpy as np
@@ -8,7 +7,7 @@ import pytest
 
 from vidimit import continuous as C  # noqa: N812
 from vidimit.cli import main
-from vidimit.demos import StateDemos, learn_command, load_demo_files, load_demos, record_state_demos, save_demos
+from vidimit.demos import StateDemos, load_demo_files, load_demos, record_state_demos, save_demos
 from vidimit.envs.obstacles import MAX_STEP, PHI_NAMES, PHI_SLICE, heuristic
 from vidimit.errors import InputError
 
@@ -184,7 +183,7 @@ def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1, capsys):
 
 
 def test_learn_command_one_shot_in_process(tmp_path, demos1):
-    """The CLI's hook, called in-process (the signature vidimit/commands/learn.py relies on)."""
+    """The state-demos learner that `vidimit learn DEMOS.npz` calls (vidimit.learn.learn_command), in-process."""
     save_demos(tmp_path / "one.npz", demos1)
     from vidimit.dynamics import DynamicsConfig, save_dynamics, train_dynamics
     from vidimit.types import Transitions
@@ -194,11 +193,9 @@ def test_learn_command_one_shot_in_process(tmp_path, demos1):
     act = rng.uniform(-1, 1, size=(500, 2)).astype(np.float32)
     tr = Transitions(phi=phi, actions=act, next_phi=phi + MAX_STEP * act, reward=np.ones(500, np.float32))
     save_dynamics(tmp_path / "dyn.pt", train_dynamics(tr, DynamicsConfig(hidden=8, steps=300), 0, names=PHI_NAMES))
-    args = argparse.Namespace(inputs=[str(tmp_path / "one.npz")], out=str(tmp_path / "run"), force_new=False, seed=0,
-                              steps=None, device=None, preset="tiny", resume=None, quiet=True, rerun="off",
-                              rerun_url=None, rerun_frame_every=None, env=None, env_kwargs=None, set=None,
-                              dynamics=str(tmp_path / "dyn.pt"))
-    assert learn_command(args) == 0
+    summary = C.learn_demos_command([str(tmp_path / "one.npz")], out=str(tmp_path / "run"), seed=0,
+                                    preset_name="tiny", dynamics=str(tmp_path / "dyn.pt"), progress=False)
+    assert summary["mode"] == "one-shot"
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["mode"] == "one-shot"
 
 

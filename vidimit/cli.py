@@ -1,21 +1,22 @@
 """`vidimit record | detect | learn | evaluate | compare | inspect`.
 
 Each subcommand lives in `vidimit/commands/<name>.py` with `add_parser(subparsers)` and
-`run(args) -> int`, and imports its heavy dependencies (torch, cv2, rerun) inside `run`, so that
-`vidimit --help` and a usage error answer at once. This module owns the one error policy:
-an `InputError` or a usage error is one line on stderr and exit code 2; Ctrl-C is exit 130.
+`run(args) -> int`: it parses its arguments and calls one public function of the pipeline, which it imports
+inside `run` with its heavy dependencies (torch, cv2, rerun), so that `vidimit --help` and a usage error answer
+at once. This module owns the one error policy: an `InputError` or a usage error is one line on stderr and
+exit code 2; Ctrl-C is exit 130.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
 from vidimit import __version__
+from vidimit.commands import compare, detect, evaluate, inspect, learn, record
 from vidimit.errors import InputError
 
-COMMANDS = ("record", "detect", "learn", "evaluate", "compare", "inspect")
+COMMANDS = (record, detect, learn, evaluate, compare, inspect)  # in the order `vidimit --help` lists them
 
 
 class _Parser(argparse.ArgumentParser):
@@ -30,14 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vidimit", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"vidimit {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMANDS:
-        try:
-            mod = importlib.import_module(f"vidimit.commands.{name}")
-        except ModuleNotFoundError as e:
-            if e.name != f"vidimit.commands.{name}":
-                raise
-            continue  # command not built yet
-        mod.add_parser(sub)
+    for command in COMMANDS:
+        command.add_parser(sub)
     return parser
 
 

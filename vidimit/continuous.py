@@ -752,6 +752,73 @@ def learn_from_demos(demo_paths: Sequence[str | Path], out_dir: str | Path, cfg:
     return summary
 
 
+def learn_demos_command(inputs: Sequence[str], *, resume: str | None = None, out: str | None = None,
+                        force_new: bool = False, env: str | None = None, env_kwargs: Sequence[str] | None = None,
+                        seed: int | None = None, steps: int | None = None, device: str | None = None,
+                        preset_name: str | None = None, settings: Sequence[str] | None = None,
+                        dynamics: str | None = None, progress: bool = True,
+                        open_viewer: Callable[[Path, str], Any] | None = None) -> dict[str, Any]:
+    """`vidimit learn DEMOS.npz [--dynamics RUN/dynamics.pt] [--out RUN] [--seed S] [--preset P] ...`.
+
+    Called by vidimit.learn.learn_command when every input is a `.npz` (several files are one demo set) or the
+    run to resume is a demos run. With `dynamics` the dynamics model is loaded frozen and the policy is learned
+    by eq. 4 alone (one-shot transfer: no predictor, no exploration). `env` / `env_kwargs` override the env
+    stored in the demos file. The demos and the env are checked before a run folder is made (or --force-new
+    replaces one). Prints the summary table and returns the summary.
+    """
+    from vidimit.runs import new_run_dir, parse_kv, read_run_config
+
+    if steps is not None:
+        raise InputError("--steps does not apply to state demos (the explorer budget is cycles x switching "
+                         "frequency episodes); use --preset quick|tiny or --set cycles=N")
+    if resume:
+        run = Path(resume)
+        d = read_run_config(run)
+        try:
+            inputs, run_seed = d["demos"], int(d.get("seed", 0))
+            cc = d["continuous"]
+            cfg = ContinuousConfig(**{**cc, "policy_hidden": tuple(cc["policy_hidden"])})
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(f"{run / 'config.json'}: corrupt run config ({type(e).__name__}: {e})") from None
+    else:
+        inputs = [str(p) for p in inputs]
+        demos = load_demo_files(inputs)  # a bad file fails here, before a run folder is made
+        overrides = dict(parse_kv(list(settings or [])))
+        if dynamics:
+            overrides["dynamics"] = str(dynamics)
+        cfg = preset(preset_name or "default", **overrides)
+        if cfg.dynamics:  # check the checkpoint against the demos' phi before making a folder
+            from vidimit.dynamics import load_dynamics
+
+            load_dynamics(cfg.dynamics, names=demos.phi_names)
+        run_seed = int(seed) if seed is not None else 0
+    if env:
+        cfg = replace(cfg, env_id=env)
+    if env_kwargs:
+        cfg = replace(cfg, env_kwargs=dict(parse_kv(list(env_kwargs))))
+    if not resume:  # the env must take these states before a run folder is made (or --force-new replaces one)
+        demos_for_run(demos, cfg)
+        run = new_run_dir(out, force_new)
+    from vidimit.viewer import NullViewer
+
+    viewer = open_viewer(run, "run") if open_viewer is not None else NullViewer()
+    try:
+        s = learn_from_demos(inputs, run, cfg, seed=run_seed, device=device or "cpu", resume=bool(resume),
+                             viewer=viewer, progress=progress)
+    except KeyboardInterrupt:
+        import sys
+
+        saved = (run / "policy.pt").is_file() and (run / "state.json").is_file()
+        sys.stderr.write(f"\nvidimit learn: interrupted; {run} " + (
+            f"has the policy as it was (vidimit evaluate {run}); " if saved else "has no policy yet; ")
+            + f"`vidimit learn --resume {run}` starts it again\n")
+        raise
+    finally:
+        viewer.close()
+    print(format_summary(s, run))
+    return s
+
+
 def format_summary(s: dict[str, Any], run: str | Path = "") -> str:
     """summary.json of a state-demos run as the table `vidimit learn DEMOS.npz` prints."""
     rows = [("run folder", str(run)), ("mode", f"{s['mode']} on {s['env_id']} {s['env_kwargs'] or ''}".rstrip()),

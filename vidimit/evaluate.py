@@ -103,21 +103,6 @@ class EvalResult:
         }
 
 
-class _NoViewer:
-    """Stand-in when vidimit.viewer is not there: every call is a no-op."""
-
-    def __getattr__(self, name: str) -> Any:
-        return lambda *args, **kwargs: None
-
-
-def default_viewer() -> Any:
-    try:
-        from vidimit.viewer import NullViewer
-    except ImportError:
-        return _NoViewer()
-    return NullViewer()
-
-
 def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
     """A TrainedPolicy, a checkpoint file or a run folder (RUN/policy.pt) -> (policy, meta).
 
@@ -242,13 +227,14 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
 
     from vidimit.explorer import make_env, render_rgb
     from vidimit.frames import FrameStacker
+    from vidimit.viewer import NullViewer
 
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
     if max_steps is not None and max_steps < 1:
         raise InputError(f"--max-steps must be >= 1, got {max_steps}")
     env_kwargs = dict(env_kwargs or {})
-    viewer = viewer if viewer is not None else default_viewer()
+    viewer = viewer if viewer is not None else NullViewer()
 
     need_discrete = n_actions is not None
     probe = make_env(env_id, env_kwargs, require_discrete=need_discrete)  # fail on a bad id / kwargs / space first

@@ -34,6 +34,7 @@ Learning never reads truth/ (nor the env's `info`): phi comes from the detector 
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -60,7 +61,10 @@ from vidimit.runs import (
     commit_checkpoint,
     format_rows,
     load_npz,
+    new_run_dir,
+    parse_kv,
     read_metrics,
+    read_run_config,
     resume_state,
     write_state,
 )
@@ -562,5 +566,146 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     rows.append(("wall time", f"{s['wall_seconds']:.0f} s"))
     return format_rows(rows)
 
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# `vidimit learn`: from the command line's words to a run folder and `learn` (or the state-demos learner).
+
+
+def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str | None = None,
+                  force_new: bool = False, env: str | None = None, env_kwargs: Sequence[str] | None = None,
+                  detector: str | None = None, seed: int | None = None, steps: int | None = None,
+                  device: str | None = None, preset_name: str | None = None, settings: Sequence[str] | None = None,
+                  dynamics: str | None = None, truth: str | None = None, progress: bool = True,
+                  open_viewer: Callable[[Path, str], Any] | None = None) -> dict[str, Any]:
+    """`vidimit learn`: check everything, make (or reopen) the run folder, learn; returns the summary.
+
+    Videos go to `learn`; state demos (every input a .npz, or --resume of a demos run) to
+    vidimit.continuous.learn_demos_command. Bad input fails before a run folder is made or --force-new deletes
+    an old one; a new run that fails on its input leaves no folder. env_kwargs / settings are K=V words
+    (`--env-kwargs`, `--set`: STAGE__FIELD reaches into a stage's config). open_viewer(run_dir, name): the
+    viewer (side channel) for the run, or None for none. Ctrl-C leaves the last completed cycle and says how to
+    go on.
+    """
+    if truth is not None and not Path(truth).is_dir():
+        raise InputError(f"--truth {truth}: no such folder (give a recordings folder or its truth/)")
+    if _wants_state_demos(inputs, resume):
+        from vidimit.continuous import learn_demos_command
+
+        return learn_demos_command(inputs, resume=resume, out=out, force_new=force_new, env=env,
+                                   env_kwargs=env_kwargs, seed=seed, steps=steps, device=device,
+                                   preset_name=preset_name, settings=settings, dynamics=dynamics, progress=progress,
+                                   open_viewer=open_viewer)
+    if dynamics:
+        raise InputError("--dynamics applies to state demos (DEMOS.npz) only")
+    _check_device(device)
+    if resume:
+        clash = [f for f, v in (("VIDEO", inputs), ("--env", env), ("--env-kwargs", env_kwargs),
+                                ("--detector", detector), ("--out", out), ("--seed", seed), ("--steps", steps),
+                                ("--preset", preset_name), ("--set", settings)) if v]
+        if clash:
+            raise InputError(f"--resume continues the run with its own settings (RUN/config.json); drop "
+                             f"{', '.join(clash)}")
+        run_dir = Path(resume)
+        d = read_run_config(run_dir)
+        try:
+            videos = d["videos"]
+            cfg = config_from_dict(d)
+        except (ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{run_dir / 'config.json'}: corrupt run config ({type(e).__name__}: {e})") from None
+        if device:
+            cfg = dataclasses.replace(cfg, device=device)
+        viewer_name = "run-resumed"
+    else:
+        if not inputs:
+            raise InputError("no video given; pass expert videos or a folder of them (or --resume RUN)")
+        from vidimit.envs import resolve_env_id
+        from vidimit.video import list_videos
+
+        videos = [str(p) for p in list_videos(inputs)]  # bad paths fail here, before a folder is made
+        overrides: dict[str, Any] = {"env_id": resolve_env_id(env or DEFAULT_ENV),
+                                     "env_kwargs": dict(parse_kv(env_kwargs)), "detector": detector}
+        if seed is not None:
+            overrides["seed"] = seed
+        if device:
+            overrides["device"] = device
+        if steps is not None:
+            if steps < 1:
+                raise InputError(f"--steps must be >= 1, got {steps}")
+            overrides["budget_steps"] = steps
+        cfg = apply_settings(preset(preset_name or "default", **overrides), settings)
+        _probe_env(cfg.env_id, cfg.env_kwargs)
+        run_dir = new_run_dir(out, force_new)
+        viewer_name = "run"
+    from vidimit.viewer import NullViewer
+
+    viewer = open_viewer(run_dir, viewer_name) if open_viewer is not None else NullViewer()
+    try:
+        return learn(videos, cfg, run_dir, resume=bool(resume), viewer=viewer, progress=progress, truth_dir=truth)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"\nvidimit learn: go on with `vidimit learn --resume {run_dir}`\n")
+        raise
+    except InputError:
+        viewer.close()
+        if not resume and not (run_dir / "state.json").exists():
+            import shutil
+
+            shutil.rmtree(run_dir, ignore_errors=True)  # a new run that failed on its input: leave no folder
+        raise
+    finally:
+        viewer.close()
+
+
+def apply_settings(cfg: LearnConfig, pairs: Sequence[str] | None) -> LearnConfig:
+    """--set K=V: a top-level LearnConfig field, or STAGE__FIELD for a field of a stage's config."""
+    for key, value in parse_kv(list(pairs or [])).items():
+        stage, sep, name = key.partition("__")
+        target = getattr(cfg, stage, None) if sep else cfg
+        fname = name if sep else key
+        if target is None or not dataclasses.is_dataclass(target) or \
+                fname not in {f.name for f in dataclasses.fields(target)}:
+            raise InputError(f"--set {key}: no such config field (see RUN/config.json of any run for the names)")
+        try:
+            if sep:
+                cfg = dataclasses.replace(cfg, **{stage: dataclasses.replace(target, **{fname: value})})
+            else:
+                cfg = dataclasses.replace(cfg, **{fname: value})
+        except (TypeError, ValueError) as e:
+            raise InputError(f"--set {key}={value!r}: {e}") from None
+    return cfg
+
+
+def _wants_state_demos(inputs: Sequence[str], resume: str | None) -> bool:
+    """State demos: every input is a .npz (several files are one demo set), or --resume of a demos run."""
+    if inputs:
+        return all(str(i).endswith(".npz") for i in inputs)
+    if resume:
+        cfg_path = Path(resume) / "config.json"
+        try:
+            return cfg_path.is_file() and "demos" in json.loads(cfg_path.read_text())
+        except (OSError, ValueError):
+            return False  # the video path says what is wrong with it
+    return False
+
+
+def _check_device(device: str | None) -> None:
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise InputError("--device cuda: no CUDA device is available here; use --device cpu")
+
+
+def _probe_env(env_id: str, env_kwargs: dict[str, Any]) -> None:
+    """Make the env once before the run folder exists: a bad --env / --env-kwargs leaves nothing behind."""
+    from vidimit.explorer import check_env, make_env, render_rgb
+
+    env = make_env(env_id, env_kwargs)
+    try:
+        check_env(env, env_id)
+        env.reset(seed=0)
+        render_rgb(env, env_id)
+    finally:
+        env.close()
 
 LogFn = Callable[[str, int, float], None]

@@ -27,12 +27,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="cap on steps per episode (default: the env's own limit, else 1000)")
     p.add_argument("--json", action="store_true", help="print only one JSON object on stdout (progress on stderr)")
     p.add_argument("--video", default=None, metavar="OUT.mp4", help="write the policy's play to this video")
-    try:
-        from vidimit.viewer import add_rerun_args
-    except ImportError:  # a vidimit without the viewer module
-        p.add_argument("--rerun", default="off", metavar="MODE", help="log the play to rerun (needs vidimit.viewer)")
-    else:
-        add_rerun_args(p, default="off")  # save -> RUN/eval.rrd (learn's RUN/run.rrd is left alone)
+    from vidimit.viewer import add_rerun_args
+
+    add_rerun_args(p, default="off")  # save -> RUN/eval.rrd (learn's RUN/run.rrd is left alone)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -50,10 +47,8 @@ def run(args: argparse.Namespace) -> int:
     env_id, env_kwargs = env_from_meta(meta, args.env, env_kwargs)
     viewer = None
     if (args.rerun or "off") != "off":
-        try:
-            from vidimit.viewer import make_viewer_from_args
-        except ImportError:
-            raise InputError("--rerun needs vidimit.viewer, which this install lacks; use --rerun off") from None
+        from vidimit.viewer import make_viewer_from_args
+
         viewer = make_viewer_from_args(args, src if src.is_dir() else src.parent, name="eval")
     try:
         res = evaluate(policy, env_id=env_id, env_kwargs=env_kwargs, episodes=args.episodes, seed=args.seed,
