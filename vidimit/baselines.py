@@ -15,6 +15,8 @@
 
 from __future__ import annotations
 
+import json
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -166,3 +168,123 @@ def train_dqn_true_reward(env_id: str, env_kwargs: Mapping[str, Any] | None, ste
     finally:
         env.close()
     return DQNActor(explorer.model, done)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# `vidimit compare`: the table of every method on the same seeds
+
+
+def _train_seed(src: Path) -> int:
+    cfg = (src if src.is_dir() else src.parent) / "config.json"
+    try:
+        return int(json.loads(cfg.read_text(encoding="utf-8")).get("seed", 0))
+    except (OSError, ValueError, AttributeError, TypeError):
+        return 0
+
+
+def _run_explorer_settings(src: Path | None) -> tuple[object, int | None, int]:
+    """(ExplorerConfig, env steps, seed) of a discrete learn run folder; defaults where there is none."""
+    from vidimit.explorer import ExplorerConfig
+
+    if src is None or not src.is_dir() or not (src / "config.json").is_file():
+        return ExplorerConfig(), None, _train_seed(src) if src is not None else 0
+    from vidimit.learn import config_from_dict
+
+    try:
+        d = json.loads((src / "config.json").read_text(encoding="utf-8"))
+        cfg = config_from_dict(d)
+    except (OSError, ValueError, TypeError):
+        return ExplorerConfig(), None, _train_seed(src)
+    steps = None
+    if (src / "summary.json").is_file():
+        try:
+            steps = int(json.loads((src / "summary.json").read_text(encoding="utf-8"))["env_steps"])
+        except (OSError, ValueError, KeyError, TypeError):
+            steps = None
+    return cfg.explorer, steps or cfg.budget_steps, cfg.seed
+
+
+def compare_command(policies: Sequence[str], *, expert: bool = False, bc_true: str | None = None,
+                    dqn_estimated: bool = False, dqn_true: bool = False, dqn_steps: int | None = None,
+                    env: str | None = None, env_kwargs: Sequence[str] | None = None, episodes: int = 20,
+                    seed: int = 1000, max_steps: int | None = None, as_json: bool = False) -> dict[str, Any]:
+    """`vidimit compare RUN|POLICY ...`: every policy and the baselines asked for, on the same env and episode
+    seeds; prints the side-by-side table (or one JSON object) and returns it as a dict.
+
+    bc_true: a recordings folder (its truth/) to train BC from the true actions on, with the first policy's
+    settings and run seed. dqn_estimated: the first RUN's own explorer. dqn_true: the same DQN on the env's true
+    reward, with the first RUN's explorer settings and env-step budget unless dqn_steps.
+    """
+    from vidimit.evaluate import DEFAULT_ENV_ID, evaluate, resolve_policy
+    from vidimit.runs import parse_kv
+
+    if not policies and not expert and not bc_true and not dqn_true:
+        raise InputError("nothing to compare: give RUN|POLICY arguments, --expert, --bc-true DIR or --dqn-true")
+    if dqn_estimated and not (policies and Path(policies[0]).is_dir()):
+        raise InputError("--dqn-estimated needs a run folder as the first RUN (it plays RUN/checkpoint/explorer.zip)")
+    if dqn_steps is not None and dqn_steps < 1:
+        raise InputError(f"--dqn-steps must be >= 1, got {dqn_steps}")
+    kwargs = dict(parse_kv(env_kwargs)) if env_kwargs is not None else None
+    loaded = []
+    for name in policies:
+        src = Path(name)
+        if not src.exists():
+            raise InputError(f"{src}: no such run folder or policy checkpoint")
+        policy, meta = resolve_policy(src)
+        loaded.append((name, src, policy, meta))
+    env_id = env or (loaded[0][3].get("env_id") if loaded else None) or DEFAULT_ENV_ID
+    if kwargs is None:
+        kwargs = dict((loaded[0][3].get("env_kwargs") if loaded and not env else None) or {})
+    common = {"episodes": episodes, "seed": seed, "max_steps": max_steps}
+    rows: list[tuple[str, object]] = []
+    if expert:
+        rows.append(("expert", evaluate_expert(env_id, kwargs, progress=True, **common)))
+    if bc_true:
+        cfg = loaded[0][2].cfg if loaded else None
+        train_seed = _train_seed(loaded[0][1]) if loaded else 0
+        sys.stderr.write(f"training BC from the true actions in {bc_true} (seed {train_seed}) ...\n")
+        bc = bc_from_true_actions([bc_true], n_actions=loaded[0][2].n_actions if loaded else 2, cfg=cfg,
+                                  seed=train_seed, env_id=env_id, env_kwargs=kwargs)
+        rows.append(("bc-true", evaluate(bc, env_id, kwargs, progress=True, **common)))
+    if dqn_estimated:
+        dqn = explorer_dqn(loaded[0][1])
+        rows.append((f"dqn-estimated ({dqn.steps} steps)", rollouts(dqn, None, env_id, kwargs, progress=True,
+                                                                    desc="dqn-estimated", **common)))
+    if dqn_true:
+        ecfg, steps, train_seed = _run_explorer_settings(loaded[0][1] if loaded else None)
+        steps = dqn_steps or steps
+        if steps is None:
+            raise InputError("--dqn-true without a run folder needs --dqn-steps N")
+        sys.stderr.write(f"training DQN on the true reward for {steps} env steps (seed {train_seed}) ...\n")
+        dqn = train_dqn_true_reward(env_id, kwargs, steps, ecfg, seed=train_seed)
+        rows.append((f"dqn-true ({steps} steps)", rollouts(dqn, None, env_id, kwargs, progress=True,
+                                                           desc="dqn-true", **common)))
+    for name, _src, policy, _meta in loaded:
+        rows.append((name, evaluate(policy, env_id, kwargs, progress=True, **common)))
+
+    ref = {name: res.mean_return for name, res in rows if name in ("expert", "bc-true")}
+    out = {"env_id": env_id, "env_kwargs": kwargs, "methods": []}
+    for name, res in rows:
+        d = {"name": name, **res.to_dict()}
+        for r, v in ref.items():
+            d[f"pct_of_{r.replace('-', '_')}"] = 100 * res.mean_return / v if v else None
+        out["methods"].append(d)
+    if as_json:
+        sys.stdout.write(json.dumps(out) + "\n")
+        return out
+    head = ["method", "return", "length", "score", "action rates"] + [f"% {r}" for r in ref]
+    table = [head]
+    for d in out["methods"]:
+        score = "-" if d["mean_score"] is None else f"{d['mean_score']:.2f} ± {d['std_score']:.2f}"
+        table.append([d["name"], f"{d['mean_return']:.2f} ± {d['std_return']:.2f}",
+                      f"{d['mean_length']:.1f}", score, " ".join(f"{r:.3f}" for r in d["action_rates"])]
+                     + [f"{d[f'pct_of_{r.replace(chr(45), chr(95))}']:.1f}" for r in ref])
+    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
+    lines = [f"compare on {env_id}{' ' + str(kwargs) if kwargs else ''}, {episodes} episodes, "
+             f"seeds {seed}..{seed + episodes - 1}"]
+    for k, row in enumerate(table):
+        lines.append("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+        if k == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    sys.stdout.write("\n".join(lines) + "\n")
+    return out

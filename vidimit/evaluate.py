@@ -340,3 +340,42 @@ def format_result(res: EvalResult, title: str = "") -> str:
     from vidimit.runs import format_rows
 
     return (title + "\n" if title else "") + format_rows(rows)
+
+
+def evaluate_command(policy_path: str | os.PathLike[str], *, env: str | None = None,
+                     env_kwargs: list[str] | None = None, episodes: int = 20, seed: int = 1000,
+                     max_steps: int | None = None, video: str | None = None, as_json: bool = False,
+                     progress: bool = True, open_viewer: Any = None) -> dict[str, Any]:
+    """`vidimit evaluate RUN|POLICY`: play it and print the table (or one JSON object); returns the result dict.
+
+    env / env_kwargs (K=V words) override the env the policy learned in. open_viewer(folder, name): the viewer
+    the play is logged to (RUN/eval.rrd), or None for none; a bad checkpoint fails before it writes anything.
+    """
+    import sys
+
+    from vidimit.runs import parse_kv
+
+    kwargs = dict(parse_kv(env_kwargs)) if env_kwargs is not None else None
+    src = Path(policy_path)
+    if not src.exists():
+        raise InputError(f"{src}: no such run folder or policy checkpoint")
+    policy, meta = resolve_policy(src)  # a bad checkpoint fails here, before a viewer writes anything
+    env_id, kwargs = env_from_meta(meta, env, kwargs)
+    viewer = open_viewer(src if src.is_dir() else src.parent, "eval") if open_viewer is not None else None
+    try:
+        res = evaluate(policy, env_id=env_id, env_kwargs=kwargs, episodes=episodes, seed=seed, max_steps=max_steps,
+                       video_path=video, viewer=viewer, progress=progress)
+    finally:
+        if viewer is not None:
+            viewer.close()
+    out = res.to_dict()
+    out["policy"] = str(src)
+    if video:
+        out["video"] = str(video)
+    if as_json:
+        sys.stdout.write(json.dumps(out) + "\n")
+    else:
+        sys.stdout.write(format_result(res, title=f"evaluate {src}") + "\n")
+        if video:
+            sys.stdout.write(f"video: {video}\n")
+    return out

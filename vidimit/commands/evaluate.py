@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
-import sys
-from pathlib import Path
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -35,35 +32,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vidimit.errors import InputError
-    from vidimit.evaluate import env_from_meta, evaluate, format_result, resolve_policy
-    from vidimit.runs import parse_kv
+    from vidimit.evaluate import evaluate_command
+    from vidimit.viewer import make_viewer_from_args
 
-    env_kwargs = dict(parse_kv(args.env_kwargs)) if args.env_kwargs is not None else None
-    src = Path(args.policy)
-    if not src.exists():
-        raise InputError(f"{src}: no such run folder or policy checkpoint")
-    policy, meta = resolve_policy(src)  # a bad checkpoint fails here, before a viewer writes anything
-    env_id, env_kwargs = env_from_meta(meta, args.env, env_kwargs)
-    viewer = None
-    if (args.rerun or "off") != "off":
-        from vidimit.viewer import make_viewer_from_args
-
-        viewer = make_viewer_from_args(args, src if src.is_dir() else src.parent, name="eval")
-    try:
-        res = evaluate(policy, env_id=env_id, env_kwargs=env_kwargs, episodes=args.episodes, seed=args.seed,
-                       max_steps=args.max_steps, video_path=args.video, viewer=viewer, progress=not args.quiet)
-    finally:
-        if viewer is not None:
-            viewer.close()
-    out = res.to_dict()
-    out["policy"] = str(src)
-    if args.video:
-        out["video"] = str(args.video)
-    if args.json:
-        sys.stdout.write(json.dumps(out) + "\n")
-    else:
-        sys.stdout.write(format_result(res, title=f"evaluate {src}") + "\n")
-        if args.video:
-            sys.stdout.write(f"video: {args.video}\n")
+    rerun_on = (args.rerun or "off") != "off"
+    evaluate_command(args.policy, env=args.env, env_kwargs=args.env_kwargs, episodes=args.episodes, seed=args.seed,
+                     max_steps=args.max_steps, video=args.video, as_json=args.json, progress=not args.quiet,
+                     open_viewer=(lambda folder, name: make_viewer_from_args(args, folder, name=name)) if rerun_on
+                     else None)
     return 0
