@@ -352,11 +352,11 @@ def test_two_viewers_in_one_process_do_not_collide(tmp_path):
 
 
 def test_frame_budget_bounds_an_endless_stream_and_keeps_frames_coming():
-    from vidimit.viewer import _FrameBudget, _share_budget
+    from vidimit.viewer.frames import FrameBudget, share_budget
 
-    budget, frame = _FrameBudget(1.0), 100
+    budget, frame = FrameBudget(1.0), 100
     budget.active = True
-    _share_budget({"x": budget}, 1000.0 * 100)  # room for 1000 frames of 100 bytes
+    share_budget({"x": budget}, 1000.0 * 100)  # room for 1000 frames of 100 bytes
     kept, last_kept = 0, None
     for step in range(100_000):  # 100x more frames than fit
         if last_kept is not None and step - last_kept < budget.thin:
@@ -370,18 +370,18 @@ def test_frame_budget_bounds_an_endless_stream_and_keeps_frames_coming():
 
 
 def test_the_frame_budget_goes_to_the_streams_that_have_frames():
-    from vidimit.viewer import _FrameBudget, _share_budget
+    from vidimit.viewer.frames import FrameBudget, share_budget
 
-    video, explorer, ev = _FrameBudget(3.0), _FrameBudget(1.0), _FrameBudget(1.0)
+    video, explorer, ev = FrameBudget(3.0), FrameBudget(1.0), FrameBudget(1.0)
     streams = {"v": video, "x": explorer, "e": ev}
     ev.active = True
-    _share_budget(streams, 80.0)
+    share_budget(streams, 80.0)
     assert (video.budget, explorer.budget, ev.budget) == (0.0, 0.0, 80.0)  # a standalone evaluation: all of it
     ev.active, video.active, explorer.active = False, True, True
-    _share_budget(streams, 80.0)
+    share_budget(streams, 80.0)
     assert (video.budget, explorer.budget, ev.budget) == (60.0, 20.0, 0.0)  # a learn run
     video.used, explorer.used, ev.active = 50.0, 4.0, True  # eval frames arrive late: they share what is left
-    _share_budget(streams, 80.0)
+    share_budget(streams, 80.0)
     assert (video.budget, explorer.budget, ev.budget) == pytest.approx((65.6, 9.2, 5.2))
     assert video.budget + explorer.budget + ev.budget == pytest.approx(80.0)
 
