@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -486,7 +487,7 @@ def test_inspect_summary_lists_entities_rows_and_ranges(run_dir):
 
 
 def test_inspect_lists_every_recording_of_a_run_with_run_rrd_first(tmp_path):
-    from vidimit.commands.inspect import recordings_of
+    from vidimit.viewer.replay import recordings_of
 
     for name in ("run-resumed", "run", "eval/run"):
         v = make_viewer("save", tmp_path / Path(name).parent, name=Path(name).name)
@@ -497,6 +498,21 @@ def test_inspect_lists_every_recording_of_a_run_with_run_rrd_first(tmp_path):
     assert got == ["run.rrd", "run-resumed.rrd", "eval/run.rrd"]
     r = _vidimit("inspect", str(tmp_path), "--summary")
     assert r.returncode == 0 and r.stdout.count("/dynamics/loss") == 3
+
+
+def test_inspect_loads_the_runs_recording_last_so_the_viewer_opens_on_it(tmp_path):
+    """The rerun viewer (native and web) makes the recording it loaded last the active one: inspect hands it the
+    run's other recordings first and run.rrd last, so a newcomer lands on the run, not on an eval recording."""
+    from vidimit.viewer.replay import load_order, recordings_of
+
+    for name in ("run", "eval", "run-resumed"):
+        v = make_viewer("save", tmp_path, name=name)
+        v.dynamics_loss(0, 1.0)
+        v.close()
+    files = recordings_of(str(tmp_path))
+    assert files[0].name == "run.rrd"
+    assert [f.name for f in load_order(files)] == ["eval.rrd", "run-resumed.rrd", "run.rrd"]
+    assert load_order([files[0]]) == [files[0]]
 
 
 @pytest.mark.parametrize("content", [None, b"", b"not an rrd file at all", "cut"])
@@ -521,10 +537,12 @@ def test_inspect_without_a_usable_display_serves_the_web_viewer(run_dir, display
     proc = subprocess.Popen([sys.executable, "-m", "vidimit.cli", "inspect", str(d), "--port", str(_closed_port())],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     try:
-        line = proc.stdout.readline()
-        assert "serving" in line and "http://127.0.0.1:" in line, (line, proc.stderr.read() if proc.poll() else "")
+        line = proc.stdout.readline()  # blocks until inspect says where it serves, or exits
+        assert "serving" in line and "http://127.0.0.1:" in line, (line, proc.stderr.read() if not line else "")
         url = line.split(" at ")[1].split()[0]
         port = int(url.split(":")[2].split("/")[0])
+        grpc_port = int(urllib.parse.unquote(url).rsplit(":", 1)[1].split("/")[0])
+        assert grpc_port != 9876  # a private port: nothing another process streams to rerun's default shows up
         deadline = time.monotonic() + 20
         while True:
             try:
@@ -540,8 +558,7 @@ def test_inspect_without_a_usable_display_serves_the_web_viewer(run_dir, display
     assert proc.returncode == 0
     if display:
         assert "native viewer exited" in proc.stderr.read()
-    time.sleep(0.3)
-    assert not port_open("127.0.0.1", port, 0.3)  # the server went down with inspect
+    assert not port_open("127.0.0.1", port, 0.3)  # the server went down with inspect (it waits for it)
 
 
 # ---- a real (tiny) learn and evaluate --------------------------------------------------------------------------
@@ -566,8 +583,8 @@ def learned(tmp_path_factory) -> tuple[Path, dict]:
 
 
 def test_a_tiny_learn_and_evaluate_record_every_entity_with_the_rows_of_the_run(learned):
-    from vidimit.commands.inspect import recordings_of
     from vidimit.runs import read_metrics
+    from vidimit.viewer.replay import recordings_of
 
     run, ev = learned
     files = recordings_of(str(run))

@@ -40,7 +40,8 @@ The package, by concern: `base` (the entity paths, `Viewer`, `NullViewer`, `View
 rerun), `sinks` (where a recording goes: the file, a spawned or running viewer, a served web viewer; display and
 port probes), `blueprint` (the default layout), `frames` (the image budget), `recorder` (`RerunViewer`: one
 logging method per entity path, grouped by stage), `rrd` (reading a recording back for `inspect --summary` and
-tests), and here the construction from `--rerun` flags.
+tests), `replay` (`vidimit inspect`: a run's recordings in a private viewer), and here the construction from
+`--rerun` flags.
 """
 
 from __future__ import annotations

@@ -28,9 +28,10 @@ from vidimit.viewer.base import (
 )
 
 
-def default_blueprint() -> Any:
+def default_blueprint(evaluation: bool = False) -> Any:
     """Four tabs: the expert video with the detection and prediction overlaid; training curves; evaluation;
-    every scalar. The time panel starts on `frame` (switch to `step` for the training tab, `eval_step` for eval)."""
+    every scalar. The time panel starts on `frame` (switch to `step` for the training tab, `eval_step` for eval);
+    a recording of an evaluation (`evaluation`) opens on its own tab and timeline instead."""
     import rerun.blueprint as rrb
 
     video = rrb.Horizontal(
@@ -61,7 +62,7 @@ def default_blueprint() -> Any:
         grid_columns=4,
         name="training (timeline: step)",
     )
-    evaluation = rrb.Horizontal(
+    evaluation_tab = rrb.Horizontal(
         rrb.Spatial2DView(name="evaluation frame", origin=f"/{EVAL_FRAME}"),
         rrb.Vertical(
             rrb.TimeSeriesView(name="evaluation action", origin=f"/{EVAL_ACTION}"),
@@ -72,7 +73,7 @@ def default_blueprint() -> Any:
     )
     everything = rrb.TimeSeriesView(name="all scalars", origin="/")
     return rrb.Blueprint(
-        rrb.Tabs(video, training, evaluation, everything, active_tab=0),
-        rrb.TimePanel(timeline="frame"),
+        rrb.Tabs(video, training, evaluation_tab, everything, active_tab=2 if evaluation else 0),
+        rrb.TimePanel(timeline="eval_step" if evaluation else "frame"),
         collapse_panels=False,
     )

@@ -97,7 +97,7 @@ class RerunViewer(Viewer):
         self._rec = rr.RecordingStream(APP_ID, send_properties=True)
         opened = open_sinks(rr, mode, self.rrd_path, url)
         self.mode, self.url, self.web_url = opened.mode, opened.url, opened.web_url
-        self._rec.set_sinks(*opened.sinks, default_blueprint=default_blueprint())
+        self._rec.set_sinks(*opened.sinks, default_blueprint=default_blueprint(evaluation=name.startswith("eval")))
         if recording_name:
             self._rec.send_recording_name(recording_name)
         self._styles = self._build_styles()
