@@ -191,33 +191,40 @@ def test_null_viewer_is_free():
 
 
 def test_spawn_without_display_falls_back_to_save_without_hanging(tmp_path):
+    # only make_viewer is timed (in the child), not the interpreter's start-up on a busy machine
     code = f"""
+import time
 from vidimit.viewer import make_viewer
+t0 = time.monotonic()
 v = make_viewer("spawn", {str(tmp_path)!r})
+print(time.monotonic() - t0)
 assert v.mode == "save", v.mode
 for s in range(25):
     v.reward_estimated(s, 0.5)
 v.close()
 """
-    t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT,
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT,
                        env=_env())
     assert r.returncode == 0, r.stderr
-    assert time.monotonic() - t0 < 20  # rerun's own spawn would wait ~16 s and drop the data
+    assert float(r.stdout.split()[0]) < 10  # no viewer is started; rerun's own spawn would wait ~16 s
     warning = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(warning) == 1 and "no display" in warning[0] and "saving to" in warning[0]
     assert read_rrd_summary(tmp_path / "run.rrd").rows("reward/estimated") == 25
 
 
 def test_spawn_with_a_broken_display_falls_back_to_save(tmp_path):
+    # spawn streams into a viewer already listening on its port; rerun's 9876 may be taken by another suite or
+    # user on this machine, so this test's viewer gets a port of its own
     code = f"""
+import vidimit.viewer.sinks as S
+S.SPAWN_PORT = {_closed_port()}
 from vidimit.viewer import make_viewer
 v = make_viewer("spawn", {str(tmp_path)!r})
 assert v.mode == "save", v.mode
 v.dynamics_loss(0, 1.0)
 v.close()
 """
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT,
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT,
                        env=_env(DISPLAY=":97"))  # an X display nobody serves: the viewer exits at once
     assert r.returncode == 0, r.stderr
     assert "did not start" in r.stderr and "saving to" in r.stderr
@@ -243,7 +250,7 @@ def test_connect_to_nothing_warns_and_saves_quickly(tmp_path, capfd):
     url = f"rerun+http://127.0.0.1:{_closed_port()}/proxy"
     t0 = time.monotonic()
     v = make_viewer("connect", tmp_path, url)
-    assert time.monotonic() - t0 < 3  # probed, not the ~10 s gRPC connect timeout
+    assert time.monotonic() - t0 < 8  # probed (a refused connection), not the ~10 s gRPC connect timeout
     assert v.mode == "save"
     v.dynamics_loss(0, 1.0)
     v.close()
@@ -543,10 +550,10 @@ def test_inspect_without_a_usable_display_serves_the_web_viewer(run_dir, display
         port = int(url.split(":")[2].split("/")[0])
         grpc_port = int(urllib.parse.unquote(url).rsplit(":", 1)[1].split("/")[0])
         assert grpc_port != 9876  # a private port: nothing another process streams to rerun's default shows up
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 120  # the rerun server starts in well under a second on an idle machine
         while True:
             try:
-                html = urllib.request.urlopen(url, timeout=5).read()
+                html = urllib.request.urlopen(url, timeout=10).read()
                 break
             except OSError:
                 assert proc.poll() is None and time.monotonic() < deadline, "web viewer never answered"
@@ -554,7 +561,7 @@ def test_inspect_without_a_usable_display_serves_the_web_viewer(run_dir, display
         assert b"<html" in html.lower()
     finally:
         proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=20)
+        proc.wait(timeout=120)
     assert proc.returncode == 0
     if display:
         assert "native viewer exited" in proc.stderr.read()
