@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     from vidimit import continuous as C  # noqa: N812
+    from vidimit import mlp_policy as P  # noqa: N812
     from vidimit.demos import load_demos, record_state_demos, save_demos
     from vidimit.envs.obstacles import OBSTACLES_ID, PHI_NAMES, PHI_SLICE, heuristic
 
@@ -76,17 +77,17 @@ def main(argv: list[str] | None = None) -> int:
                         final_eval_episodes=args.episodes)
         s2 = C.learn_from_demos([work / "two.npz"], work / f"run2_s{seed}", cfg2, seed=seed, progress=False)
         t_oneshot = time.time() - t0
-        vid, _ = C.load_mlp_policy(work / f"run2_s{seed}" / "policy.pt")
+        vid, _ = P.load_mlp_policy(work / f"run2_s{seed}" / "policy.pt")
 
         # behaviour cloning from true actions: same network, same train episodes, same number of steps
         tr_idx, _ = C.split_episodes(len(demos2.states), cfg2.val_fraction, seed)
         train = demos2.subset(tr_idx)
         s_tr = np.concatenate([ep[:-1] for ep in train.states]).astype(np.float32)
         a_tr = np.concatenate(train.actions).astype(np.float32)
-        mean, std = C.state_stats(train.states)
-        bc = C.make_policy(demos2.state_dim, 2, cfg2.policy_hidden, mean, std, -np.ones(2), np.ones(2), seed)
+        mean, std = P.state_stats(train.states)
+        bc = P.make_policy(demos2.state_dim, 2, cfg2.policy_hidden, mean, std, -np.ones(2), np.ones(2), seed)
         t0 = time.time()
-        bc_loss = C.train_bc(bc, s_tr, a_tr, cfg2.oneshot_steps, cfg2.mb_batch, cfg2.oneshot_lr, seed)
+        bc_loss = P.train_bc(bc, s_tr, a_tr, cfg2.oneshot_steps, cfg2.mb_batch, cfg2.oneshot_lr, seed)
         t_bc = time.time() - t0
         rows = {"bc": C.rollout_returns(C.policy_actor(bc), OBSTACLES_ID, env2, args.episodes),
                 "vidimit": C.rollout_returns(C.policy_actor(vid), OBSTACLES_ID, env2, args.episodes)}

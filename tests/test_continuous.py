@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from vidimit import continuous as C  # noqa: N812
+from vidimit import ddpg_explorer as D  # noqa: N812
+from vidimit import mlp_policy as P  # noqa: N812
 from vidimit.cli import main
 from vidimit.demos import StateDemos, load_demo_files, load_demos, record_state_demos, save_demos
 from vidimit.envs.obstacles import MAX_STEP, PHI_NAMES, PHI_SLICE, heuristic
@@ -36,7 +38,7 @@ def test_gradient_inference_recovers_known_actions_under_known_linear_dynamics()
     phi = rng.uniform(-5, 5, size=(200, 2)).astype(np.float32)
     a_true = rng.uniform(-0.9, 0.9, size=(200, 2)).astype(np.float32)
     nxt = phi + a_true @ B.T + np.array([0.01, -0.02], np.float32)
-    a, res = C.infer_actions_gradient(dyn, phi, nxt, -np.ones(2), np.ones(2), steps=400, lr=0.1)
+    a, res = P.infer_actions_gradient(dyn, phi, nxt, -np.ones(2), np.ones(2), steps=400, lr=0.1)
     assert np.max(np.abs(a - a_true)) < 2e-3
     assert np.max(res) < 1e-3
 
@@ -54,7 +56,7 @@ def test_gradient_inference_through_a_learned_dynamics_model():
     dyn = train_dynamics(tr, DynamicsConfig(hidden=8, steps=1500), seed=0, names=("x", "y"))
     a_true = rng.uniform(-0.8, 0.8, size=(100, 2)).astype(np.float32)
     p = rng.uniform(1, 9, size=(100, 2)).astype(np.float32)
-    a, _ = C.infer_actions_gradient(dyn, p, p + a_true @ B.T, -np.ones(2), np.ones(2))
+    a, _ = P.infer_actions_gradient(dyn, p, p + a_true @ B.T, -np.ones(2), np.ones(2))
     assert np.mean(np.abs(a - a_true)) < 0.05
 
 
@@ -71,12 +73,12 @@ def test_eq4_policy_recovers_the_experts_actions(demos1):
     torch.manual_seed(0)
     dyn = KnownLinearDynamics(MAX_STEP * np.eye(2), np.zeros(2))
     dyn.stats = {"delta_std": np.full(2, 0.1, np.float32)}
-    s, p, n = C.expert_pairs(demos1.states, demos1.phi_slice)
-    mean, std = C.state_stats(demos1.states)
-    pol = C.make_policy(s.shape[1], 2, (64, 64), mean, std, -np.ones(2), np.ones(2), seed=0)
-    before = C.phi_error(pol, dyn, s, p, n)
-    C.model_based_update(pol, dyn, s, p, n, steps=800, batch=256, lr=2e-3, rng=np.random.default_rng(0))
-    after = C.phi_error(pol, dyn, s, p, n)
+    s, p, n = P.expert_pairs(demos1.states, demos1.phi_slice)
+    mean, std = P.state_stats(demos1.states)
+    pol = P.make_policy(s.shape[1], 2, (64, 64), mean, std, -np.ones(2), np.ones(2), seed=0)
+    before = P.phi_error(pol, dyn, s, p, n)
+    P.model_based_update(pol, dyn, s, p, n, steps=800, batch=256, lr=2e-3, rng=np.random.default_rng(0))
+    after = P.phi_error(pol, dyn, s, p, n)
     a_true = np.concatenate(demos1.actions)
     with torch.no_grad():
         a_pol = pol(torch.as_tensor(s)).numpy()
@@ -161,7 +163,7 @@ def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1, capsys):
     s = json.loads((run2 / "summary.json").read_text())
     assert s["mode"] == "one-shot" and s["explorer_episodes"] == 0 and s["env_kwargs"] == {"n_obstacles": 2}
     assert not (run2 / "dynamics.pt").exists()  # the frozen model stays where it was
-    pol, meta = C.load_mlp_policy(run2 / "policy.pt")
+    pol, meta = P.load_mlp_policy(run2 / "policy.pt")
     assert meta["state_dim"] == 16 and pol.act(np.zeros(16, np.float32)).shape == (2,)
     # `vidimit evaluate RUN` plays a state-policy run in the env it learned (two obstacles), continuous actions
     capsys.readouterr()
@@ -207,7 +209,7 @@ def test_leash_ends_an_explorer_episode_when_phi_leaves_the_experts_box():
     def run(leash):
         env = C.make_env(OBST, {"n_obstacles": 1}, 200)
         buf = ReplayBuffer(ReplayConfig(alpha=0.0))
-        w = C._make_explorer_wrapper_cls()(env, np.array(PHI_SLICE), np.zeros(12, np.float32),
+        w = D.explorer_env_class()(env, np.array(PHI_SLICE), np.zeros(12, np.float32),
                                            np.ones(12, np.float32), buf, leash=leash)
         obs, _ = w.reset(seed=3)
         x0, steps = float(obs[0]), 0
@@ -231,7 +233,7 @@ def test_leash_box_comes_from_the_demos_and_only_with_the_estimated_reward():
     reward, and none with the true reward (where an early end could be a reward of its own)."""
     demos = record_state_demos(OBST, {"n_obstacles": 1}, heuristic, 6, 0, PHI_SLICE, PHI_NAMES).without_actions()
     seen = {}
-    orig = C._make_explorer_wrapper_cls
+    orig = D.explorer_env_class
 
     def spy():
         cls = orig()
@@ -244,7 +246,7 @@ def test_leash_box_comes_from_the_demos_and_only_with_the_estimated_reward():
         return Spy
 
     try:
-        C._make_explorer_wrapper_cls = spy
+        D.explorer_env_class = spy
         cfg = C.preset("tiny", cycles=1, switching_frequency=1, leash_margin=0.1)
         C.run_algorithm1(demos, cfg, 0, log=lambda *a: None)
         phis = np.concatenate(demos.phis())
@@ -255,7 +257,7 @@ def test_leash_box_comes_from_the_demos_and_only_with_the_estimated_reward():
                          log=lambda *a: None)
         assert seen["leash"] is None
     finally:
-        C._make_explorer_wrapper_cls = orig
+        D.explorer_env_class = orig
 
 
 def test_algorithm1_ends_with_the_model_based_fit_only_for_imitation():

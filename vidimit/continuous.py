@@ -12,9 +12,11 @@ Shared stages (not forked): vidimit.dynamics (f, one hidden layer), vidimit.pred
 vidimit.reward (eq. 1), vidimit.replay (reward-prioritised buffer). One-shot transfer (`dynamics=RUN/dynamics.pt`):
 f is loaded, frozen, and only eq. 4 runs: no predictor, no exploration.
 
-Entry point for `vidimit learn DEMOS.npz`: `learn_from_demos(demo_paths, out_dir, cfg, seed, device, resume, viewer)`.
-Run folder: config.json, policy.pt (an MLP checkpoint, `load_mlp_policy`), dynamics.pt, predictor.pt (when
-explored with the estimated reward), metrics.jsonl, curve.json (eval return against explorer episodes),
+Entry point for `vidimit learn DEMOS.npz`: `learn_demos_command` (run folder and checks), which calls
+`learn_from_demos(demo_paths, out_dir, cfg, seed, device, resume, viewer)`. The policy MLP and its training steps
+(eq. 4, gradient inference, BC) are vidimit.mlp_policy; DDPG's env wrapper is vidimit.ddpg_explorer.
+Run folder: config.json, policy.pt (an MLP checkpoint, `mlp_policy.load_mlp_policy`), dynamics.pt, predictor.pt
+(when explored with the estimated reward), metrics.jsonl, curve.json (eval return against explorer episodes),
 summary.json.
 """
 
@@ -29,10 +31,18 @@ from typing import Any
 
 import numpy as np
 
+from vidimit.ddpg_explorer import copy_actor_into_policy, copy_policy_into_actor, explorer_env_class
 from vidimit.demos import StateDemos, load_demo_files
 from vidimit.errors import InputError
+from vidimit.mlp_policy import (
+    expert_pairs,
+    make_policy,
+    model_based_update,
+    phi_error,
+    save_mlp_policy,
+    state_stats,
+)
 
-POLICY_FORMAT = "vidimit-mlp-1"
 EVAL_SEED = 10_000  # evaluation episodes use reset seeds EVAL_SEED + i: never a demo's seed (demos start at 0)
 
 
@@ -150,205 +160,6 @@ def preset(name: str = "default", **overrides: Any) -> ContinuousConfig:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# The policy: an MLP on the standardised state, tanh-bounded actions
-# ----------------------------------------------------------------------------------------------------------------
-def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int):
-    """Linear-ReLU-...-Linear-Tanh: the same layout as stable-baselines3's DDPG actor `mu`, so weights copy 1:1."""
-    import torch.nn as nn
-
-    layers: list[nn.Module] = []
-    d = in_dim
-    for h in hidden:
-        layers += [nn.Linear(d, h), nn.ReLU()]
-        d = h
-    layers += [nn.Linear(d, out_dim), nn.Tanh()]
-    return nn.Sequential(*layers)
-
-
-def _make_policy_cls():
-    import torch
-    import torch.nn as nn
-
-    class MlpPolicy(nn.Module):
-        """pi(s) = low + (high - low) * (mu((s - mean) / std) + 1) / 2: states [B, S] (raw) -> actions [B, A]."""
-
-        def __init__(self, state_dim: int, action_dim: int, hidden: Sequence[int], state_mean: np.ndarray,
-                     state_std: np.ndarray, action_low: np.ndarray, action_high: np.ndarray):
-            super().__init__()
-            self.hidden = tuple(int(h) for h in hidden)
-            self.mu = _mlp(state_dim, self.hidden, action_dim)
-            self.register_buffer("state_mean", torch.as_tensor(np.asarray(state_mean, np.float32)))
-            self.register_buffer("state_std", torch.as_tensor(np.asarray(state_std, np.float32)))
-            self.register_buffer("action_low", torch.as_tensor(np.asarray(action_low, np.float32)))
-            self.register_buffer("action_high", torch.as_tensor(np.asarray(action_high, np.float32)))
-
-        def normalise(self, states):
-            return (states - self.state_mean) / self.state_std
-
-        def forward(self, states):
-            u = self.mu(self.normalise(states))
-            return self.action_low + (self.action_high - self.action_low) * (u + 1.0) / 2.0
-
-        def act(self, state: np.ndarray) -> np.ndarray:
-            """One raw state [S] -> action [A] (numpy), deterministic."""
-            with torch.no_grad():
-                return self(torch.as_tensor(np.asarray(state, np.float32))[None])[0].numpy()
-
-    return MlpPolicy
-
-
-def make_policy(state_dim: int, action_dim: int, hidden: Sequence[int], state_mean: np.ndarray,
-                state_std: np.ndarray, action_low: np.ndarray, action_high: np.ndarray, seed: int):
-    import torch
-
-    torch.manual_seed(seed)
-    return _make_policy_cls()(state_dim, action_dim, hidden, state_mean, state_std, action_low, action_high)
-
-
-def state_stats(states: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std of the demo states; constant columns (an obstacle that never moves...) get std 1."""
-    allst = np.concatenate(states).astype(np.float64)
-    std = allst.std(0)
-    return allst.mean(0).astype(np.float32), np.where(std > 1e-6, std, 1.0).astype(np.float32)
-
-
-def save_mlp_policy(path: str | Path, policy, meta: dict[str, Any]) -> None:
-    from vidimit.runs import atomic_torch_save
-
-    atomic_torch_save(path, {"format": POLICY_FORMAT, "hidden": list(policy.hidden),
-                             "state_dim": int(policy.state_mean.shape[0]),
-                             "action_dim": int(policy.action_low.shape[0]),
-                             "state_dict": policy.state_dict(), "meta": meta})
-
-
-def load_mlp_policy(path: str | Path):
-    """(policy, meta) from `save_mlp_policy`; InputError for a missing file or another kind of checkpoint."""
-    from vidimit.runs import load_torch_checkpoint
-
-    ck = load_torch_checkpoint(path, POLICY_FORMAT, "continuous (MLP) policy")
-    S, A = ck["state_dim"], ck["action_dim"]
-    pol = _make_policy_cls()(S, A, ck["hidden"], np.zeros(S), np.ones(S), -np.ones(A), np.ones(A))
-    pol.load_state_dict(ck["state_dict"])
-    pol.eval()
-    return pol, dict(ck["meta"])
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Gradient-based action inference and the eq. 4 policy update
-# ----------------------------------------------------------------------------------------------------------------
-def infer_actions_gradient(dynamics, phi: np.ndarray, next_phi: np.ndarray, action_low: np.ndarray,
-                           action_high: np.ndarray, steps: int = 300, lr: float = 0.1,
-                           seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """argmin_a |f(phi, a) - next_phi|^2 for each expert pair, by gradient descent through f.
-
-    The action is parametrised as low + (high - low) * sigmoid(z), so it stays inside the bounds f was fit on.
-    dynamics: anything with a differentiable `torch_forward(phi [N, D], actions [N, A]) -> [N, D]`.
-    Returns (actions [N, A], residual [N] = |f(phi, a) - next_phi|).
-    """
-    import torch
-
-    torch.manual_seed(seed)
-    phi_t = torch.as_tensor(np.asarray(phi, np.float32))
-    nxt = torch.as_tensor(np.asarray(next_phi, np.float32))
-    lo = torch.as_tensor(np.asarray(action_low, np.float32))
-    hi = torch.as_tensor(np.asarray(action_high, np.float32))
-    z = torch.zeros(len(phi_t), len(lo), requires_grad=True)  # starts at the middle of the box
-    opt = torch.optim.Adam([z], lr=lr)
-    for _ in range(steps):
-        a = lo + (hi - lo) * torch.sigmoid(z)
-        loss = ((dynamics.torch_forward(phi_t, a) - nxt) ** 2).sum(1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        a = lo + (hi - lo) * torch.sigmoid(z)
-        res = torch.linalg.norm(dynamics.torch_forward(phi_t, a) - nxt, dim=1)
-    return a.numpy(), res.numpy()
-
-
-def expert_pairs(states: Sequence[np.ndarray], phi_slice: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(s_t [N, S], phi_t [N, D], phi_{t+1} [N, D]) over all steps of all episodes."""
-    s = np.concatenate([ep[:-1] for ep in states]).astype(np.float32)
-    p = np.concatenate([ep[:-1, phi_slice] for ep in states]).astype(np.float32)
-    n = np.concatenate([ep[1:, phi_slice] for ep in states]).astype(np.float32)
-    return s, p, n
-
-
-def _phi_scale(dynamics) -> np.ndarray:
-    # residuals in units of the typical per-step change of each phi component, so cos/sin and velocities
-    # (reacher) weigh alike
-    return np.asarray(dynamics.stats["delta_std"], np.float32)
-
-
-def model_based_update(policy, dynamics, states: np.ndarray, phi: np.ndarray, next_phi: np.ndarray, steps: int,
-                       batch: int, lr: float, rng: np.random.Generator, optimizer=None,
-                       log: Callable[[str, int, float], None] | None = None, step0: int = 0,
-                       progress: bool = False, desc: str = "eq. 4") -> float:
-    """Eq. 4, first term: `steps` Adam steps on mean |(f(phi_t, pi(s_t)) - phi_{t+1}) / scale|^2 with f frozen.
-
-    Only the policy's parameters move (f's are excluded from the optimiser and get no gradient).
-    Returns the mean loss of the last 10% of steps.
-    """
-    import torch
-    from tqdm import tqdm
-
-    for p in dynamics.net.parameters():
-        p.requires_grad_(False)
-    opt = optimizer or torch.optim.Adam(policy.parameters(), lr=lr)
-    # a one-off fit (no optimiser handed in: one-shot transfer) anneals the step size for a precise end point;
-    # Algorithm 1's repeated updates keep theirs constant
-    sched = None if optimizer is not None else torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1), lr * 0.05)
-    s_t, p_t, n_t = (torch.as_tensor(x) for x in (states, phi, next_phi))
-    scale = torch.as_tensor(_phi_scale(dynamics))
-    losses = []
-    for k in tqdm(range(steps), desc=desc, unit="step", disable=not progress, leave=False, mininterval=0.5):
-        idx = torch.as_tensor(rng.integers(0, len(s_t), size=min(batch, len(s_t))))
-        pred = dynamics.torch_forward(p_t[idx], policy(s_t[idx]))
-        loss = (((pred - n_t[idx]) / scale) ** 2).sum(1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if sched is not None:
-            sched.step()
-        losses.append(loss.item())
-        if log is not None and (k % max(steps // 10, 1) == 0 or k == steps - 1):
-            log("policy/mb_loss", step0 + k, loss.item())
-    for p in dynamics.net.parameters():
-        p.requires_grad_(True)
-    tail = losses[-max(len(losses) // 10, 1):] if losses else [float("nan")]
-    return float(np.mean(tail))
-
-
-def phi_error(policy, dynamics, states: np.ndarray, phi: np.ndarray, next_phi: np.ndarray) -> float:
-    """RMS of |f(phi_t, pi(s_t)) - phi_{t+1}| in phi units (the eq. 4 residual, unscaled)."""
-    import torch
-
-    with torch.no_grad():
-        pred = dynamics.torch_forward(torch.as_tensor(phi), policy(torch.as_tensor(states))).numpy()
-    return float(np.sqrt(np.mean(np.sum((pred - next_phi) ** 2, axis=1))))
-
-
-def train_bc(policy, states: np.ndarray, actions: np.ndarray, steps: int, batch: int, lr: float, seed: int) -> float:
-    """Behaviour cloning from TRUE actions (the baseline): MSE between pi(s_t) and a_t, same network, budget and
-    step-size schedule as the one-shot eq. 4 fit."""
-    import torch
-
-    rng = np.random.default_rng(seed)
-    opt = torch.optim.Adam(policy.parameters(), lr=lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1), lr * 0.05)
-    s_t, a_t = torch.as_tensor(states), torch.as_tensor(actions)
-    loss = torch.tensor(float("nan"))
-    for _ in range(steps):
-        idx = torch.as_tensor(rng.integers(0, len(s_t), size=min(batch, len(s_t))))
-        loss = ((policy(s_t[idx]) - a_t[idx]) ** 2).sum(1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    return float(loss.item())
-
-
-# ----------------------------------------------------------------------------------------------------------------
 # Evaluation
 # ----------------------------------------------------------------------------------------------------------------
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None, max_episode_steps: int | None = None,
@@ -395,86 +206,6 @@ def rollout_returns(act: Callable[[Any, np.ndarray], np.ndarray], env_id: str, e
 
 def policy_actor(policy) -> Callable[[Any, np.ndarray], np.ndarray]:
     return lambda env, obs: policy.act(obs)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# The explorer side: an env wrapper that records (phi, a, phi') and gives DDPG its reward
-# ----------------------------------------------------------------------------------------------------------------
-def _make_explorer_wrapper_cls():
-    import gymnasium as gym
-
-    class ExplorerEnv(gym.Wrapper):
-        """What DDPG plays: observations standardised with the demo statistics (the shared policy's input),
-        the reward replaced by eq. 1 (or kept, reward="true"), and every transition's phi added to `buffer`.
-
-        The true returns of finished episodes are kept in `episode_returns` for the curve.
-        """
-
-        def __init__(self, env, phi_slice, mean, std, buffer, predictor=None, reward_cfg=None, reward_idx=None,
-                     leash=None):
-            super().__init__(env)
-            self.leash = leash  # (low [D], high [D]) or None: the episode ends when phi leaves this box
-            self.leashed = 0  # episodes ended by the leash
-            self.phi_slice, self.mean, self.std = np.asarray(phi_slice), mean, std
-            self.buffer, self.predictor = buffer, predictor
-            self.reward_cfg, self.reward_idx = reward_cfg, reward_idx
-            S = env.observation_space.shape[0]
-            self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(S,), dtype=np.float32)
-            self.episode_returns: list[float] = []
-            self.estimated_returns: list[float] = []
-            self._raw = None
-            self._pred = None
-            self._ret = self._est = 0.0
-
-        def _norm(self, obs):
-            return ((np.asarray(obs, np.float32) - self.mean) / self.std).astype(np.float32)
-
-        def reset(self, **kw):
-            obs, info = self.env.reset(**kw)
-            self._raw = np.asarray(obs, np.float32)
-            self._ret = self._est = 0.0
-            if self.predictor is not None:
-                self.predictor.reset()
-                self._pred = self.predictor.step(self._raw[self.phi_slice], self._raw)
-            return self._norm(obs), info
-
-        def step(self, action):
-            from vidimit.reward import heuristic_reward
-
-            obs, r_true, term, trunc, info = self.env.step(action)
-            raw = np.asarray(obs, np.float32)
-            phi, nphi = self._raw[self.phi_slice], raw[self.phi_slice]
-            if self.predictor is not None:
-                r_est = float(heuristic_reward(self._pred[self.reward_idx], nphi[self.reward_idx], self.reward_cfg))
-                self._pred = self.predictor.step(nphi, raw)
-            else:
-                r_est = float(r_true)
-            self.buffer.add(phi, np.asarray(action, np.float32), nphi, r_est if self.predictor is not None else 0.0)
-            self._raw = raw
-            self._ret += float(r_true)
-            self._est += r_est
-            if self.leash is not None and not (term or trunc) and (
-                    np.any(nphi < self.leash[0]) or np.any(nphi > self.leash[1])):
-                term = True
-                self.leashed += 1
-            if term or trunc:
-                self.episode_returns.append(self._ret)
-                self.estimated_returns.append(self._est)
-            reward = r_est if self.predictor is not None else float(r_true)
-            return self._norm(obs), reward, term, trunc, info
-
-    return ExplorerEnv
-
-
-def _copy_actor_into(policy, ddpg) -> None:
-    """policy.mu <- DDPG actor (after DDPG's own updates)."""
-    policy.mu.load_state_dict(ddpg.actor.mu.state_dict())
-
-
-def _copy_policy_into_actor(policy, ddpg) -> None:
-    """DDPG actor and its target <- policy.mu (after a model-based update): one network, two learners."""
-    ddpg.actor.mu.load_state_dict(policy.mu.state_dict())
-    ddpg.actor_target.mu.load_state_dict(policy.mu.state_dict())
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -592,7 +323,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     if explore_steps is not None:
         env.close()
         env = make_env(demos.env_id, demos.env_kwargs, explore_steps)
-    wrapped = _make_explorer_wrapper_cls()(env, demos.phi_slice, mean, std, buffer, predictor, reward_cfg, reward_idx,
+    wrapped = explorer_env_class()(env, demos.phi_slice, mean, std, buffer, predictor, reward_cfg, reward_idx,
                                            leash=leash)
     noise = NormalActionNoise(np.zeros(A), cfg.ddpg_noise * (high - low) / 2.0)
     ddpg = DDPG("MlpPolicy", wrapped, learning_rate=cfg.ddpg_lr, batch_size=cfg.ddpg_batch, gamma=cfg.ddpg_gamma,
@@ -600,7 +331,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
                 policy_kwargs={"net_arch": {"pi": list(cfg.policy_hidden), "qf": list(cfg.policy_hidden)}})
     # the shared network starts as the DDPG actor's initial weights (identical layout; the state is
     # standardised by the wrapper for DDPG and inside the policy for everyone else)
-    _copy_actor_into(policy, ddpg)
+    copy_actor_into_policy(policy, ddpg)
     mb_opt = torch.optim.Adam(policy.parameters(), lr=cfg.mb_lr)
     dcfg = DynamicsConfig(hidden=cfg.dynamics_hidden, steps=cfg.dynamics_first_steps)
     dyn = None
@@ -617,7 +348,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
                 log("explorer/estimated_return", ep, est)
                 if viewer is not None:
                     viewer.explorer_return(ep, ret)
-            _copy_actor_into(policy, ddpg)
+            copy_actor_into_policy(policy, ddpg)
             if cfg.mb_updates and len(buffer) >= cfg.mb_min_transitions:
                 # 5: fit f on the replay buffer (warm start after the first fit; prioritised by estimated reward)
                 tr = buffer.as_transitions()
@@ -628,7 +359,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
                 # 6: eq. 4 on the expert pairs, f frozen; written back into the DDPG actor
                 loss = model_based_update(policy, dyn, s_tr, p_tr, n_tr, cfg.mb_steps, cfg.mb_batch, cfg.mb_lr, rng,
                                           optimizer=mb_opt, log=log, step0=k * cfg.mb_steps)
-                _copy_policy_into_actor(policy, ddpg)
+                copy_policy_into_actor(policy, ddpg)
                 val_err = phi_error(policy, dyn, s_va, p_va, n_va)
                 log("policy/val_phi_rmse", n_eps, val_err)
                 if viewer is not None:

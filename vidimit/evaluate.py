@@ -119,7 +119,7 @@ def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
         if not p.is_file():
             raise InputError(f"{run_dir}: no policy.pt in this run folder (did `vidimit learn` finish a cycle?)")
     if _is_state_policy(p):  # `vidimit learn DEMOS.npz` runs: an MLP on the env's state vector
-        from vidimit.continuous import load_mlp_policy
+        from vidimit.mlp_policy import load_mlp_policy
 
         policy, meta = load_mlp_policy(p)
     else:
@@ -137,10 +137,10 @@ def resolve_policy(policy_or_path: Any) -> tuple[Any, dict[str, Any]]:
 
 
 def _is_state_policy(path: Path) -> bool:
-    """Whether a checkpoint holds vidimit.continuous's state-vector MLP policy (and not a frame-stack CNN)."""
+    """Whether a checkpoint holds vidimit.mlp_policy's state-vector MLP policy (and not a frame-stack CNN)."""
     import torch
 
-    from vidimit.continuous import POLICY_FORMAT
+    from vidimit.mlp_policy import POLICY_FORMAT
 
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
