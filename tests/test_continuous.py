@@ -233,7 +233,7 @@ def test_leash_box_comes_from_the_demos_and_only_with_the_estimated_reward():
     reward, and none with the true reward (where an early end could be a reward of its own)."""
     demos = record_state_demos(OBST, {"n_obstacles": 1}, heuristic, 6, 0, PHI_SLICE, PHI_NAMES).without_actions()
     seen = {}
-    orig = D.explorer_env_class
+    orig = C.explorer_env_class
 
     def spy():
         cls = orig()
@@ -246,7 +246,7 @@ def test_leash_box_comes_from_the_demos_and_only_with_the_estimated_reward():
         return Spy
 
     try:
-        D.explorer_env_class = spy
+        C.explorer_env_class = spy
         cfg = C.preset("tiny", cycles=1, switching_frequency=1, leash_margin=0.1)
         C.run_algorithm1(demos, cfg, 0, log=lambda *a: None)
         phis = np.concatenate(demos.phis())
@@ -257,7 +257,7 @@ def test_leash_box_comes_from_the_demos_and_only_with_the_estimated_reward():
                          log=lambda *a: None)
         assert seen["leash"] is None
     finally:
-        D.explorer_env_class = orig
+        C.explorer_env_class = orig
 
 
 def test_algorithm1_ends_with_the_model_based_fit_only_for_imitation():
