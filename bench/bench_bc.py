@@ -58,10 +58,15 @@ def main() -> int:
     print(f"expert           return {expert.mean_return:7.2f} ± {expert.std_return:6.2f}  "
           f"length {expert.mean_length:6.1f}  flap rate in play {expert.action_rates[1]:.4f}", flush=True)
 
+    from vidimit.envs import make_env
+
+    env = make_env(args.env)
+    n_actions = int(env.action_space.n)
+    env.close()
     bc_returns = []
     for seed in [int(s) for s in args.seeds.split(",")]:
         t1 = time.perf_counter()
-        pol = bc_from_true_actions([args.videos], 2, cfg, seed=seed, frames80=frames80)
+        pol = bc_from_true_actions([args.videos], n_actions, cfg, seed=seed, frames80=frames80)
         t_train = time.perf_counter() - t1
         res = evaluate(pol, args.env, {}, episodes=args.episodes, seed=args.eval_seed, max_steps=None, progress=False)
         st = pol.stats

@@ -217,16 +217,19 @@ class CatcherExpert:
       centre is within 8 px of its own), so the paddle is already on its way to the next one.
     - **How.** The controls lag (a press moves 3 px now and 3 px on the next step), so the rule
       compares the target with where the paddle will be once the last press has finished
-      (`paddle_x + pending_dx`): RIGHT if the target is more than `dead_px` to the right, LEFT if
-      more than `dead_px` to the left, else NOOP (unless the first object would not be caught from
+      (`paddle_x + pending_dx`): RIGHT if the target is more than `dead_px` (half a press) to the
+      right, LEFT if more than `dead_px` to the left, else NOOP (unless the first object would not be caught from
       there, which happens when it falls at a wall). No object: NOOP. The target is clipped to where
       the paddle can be, so a press almost never pushes into a wall (where it would do nothing).
 
-    Deterministic and stateless: the decision uses only the current state.
+    Why half a press: a smaller dead zone overshoots and then dithers (RIGHT, LEFT, RIGHT, ...), and with
+    the lag a reversal cancels the previous press's second half, so dithering looks like standing still:
+    with 2 px, 12% of the recorded steps were reversals. Deterministic and stateless: the decision uses only the
+    current state.
     """
 
-    lean_px: float = 5.0
-    dead_px: float = 2.0
+    lean_px: float = 4.0
+    dead_px: float = C.PADDLE_SPEED / 2
     name: str = "CatcherExpert"
 
     def reset(self) -> None:

@@ -74,6 +74,10 @@ def test_records_true_transitions_and_the_eq1_reward(predictor):
     assert np.allclose(tr.next_phi[:, 3], np.diff(true_y)[1:1 + len(tr)], atol=0.5)
     assert np.array_equal(tr.actions, np.asarray(acts[1:1 + len(tr)]))
     assert np.allclose(tr.reward, rewards[1:1 + len(tr)])
+    # with each transition, the actions before it (a_{t-1} first; -1 before the episode's start), for f's history
+    assert tr.prev_actions is not None and tr.prev_actions.shape == (len(tr), 2)
+    assert np.array_equal(tr.prev_actions[:, 0], np.asarray(acts[:len(tr)]))
+    assert tr.prev_actions[0, 1] == -1 and np.array_equal(tr.prev_actions[1:, 1], np.asarray(acts[:len(tr) - 1]))
 
 
 def test_epsilon_schedule_and_env_checks():

@@ -132,7 +132,7 @@ class EstimatedRewardEnv(gym.Wrapper):
     def __init__(self, env: Any, detector: Any, online_phi: Any, predictor: Any, reward_cfg: RewardConfig,
                  buffer: ReplayBuffer, phi_names: tuple[str, ...], env_id: str = "", viewer: Any = None,
                  log: Callable[[str, int, float], None] | None = None, frame_log_every: int = 50,
-                 lost_patience: int = 5):
+                 lost_patience: int = 5, action_history: int = 2):
         super().__init__(env)
         self.observation_space = gym.spaces.Box(0, 255, (STACK, FRAME_SIZE, FRAME_SIZE), np.uint8)
         self.detector, self.online_phi, self.predictor = detector, online_phi, predictor
@@ -140,6 +140,8 @@ class EstimatedRewardEnv(gym.Wrapper):
         self.dims = reward_dims(phi_names, reward_cfg)
         self.viewer, self.log, self.frame_log_every = viewer, log, frame_log_every
         self.lost_patience = int(lost_patience)
+        self.action_history = int(action_history)  # previous actions recorded with each transition (for f)
+        self._prev_actions = np.full(self.action_history, -1, np.int64)  # a_{t-1} first; -1 = before the start
         self.lost_episodes = 0
         self.stacker = FrameStacker()
         self.total_steps = 0  # env steps taken through this wrapper, all episodes
@@ -168,6 +170,7 @@ class EstimatedRewardEnv(gym.Wrapper):
         self.predictor.reset()
         self._phi, stack, _, self._filled = self._observe(frame, first=True)
         self._pred_next = self.predictor.step(self._phi, stack[-1])
+        self._prev_actions[:] = -1
         self._reset_episode_stats()
         return stack, info
 
@@ -178,8 +181,12 @@ class EstimatedRewardEnv(gym.Wrapper):
         d = self.dims
         r = float(heuristic_reward(self._pred_next[d], phi_next[d], self.reward_cfg)) if found_next else 0.0
         if not self._filled and not filled_next and not terminated:
-            self.buffer.add(self._phi, int(action), phi_next, r)
+            self.buffer.add(self._phi, int(action), phi_next, r,
+                            prev_actions=self._prev_actions.copy() if self.action_history else None)
             self.recorded += 1
+        if self.action_history:
+            self._prev_actions = np.roll(self._prev_actions, 1)
+            self._prev_actions[0] = int(action)
         step = self.total_steps
         if self.viewer is not None:
             self.viewer.reward_estimated(step, r)

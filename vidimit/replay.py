@@ -37,24 +37,34 @@ class ReplayBuffer:
         self._act: list[np.ndarray] = []
         self._next: list[np.ndarray] = []
         self._rew: list[float] = []
+        self._prev: list[np.ndarray] = []  # the actions before each one (a_{t-1} first, -1 = unknown), if recorded
         self._cache: Transitions | None = None
 
     def __len__(self) -> int:
         return len(self._rew)
 
-    def add(self, phi: np.ndarray, action: int | np.ndarray, next_phi: np.ndarray, reward: float) -> None:
+    def add(self, phi: np.ndarray, action: int | np.ndarray, next_phi: np.ndarray, reward: float,
+            prev_actions: np.ndarray | None = None) -> None:
+        """prev_actions: [K] int, the discrete actions taken before this one (a_{t-1} first, -1 = before the
+        episode's start); give them on every add or on none."""
+        if (prev_actions is None) != (not self._prev) and len(self._rew):
+            raise ValueError("ReplayBuffer.add: give prev_actions on every transition or on none")
         self._phi.append(np.asarray(phi, np.float32).copy())
         self._act.append(np.asarray(action).copy())
         self._next.append(np.asarray(next_phi, np.float32).copy())
         self._rew.append(float(reward))
+        if prev_actions is not None:
+            self._prev.append(np.asarray(prev_actions, np.int64).reshape(-1).copy())
         if len(self._rew) > self.cfg.capacity:
-            for lst in (self._phi, self._act, self._next, self._rew):
-                del lst[0]
+            for lst in (self._phi, self._act, self._next, self._rew, self._prev):
+                if lst:
+                    del lst[0]
         self._cache = None
 
     def extend(self, tr: Transitions) -> None:
         for i in range(len(tr)):
-            self.add(tr.phi[i], tr.actions[i], tr.next_phi[i], float(tr.reward[i]))
+            self.add(tr.phi[i], tr.actions[i], tr.next_phi[i], float(tr.reward[i]),
+                     None if tr.prev_actions is None else tr.prev_actions[i])
 
     def as_transitions(self) -> Transitions:
         """Everything in the buffer, oldest first."""
@@ -66,7 +76,8 @@ class ReplayBuffer:
             if acts.ndim == 2:
                 acts = acts.astype(np.float32)
             self._cache = Transitions(phi=np.stack(self._phi), actions=acts, next_phi=np.stack(self._next),
-                                      reward=np.asarray(self._rew, np.float32))
+                                      reward=np.asarray(self._rew, np.float32),
+                                      prev_actions=np.stack(self._prev) if self._prev else None)
         return self._cache
 
     def probabilities(self) -> np.ndarray:
@@ -79,7 +90,8 @@ class ReplayBuffer:
         """n transitions drawn with replacement by priority."""
         tr = self.as_transitions()
         idx = rng.choice(len(tr), size=int(n), replace=True, p=self.probabilities())
-        return Transitions(phi=tr.phi[idx], actions=tr.actions[idx], next_phi=tr.next_phi[idx], reward=tr.reward[idx])
+        return Transitions(phi=tr.phi[idx], actions=tr.actions[idx], next_phi=tr.next_phi[idx], reward=tr.reward[idx],
+                           prev_actions=None if tr.prev_actions is None else tr.prev_actions[idx])
 
     def save(self, path: str | Path) -> None:
         tr = self.as_transitions() if len(self) else None
@@ -87,12 +99,14 @@ class ReplayBuffer:
             atomic_save_npz(path, phi=np.zeros((0, 0), np.float32), actions=np.zeros(0, np.int64),
                             next_phi=np.zeros((0, 0), np.float32), reward=np.zeros(0, np.float32))
         else:
-            atomic_save_npz(path, phi=tr.phi, actions=tr.actions, next_phi=tr.next_phi, reward=tr.reward)
+            extra = {} if tr.prev_actions is None else {"prev_actions": tr.prev_actions}
+            atomic_save_npz(path, phi=tr.phi, actions=tr.actions, next_phi=tr.next_phi, reward=tr.reward, **extra)
 
     @classmethod
     def load(cls, path: str | Path, cfg: ReplayConfig | None = None) -> ReplayBuffer:
         d = load_npz(path, required=("phi", "actions", "next_phi", "reward"))
         buf = cls(cfg)
         if len(d["reward"]):
-            buf.extend(Transitions(phi=d["phi"], actions=d["actions"], next_phi=d["next_phi"], reward=d["reward"]))
+            buf.extend(Transitions(phi=d["phi"], actions=d["actions"], next_phi=d["next_phi"], reward=d["reward"],
+                                   prev_actions=d.get("prev_actions")))
         return buf

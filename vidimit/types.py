@@ -114,12 +114,15 @@ class Transitions:
     phi, next_phi: [N, D] float32
     actions:       [N] int64 (discrete) or [N, A] float32 (continuous)
     reward:        [N] float32, the heuristic (estimated) reward of that step
+    prev_actions:  [N, K] int64 or None: the K discrete actions taken before, a_{t-1} first; -1 where unknown
+                   (before the episode's start). What a dynamics model with an action history needs.
     """
 
     phi: np.ndarray
     actions: np.ndarray
     next_phi: np.ndarray
     reward: np.ndarray
+    prev_actions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         N = len(self.phi)
@@ -127,6 +130,9 @@ class Transitions:
                f"Transitions: phi {self.phi.shape} and next_phi {self.next_phi.shape} must both be [N, D]")
         _check(len(self.actions) == N and self.reward.shape == (N,),
                f"Transitions: actions {self.actions.shape} and reward {self.reward.shape} must have N={N}")
+        if self.prev_actions is not None:
+            _check(self.prev_actions.ndim == 2 and len(self.prev_actions) == N,
+                   f"Transitions: prev_actions must be [N={N}, K], got {self.prev_actions.shape}")
 
     def __len__(self) -> int:
         return len(self.phi)
