@@ -130,9 +130,13 @@ def test_replay_keeps_previous_actions(tmp_path):
     for t in range(5):
         buf.add(np.full(4, t, np.float32), t % 3, np.full(4, t + 1, np.float32), 1.0,
                 prev_actions=np.array([(t - 1) % 3 if t else -1, -1]))
-    with pytest.raises(ValueError, match="every transition or on none"):
-        buf.add(np.zeros(4, np.float32), 0, np.zeros(4, np.float32), 1.0)
+    buf.add(np.zeros(4, np.float32), 0, np.zeros(4, np.float32), 1.0)  # one without: unknown history
+    assert buf.as_transitions().prev_actions[-1].tolist() == [-1, -1]
+    old = ReplayBuffer()  # a buffer from before histories were recorded, then one with
+    old.add(np.zeros(4, np.float32), 0, np.zeros(4, np.float32), 1.0)
+    old.add(np.zeros(4, np.float32), 1, np.zeros(4, np.float32), 1.0, prev_actions=np.array([0, -1]))
+    assert old.as_transitions().prev_actions.tolist() == [[-1, -1], [0, -1]]
     buf.save(tmp_path / "r.npz")
     back = ReplayBuffer.load(tmp_path / "r.npz").as_transitions()
-    assert back.prev_actions is not None and back.prev_actions.shape == (5, 2)
+    assert back.prev_actions is not None and back.prev_actions.shape == (6, 2)
     assert back.prev_actions[3].tolist() == [2, -1] and back.prev_actions[0, 0] == -1

@@ -318,12 +318,16 @@ def select_history(transitions: Transitions, cfg: DynamicsConfig, seed: int, *, 
     train_log = None if log is None else (lambda m, st, v: log(m, st, v) if m == "dynamics/loss" else None)
     models = {0: train_dynamics(transitions, H0, seed, names=names, n_actions=n_actions, sample_p=sample_p,
                                 log=train_log, step0=step0)}  # its loss curve is the cycle's (as without history)
+    import torch
+
+    rng_state = torch.random.get_rng_state()  # the candidates leave torch's global RNG as the H = 0 fit alone would
     for h in range(1, Hmax + 1):
         tr, p = with_known_history(transitions, h, sample_p)
         if len(tr) < 20:
             break
         models[h] = train_dynamics(tr, replace(cfg, history=h), seed, names=names, n_actions=n_actions, sample_p=p,
                                    step0=step0)
+    torch.random.set_rng_state(rng_state)
     errs = {h: m.val_std_rmse for h, m in models.items()}
     chosen_h = choose_history(errs, cfg.history_tol) if all(np.isfinite(list(errs.values()))) else 0
     choice = HistoryChoice(chosen_h, errs, {h: m.val_rmse for h, m in models.items()}, models)

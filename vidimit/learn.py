@@ -6,13 +6,15 @@
          explore `steps_per_cycle` env steps with DQN on the estimated reward         (vidimit.explorer, .reward)
              -> (phi, a, phi', r) into the prioritised replay buffer                  (vidimit.replay)
          fit the dynamics f(phi, a) -> phi' on the buffer (warm start)                (vidimit.dynamics)
+             (the first fit chooses how many previous actions f also sees: 0 unless the controls lag)
          infer the experts' actions a*_t = argmin_a |phi_{t+1} - f(phi_t, a)|         (vidimit.inference)
+             (with an action history: the sequence that minimises the summed errors, by Viterbi)
          train the CNN policy on (expert frames, a*) when it is time                   (vidimit.policy)
        until the env-step budget is spent, or the inferred actions stop changing
        (fewer than `converge_tol` of them changed for `converge_patience` cycles in a row).
 
 `learn` is that loop, top to bottom, and each of its steps is a function below it with the step's name:
-open_env, read_experts, fit_predictor, make_explorer, then per cycle explore, fit_dynamics, (infer_actions),
+open_env, read_experts, fit_predictor, make_explorer, then per cycle explore, fit_dynamics, infer_expert_actions,
 log_inference, save_cycle, clone_policy, and at the end log_inferred_actions and summarise. The run folder's
 resume state and checkpoint commit are vidimit.runs'; reading the expert videos is vidimit.expert_data's.
 
@@ -48,6 +50,7 @@ from vidimit.dynamics import DynamicsConfig
 from vidimit.errors import InputError
 from vidimit.expert_data import ExpertVideo, load_experts
 from vidimit.explorer import ExplorerConfig
+from vidimit.inference import InferenceConfig
 from vidimit.phi import PhiConfig
 from vidimit.policy import PolicyConfig
 from vidimit.predictor import PredictorConfig
@@ -104,6 +107,7 @@ class LearnConfig:
     explorer: ExplorerConfig = field(default_factory=ExplorerConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     phi: PhiConfig = field(default_factory=PhiConfig)
 
@@ -155,7 +159,7 @@ def config_from_dict(d: dict[str, Any]) -> LearnConfig:
     d.pop("format", None)
     d.pop("videos", None)
     sub = {"predictor": PredictorConfig, "reward": RewardConfig, "explorer": ExplorerConfig, "replay": ReplayConfig,
-           "dynamics": DynamicsConfig, "policy": PolicyConfig, "phi": PhiConfig}
+           "dynamics": DynamicsConfig, "inference": InferenceConfig, "policy": PolicyConfig, "phi": PhiConfig}
     for k, cls in sub.items():
         if k in d:
             d[k] = _sub(cls, d[k])
@@ -200,7 +204,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     import torch
 
     from vidimit.dynamics import load_dynamics
-    from vidimit.inference import changed_fraction, infer_actions
+    from vidimit.inference import changed_fraction
     from vidimit.viewer import NullViewer
 
     t_start = time.perf_counter()
@@ -237,6 +241,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     stable = int(state.get("stable", 0)) if resume else 0  # cycles in a row with (almost) no action changed
     done = bool(state.get("done", False)) if resume else False
     policy_trained_at = int(state.get("policy_cycle", -1)) if resume else -1
+    merged = [tuple(g) for g in state.get("merged_actions", [])] if resume else []
     inferred = None
 
     # 4. The cycles: explore, fit f, infer the expert's actions, (clone the policy), checkpoint.
@@ -246,7 +251,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         explore(explorer, buffer, cfg, cycle, viewer, log, progress)
         t_dyn = time.perf_counter()
         dynamics = fit_dynamics(buffer, dynamics, cfg, cycle, names, n_actions, log)
-        inferred = [infer_actions(e.phi, dynamics) for e in experts]
+        inferred, merged = infer_expert_actions(experts, dynamics, cfg, merged)
         actions = [inf.actions for inf in inferred]
         changed = changed_fraction(prev_actions, actions)
         stable = stable + 1 if changed < cfg.converge_tol else 0
@@ -265,6 +270,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         # --resume, and RUN/state.json (written after it) is a copy for people and tools.
         cycle_state = {"stage": "cycle", "cycle": cycle, "env_steps": explorer.steps, "stable": stable,
                        "done": done, "policy_cycle": policy_trained_at, "converged": bool(converged),
+                       "merged_actions": [list(g) for g in merged],
                        "wall_seconds": wall_before + time.perf_counter() - t_start}
         commit_checkpoint(run, {"replay.npz": buffer.save, "explorer.zip": explorer.save}, cycle_state)
         log("cycle/seconds", cycle, time.perf_counter() - t_cycle)
@@ -285,6 +291,8 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     summary = summarise(cfg, experts, names, predictor, inferred_arrays, n_actions, st,
                         env_steps=explorer.steps, cycle=cycle, replay_size=len(buffer),
                         wall_seconds=wall_before + time.perf_counter() - t_start, resumed=resume)
+    summary["dynamics_history"] = int(getattr(dynamics, "history", 0))
+    summary["merged_actions"] = [list(g) for g in merged]
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
         summary["truth_agreement"] = float(np.mean(agree))
@@ -397,7 +405,8 @@ def make_explorer(env: Any, cfg: LearnConfig, run: Path, predictor: Any, names: 
     wrapped = EstimatedRewardEnv(env, make_detector(cfg.detector, cfg.env_id), OnlinePhi(cfg.phi), predictor,
                                  cfg.reward, buffer, names, env_id=cfg.env_id, viewer=viewer, log=log,
                                  frame_log_every=cfg.explorer.frame_log_every,
-                                 lost_patience=cfg.explorer.lost_patience)
+                                 lost_patience=cfg.explorer.lost_patience,
+                                 action_history=cfg.dynamics.max_history)
     explorer = Explorer(wrapped, cfg.explorer, cfg.seed, cfg.device,
                         model_path=(ckpt / "explorer.zip") if cycle > 0 else None)
     return buffer, explorer
@@ -416,12 +425,35 @@ def explore(explorer: Any, buffer: Any, cfg: LearnConfig, cycle: int, viewer: An
 
 def fit_dynamics(buffer: Any, dynamics: Any, cfg: LearnConfig, cycle: int, names: tuple[str, ...], n_actions: int,
                  log: LogFn) -> Any:
-    """f(phi, a) -> phi' on the whole buffer, sampled by priority; warm-started from last cycle's f."""
-    from vidimit.dynamics import train_dynamics
+    """f(phi, a) -> phi' on the whole buffer, sampled by priority; warm-started from last cycle's f.
 
-    return train_dynamics(buffer.as_transitions(), cfg.dynamics, cfg.seed + cycle, model=dynamics, names=names,
-                          n_actions=n_actions, sample_p=buffer.probabilities(), log=log,
-                          step0=(cycle - 1) * cfg.dynamics.steps)
+    The first fit also decides how many previous actions f sees (`select_history`: the explorer's own held-out
+    transitions; one line on stderr says what was chosen and why); later fits keep that and only warm-start.
+    """
+    from vidimit.dynamics import select_history, train_dynamics, with_known_history
+
+    tr, p = buffer.as_transitions(), buffer.probabilities()
+    step0 = (cycle - 1) * cfg.dynamics.steps
+    if dynamics is None:
+        dynamics, choice = select_history(tr, cfg.dynamics, cfg.seed + cycle, names=names, n_actions=n_actions,
+                                          sample_p=p, log=log, step0=step0)
+        sys.stderr.write(f"vidimit learn: {choice.line()}\n")
+        return dynamics
+    tr, p = with_known_history(tr, dynamics.history, p)
+    return train_dynamics(tr, cfg.dynamics, cfg.seed + cycle, model=dynamics, names=names, n_actions=n_actions,
+                          sample_p=p, log=log, step0=step0)
+
+
+def infer_expert_actions(experts: Sequence[ExpertVideo], dynamics: Any, cfg: LearnConfig,
+                         merged_before: Sequence[tuple[int, ...]]) -> tuple[list[Any], list[tuple[int, ...]]]:
+    """Every expert video's actions through f (a sequence when f sees previous actions), after merging the actions
+    f cannot tell apart anywhere in them; a merge is reported in one line when it first appears or changes."""
+    from vidimit.inference import infer_all, merged_line
+
+    inferred, merged = infer_all([e.phi for e in experts], dynamics, cfg.inference)
+    if merged != list(merged_before):
+        sys.stderr.write(f"vidimit learn: {merged_line(merged) or 'inference: no actions merged any more'}\n")
+    return inferred, merged
 
 
 def log_inference(inferred: Sequence[Any], changed: float, cycle: int, replay_size: int, log: LogFn) -> None:
@@ -561,6 +593,12 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     ]
     if "dynamics_val_rmse" in s:
         rows.append(("dynamics val rmse", f"{s['dynamics_val_rmse']:.3f}"))
+    if "dynamics_history" in s:
+        rows.append(("previous actions in f", str(s["dynamics_history"])
+                     + (" (actions decoded as a sequence)" if s["dynamics_history"] else "")))
+    if s.get("merged_actions"):
+        rows.append(("merged actions", "; ".join("{" + ", ".join(map(str, g)) + "} as " + str(g[0])
+                                                   for g in s["merged_actions"])))
     if "policy_train_balanced_accuracy" in s:
         rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
     rows.append(("wall time", f"{s['wall_seconds']:.0f} s"))

@@ -46,9 +46,13 @@ class ReplayBuffer:
     def add(self, phi: np.ndarray, action: int | np.ndarray, next_phi: np.ndarray, reward: float,
             prev_actions: np.ndarray | None = None) -> None:
         """prev_actions: [K] int, the discrete actions taken before this one (a_{t-1} first, -1 = before the
-        episode's start); give them on every add or on none."""
-        if (prev_actions is None) != (not self._prev) and len(self._rew):
-            raise ValueError("ReplayBuffer.add: give prev_actions on every transition or on none")
+        episode's start). Transitions added without them (e.g. a buffer saved before they were recorded) count as
+        unknown (-1) once others have them."""
+        if prev_actions is not None and len(self._prev) < len(self._rew):  # older ones without: unknown (-1)
+            width = np.asarray(prev_actions).size
+            self._prev[:0] = [np.full(width, -1, np.int64) for _ in range(len(self._rew) - len(self._prev))]
+        elif prev_actions is None and self._prev:
+            prev_actions = np.full(self._prev[0].size, -1, np.int64)
         self._phi.append(np.asarray(phi, np.float32).copy())
         self._act.append(np.asarray(action).copy())
         self._next.append(np.asarray(next_phi, np.float32).copy())
