@@ -14,13 +14,15 @@ No spec means the env's own detector, for an env that declares its sprites.
 
 from __future__ import annotations
 
+import itertools
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 
 from vidimit.detectors.base import NOT_FOUND, Detection, Detector, pygame_rotated_size
+from vidimit.detectors.motion import track_warnings
 from vidimit.errors import InputError
 from vidimit.types import Track
 
@@ -34,8 +36,10 @@ __all__ = [
     "make_detector",
     "pygame_rotated_size",
     "save_track",
+    "track_warnings",
 ]
 
+PRIME_FRAMES = 48  # frames a video shows a detector's model of what moves before detection starts (detect_video)
 SPEC_HELP = "NAME[:VARIANT] (an env's own, e.g. flapper, flapper:night, catcher) | env:ID | template:PATH[,PATH...]"
 
 
@@ -87,8 +91,14 @@ def detect_video(path_or_reader: str | os.PathLike[str] | object, detector: Dete
 
         bar = tqdm(total=n_hint or None, desc=f"detect {Path(reader.path).name}", unit="frame", leave=False,
                    mininterval=0.5, disable=None)  # None: no bar when stderr is not a terminal
+    prime = getattr(detector, "prime", None)
+    frames: Iterator[np.ndarray] = iter(reader)
+    if prime is not None:  # a detector with a motion prior sees the first frames before it detects in them
+        head = list(itertools.islice(frames, PRIME_FRAMES))
+        prime(head)
+        frames = itertools.chain(head, frames)
     try:
-        for frame in reader:
+        for frame in frames:
             d = detector.detect(frame)
             if on_frame is not None:
                 on_frame(frame)

@@ -35,6 +35,7 @@ import numpy as np
 
 from vidimit.detectors._kernels import fast_eval
 from vidimit.detectors.base import NOT_FOUND, Detection, pygame_rotated_size
+from vidimit.detectors.motion import StaticModel
 from vidimit.errors import InputError
 
 
@@ -60,6 +61,10 @@ class TemplateConfig:
     fast_radius_px: int = 2  # its window half-size
     fast_nrms: float = 0.12  # its strict acceptance: the exact pose scores ~0.05-0.08 after mp4v, 1 degree off ~0.08,
     #                          2 degrees off ~0.14; anything worse goes to the full search
+    verify_every: int = 16  # while the track has not moved for this many frames and sits on never-changed scenery,
+    #                         look for a candidate that is not static (see vidimit.detectors.motion) this often
+    moved_px: float = 2.0  # a track that has moved this far from where it was found is verified: its first pose may be
+    #                        remembered as the next video's start pose
 
 
 class _Tpl(NamedTuple):
@@ -167,7 +172,24 @@ class TemplateDetector:
         # where the agent was in the first frame of the last video / episode: games start the agent at one pose,
         # so the next first frame tries the strict fast match there before a whole-frame search (kept by reset)
         self._start_pose: tuple[float, float, int] | None = None
+        # which parts of the scene never changed (kept by reset: the scenery is the game's, see motion.py)
+        self.static = StaticModel(cell=self._static_cell())
+        self._pad = self._half_ext  # the full frame's luma is padded by this, so a sprite may reach past the edge
         self.reset()
+
+    def _static_cell(self) -> int:
+        """The static model's grid: a quarter of the sprite's smaller side (its opaque part), 1..4 px, so even a
+        4-px-tall sprite covers a row of cells and a large one costs a sixteenth of the frame."""
+        sides = []
+        for s in self.sprites:
+            ys, xs = np.nonzero(s[..., 3] >= 128)
+            sides.append(min(ys.max() - ys.min() + 1, xs.max() - xs.min() + 1))
+        return int(np.clip(min(sides) // 6, 1, 4))
+
+    def prime(self, frames_rgb: list[np.ndarray]) -> None:
+        """Show the model of what changes the first frames of a video before detecting in them (detect_video
+        does), so the very first detection can already tell a moving agent from static scenery."""
+        self.static.prime(frames_rgb)
 
     # -- state --------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -183,6 +205,9 @@ class TemplateDetector:
         self._global_wait = 0  # frames to wait before the next whole-frame search
         self._global_backoff = 1
         self._fresh = True  # no detection since reset
+        self._first: tuple[float, float, int] | None = None  # the first detection's pose, until the track moves
+        self._still_at: tuple[float, float] | None = None  # where the track was when it last moved
+        self._still = 0  # frames it has stayed within moved_px of there
 
     # -- templates ------------------------------------------------------------------------------------
     def _tpl(self, s: int, ai: int) -> _Tpl:
@@ -349,9 +374,29 @@ class TemplateDetector:
         return sorted({(s - 1) % n, s, (s + 1) % n})
 
     def _gray_full(self, frame: np.ndarray) -> np.ndarray:
+        """The frame's luma padded by `_pad` on every side (edge pixels repeated): frame pixel (x, y) is at
+        [y + pad, x + pad], so a template with a transparent margin can be placed where the sprite touches the
+        frame's edge. Matching calls take the origin (-pad, -pad) for it."""
         if self._gray is None:
-            self._gray = _luma(frame)
+            import cv2
+
+            P = self._pad
+            self._gray = cv2.copyMakeBorder(_luma(frame), P, P, P, P, cv2.BORDER_REPLICATE)
         return self._gray
+
+    def _luma_window(self, frame: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray | None:
+        """Luma of frame[y0:y1, x0:x1], a window that may reach up to `_pad` past the frame (padded as
+        `_gray_full` is)."""
+        import cv2
+
+        H, W = frame.shape[:2]
+        cx0, cy0, cx1, cy1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+        if cx1 - cx0 < 3 or cy1 - cy0 < 3:
+            return None
+        g = _luma(frame[cy0:cy1, cx0:cx1])
+        if (cx0, cy0, cx1, cy1) == (x0, y0, x1, y1):
+            return g
+        return cv2.copyMakeBorder(g, cy0 - y0, y1 - cy1, cx0 - x0, x1 - cx1, cv2.BORDER_REPLICATE)
 
     # -- the fast path: one small unmasked match of an interior patch at the predicted pose ------------
     def _sparse(self, s: int, ai: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -498,11 +543,12 @@ class TemplateDetector:
         px, py = lx + vx, ly + vy
         radius = c.local_radius_px + 2 * self._lost
         e = self._half_ext + radius + 1
-        x0, y0 = max(0, int(px) - e), max(0, int(py) - e)
-        x1, y1 = min(W, int(px) + e + 1), min(H, int(py) + e + 1)
+        P = self._pad
+        x0, y0 = max(-P, int(px) - e), max(-P, int(py) - e)
+        x1, y1 = min(W + P, int(px) + e + 1), min(H + P, int(py) + e + 1)
         best: _Hit | None = None
-        if x1 - x0 > 4 and y1 - y0 > 4:
-            gray = _luma(frame[y0:y1, x0:x1])
+        gray = self._luma_window(frame, x0, y0, x1, y1) if x1 - x0 > 4 and y1 - y0 > 4 else None
+        if gray is not None:
             ai_pred = int(np.clip(self._ai + self._dai, 0, len(self.angles_deg) - 1))
             for s in self._sprites_near(self._sprite):
                 h = self._match(gray, x0, y0, s, ai_pred, px, py, radius)
@@ -522,31 +568,45 @@ class TemplateDetector:
         cx, cy = self._centre(hit)
         best = hit
         n_ai = len(self.angles_deg)
+        o = -self._pad
         for s in self._sprites_near(hit.sprite):
             for ai in range(max(0, hit.ai - self._coarse), min(n_ai, hit.ai + self._coarse + 1), 3):
-                h = self._match(gray, 0, 0, s, ai, cx, cy, 3)
+                h = self._match(gray, o, o, s, ai, cx, cy, 3)
                 if h is not None and h.rms < best.rms:
                     best = h
-        best, angle = self._climb(gray, 0, 0, best)
+        best, angle = self._climb(gray, o, o, best)
         return (best, angle) if self._ok(best) else None
 
     def _coarse_search(self, frame: np.ndarray, window: tuple[int, int, int, int] | None,
-                       n_cands: int) -> tuple[_Hit, float] | None:
+                       n_cands: int, moving_only: bool = False) -> tuple[_Hit, float] | None:
         """Half-resolution search of every sprite at coarse angles in `window` (x0, y0, x1, y1) or the whole
-        frame; the best `n_cands` distinct places are refined at full resolution."""
+        frame; the best `n_cands` distinct places are refined at full resolution.
+
+        The whole-frame search is where scenery can win: there, places on never-changed scenery (the static
+        model, see motion.py) are refined only when no other place gives a detection; `moving_only` never
+        refines them."""
         import cv2
 
         gray = self._gray_full(frame)
-        H, W = gray.shape
-        x0, y0, x1, y1 = window if window is not None else (0, 0, W, H)
-        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+        P = self._pad
+        H, W = gray.shape[0] - 2 * P, gray.shape[1] - 2 * P
+        x0, y0, x1, y1 = window if window is not None else (-P, -P, W + P, H + P)
+        x0, y0, x1, y1 = max(-P, x0), max(-P, y0), min(W + P, x1), min(H + P, y1)
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
-        region = gray[y0:y1, x0:x1]
+        region = gray[y0 + P:y1 + P, x0 + P:x1 + P]
         half = cv2.resize(region, ((x1 - x0) // 2, (y1 - y0) // 2), interpolation=cv2.INTER_AREA)
         half_f = half.astype(np.float32)
         half2 = half_f * half_f
         cands: list[tuple[float, int, int, float, float]] = []  # (mse, sprite, ai, cx, cy) full-res centre
+        still: list[tuple[float, int, int, float, float]] = []  # the same, for places on never-changed scenery
+        changed_half = None  # the fraction of each half-res pixel that changed lately, for the whole-frame search
+        if window is None and self.static.ready:
+            cm = self.static.changed_mask((H, W))
+            cm = cv2.copyMakeBorder(cm.astype(np.uint8), P, P, P, P, cv2.BORDER_CONSTANT, value=0)[
+                y0 + P:y1 + P, x0 + P:x1 + P]
+            changed_half = cv2.resize(cm.astype(np.float32), (half.shape[1], half.shape[0]),
+                                      interpolation=cv2.INTER_AREA)
         # the whole frame: the first sprite at a coarser angle stride (the refinement tries every sprite);
         # a window: every sprite at the coarse stride
         sprites = range(len(self.sprites)) if window is not None else range(1)
@@ -563,34 +623,73 @@ class TemplateDetector:
                 ssd += float((tm * t.gray).sum())
                 # a few best placements per template, not only the best one: the right one may be 2nd
                 flat = ssd.ravel()
-                k = min(3, flat.size)
-                for idx in np.argpartition(flat, k - 1)[:k]:
-                    j, i = divmod(int(idx), ssd.shape[1])
-                    cands.append((float(flat[idx]) / t.n, s, ai,
-                                  x0 + 2 * (i + t.w / 2) - 0.5, y0 + 2 * (j + t.h / 2) - 0.5))
-        cands.sort(key=lambda z: z[0])
+                static = None
+                if changed_half is not None:  # placements with no changed pixel under the sprite's mask are scenery
+                    chg = cv2.matchTemplate(changed_half, t.mask, cv2.TM_CCORR)
+                    static = (chg < (1.0 - self.static.static_share) * t.n).ravel()
+                    if not moving_only:
+                        self._top(np.where(static, flat, np.inf), t, s, ai, x0, y0, ssd.shape[1], still)
+                    flat = np.where(static, np.inf, flat)
+                self._top(flat, t, s, ai, x0, y0, ssd.shape[1], cands)
+        best = self._refine_candidates(frame, gray, self._distinct(cands, n_cands), moving=changed_half is not None)
+        if best is None and still:  # nothing that moves fits: an agent that has not moved yet is static too
+            best = self._refine_candidates(frame, gray, self._distinct(still, n_cands))
+        return best
+
+    def _on_static(self, s: int, ai: int, cx: float, cy: float) -> bool:
+        """Whether the sprite's pixels of template (s, ai) centred at (cx, cy) lie on scenery that has not changed
+        lately (its transparent corners may show a moving background)."""
+        t = self._tpl(s, ai)
+        return self.static.is_static_under(t.mask, round(cx - (t.w - 1) / 2), round(cy - (t.h - 1) / 2))
+
+    @staticmethod
+    def _top(flat: np.ndarray, t: _Tpl, s: int, ai: int, x0: int, y0: int, width: int,
+             out: list[tuple[float, int, int, float, float]], k: int = 3) -> None:
+        """The k best finite placements of a half-resolution SSD map, as (mse, sprite, ai, full-res centre)."""
+        k = min(k, flat.size)
+        for idx in np.argpartition(flat, k - 1)[:k]:
+            if np.isfinite(flat[idx]):
+                j, i = divmod(int(idx), width)
+                out.append((float(flat[idx]) / t.n, s, ai, x0 + 2 * (i + t.w / 2) - 0.5, y0 + 2 * (j + t.h / 2) - 0.5))
+
+    @staticmethod
+    def _distinct(cands: list[tuple[float, int, int, float, float]],
+                  n: int) -> list[tuple[float, int, int, float, float]]:
+        """The n best candidates at least 8 px apart."""
         picked: list[tuple[float, int, int, float, float]] = []
-        for cand in cands:
+        for cand in sorted(cands, key=lambda z: z[0]):
             if all(math.hypot(cand[3] - p[3], cand[4] - p[4]) > 8 for p in picked):
                 picked.append(cand)
-            if len(picked) >= n_cands:
+            if len(picked) >= n:
                 break
+        return picked
+
+    def _refine_candidates(self, frame: np.ndarray, gray: np.ndarray,
+                           picked: list[tuple[float, int, int, float, float]],
+                           moving: bool = False) -> tuple[_Hit, float] | None:
+        """The best full-resolution detection among coarse candidates (sparse fast match first, then masked).
+        moving: refinements that slid onto static scenery do not count."""
         best: tuple[_Hit, float] | None = None
         n_ai = len(self.angles_deg)
+
+        def fits(r: tuple[_Hit, float] | None) -> bool:
+            return r is not None and (best is None or r[0].nrms < best[0].nrms) and \
+                not (moving and self._on_static(r[0].sprite, r[0].ai, *self._centre(r[0])))
+
         if self.cfg.fast:  # the compiled sparse match covers 3 angles x every sprite per call: scan the stride
             for _, _s, ai, cx, cy in picked:
                 for a0 in range(max(1, ai - self._coarse + 1), min(n_ai - 1, ai + self._coarse), 3):
                     f = self._fast_try(frame, cx, cy, a0, all_at_once=True)
-                    if f is not None and (best is None or f[0].nrms < best[0].nrms):
+                    if fits(f):
                         best = f
             if best is not None:
                 return best  # confident (its strict threshold): the other candidates are elsewhere
         for _, s, ai, cx, cy in picked:  # not confident (another renderer, the frame's edge): masked matching
-            h0 = self._match(gray, 0, 0, s, ai, cx, cy, 3)
+            h0 = self._match(gray, -self._pad, -self._pad, s, ai, cx, cy, 3)
             if h0 is None:
                 continue
             r = self._refine(gray, h0)
-            if r is not None and (best is None or r[0].nrms < best[0].nrms):
+            if fits(r):
                 best = r
         return best
 
@@ -601,8 +700,9 @@ class TemplateDetector:
         gray = self._gray_full(frame)
         cx, cy = self._centre(hit)
         other = "pygame" if self._render == "smooth" else "smooth"
-        mine = self._match(gray, 0, 0, hit.sprite, hit.ai, cx, cy, 2)
-        theirs = self._match(gray, 0, 0, hit.sprite, hit.ai, cx, cy, 2,
+        o = -self._pad
+        mine = self._match(gray, o, o, hit.sprite, hit.ai, cx, cy, 2)
+        theirs = self._match(gray, o, o, hit.sprite, hit.ai, cx, cy, 2,
                              tpl=self._build(hit.sprite, float(self.angles_deg[hit.ai]), other))
         if mine is None or theirs is None:
             return
@@ -617,6 +717,8 @@ class TemplateDetector:
         if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
             raise ValueError(f"expected an RGB uint8 frame [H, W, 3], got {frame_rgb.shape} {frame_rgb.dtype}")
         self._gray = None
+        self.static.observe(frame_rgb, force=self._fresh)  # a new video / episode's first frame always: the agent
+        #                                                    appearing at its start pose is a change
         res = None
         if self._last is not None and self.cfg.fast and self._lost == 0:
             res = self._fast(frame_rgb)
@@ -640,16 +742,36 @@ class TemplateDetector:
                     self._lost = 0
             return NOT_FOUND
         hit, angle = res
+        if self._still and self._still % self.cfg.verify_every == 0 and self._on_static(hit.sprite, hit.ai,
+                                                                                        *self._centre(hit)):
+            # the track has not moved and sits on never-changed scenery: a look-alike may have won. Anything that
+            # fits and moves takes over (and the track starts afresh there).
+            other = self._coarse_search(frame_rgb, None, self.cfg.global_candidates, moving_only=True)
+            if other is not None:
+                hit, angle = other
+                self._last = self._prev = None
+                self._still_at, self._still, self._first = None, 0, None
         if len(self._render_votes) < self.cfg.render_votes:
             self._vote_render(frame_rgb, hit)
         t = self._tpl(hit.sprite, hit.ai)
         cx, cy = hit.tlx + hit.dx + (t.w - 1) / 2, hit.tly + hit.dy + (t.h - 1) / 2
         if self._fresh:
-            self._start_pose, self._fresh = (cx, cy, hit.ai), False
+            self._first, self._fresh = (cx, cy, hit.ai), False
+        self._verify(cx, cy)
         self._learn_motion(hit, cx, cy)
         score = max(0.0, 1.0 - hit.nrms / (2 * self.cfg.max_nrms))
         return Detection(x=cx, y=cy, found=True, angle_deg=angle, sprite=hit.sprite, score=score,
                          x_tl=cx - (t.bw - 1) / 2, y_tl=cy - (t.bh - 1) / 2)  # the corner of pygame's rotated box
+
+    def _verify(self, cx: float, cy: float) -> None:
+        """Count the frames the track has stayed put; once it has moved, its first pose is a verified start pose
+        (remembered for the next video: scenery never moves, so a start pose on it is never carried on)."""
+        if self._still_at is None or math.hypot(cx - self._still_at[0], cy - self._still_at[1]) > self.cfg.moved_px:
+            if self._still_at is not None and self._first is not None:
+                self._start_pose, self._first = self._first, None
+            self._still_at, self._still = (cx, cy), 0
+        else:
+            self._still += 1
 
     def _learn_motion(self, hit: _Hit, cx: float, cy: float) -> None:
         """Update the prior from a detection: velocity, acceleration, turning rate, jump poses, animation order."""

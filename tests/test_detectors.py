@@ -357,3 +357,118 @@ def test_cli_resize_finds_the_bird_in_a_video_of_another_resolution(tmp_path, vi
     r = vidimit(small, "--resize", "big", "--out", tmp_path / "bad.npz")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "WxH" in r.stderr
     assert not (tmp_path / "bad.npz").exists()
+
+
+# --- scenery that looks like the agent; tracks that cannot be the agent ---------------------------------------
+def paste(frame: np.ndarray, rgba: np.ndarray, x: int, y: int) -> None:
+    """Alpha-blend a sprite into a frame at top-left (x, y), in place."""
+    h, w = rgba.shape[:2]
+    a = rgba[..., 3:4].astype(np.float32) / 255
+    roi = frame[y:y + h, x:x + w].astype(np.float32)
+    frame[y:y + h, x:x + w] = (roi * (1 - a) + rgba[..., :3] * a + 0.5).astype(np.uint8)
+
+
+def episode_frames(game: str, seed: int, steps: int):
+    """(frames, truth positions [T, 2], the sprites a user would give) of an expert episode of `game`: Flapper (truth:
+    the bird's centre) or the classic-Flappy test env (truth: the rotated sprite's top-left corner, as it blits)."""
+    import vidimit.envs  # noqa: F401
+    from vidimit.envs import make_env
+    from vidimit.record import run_episode
+
+    if game == "flapper":
+        from vidimit.envs.experts import get_expert
+        from vidimit.envs.flapper import bird_sprites
+
+        env = make_env("vidimit/Flapper-v0")
+        expert, sprites, key = get_expert("vidimit/Flapper-v0", env), bird_sprites(), ("bird_x", "bird_y")
+    else:
+        import classic_flappy
+
+        env = classic_flappy.ClassicFlappyEnv()
+        expert, sprites, key = env.expert(), [classic_flappy.sprite(w) for w in range(3)], None
+    frames: list[np.ndarray] = []
+    truth = run_episode(env, expert, seed, steps, on_frame=lambda f: frames.append(f.copy()))
+    env.close()
+    pos = [(i[key[0]], i[key[1]]) if key else i["pos_px"] for i in truth.infos]
+    return frames, np.array(pos, np.float32), sprites
+
+
+@pytest.mark.parametrize("game", ["flapper", "classic"])
+def test_a_static_look_alike_of_the_sprite_never_wins(tmp_path, game):
+    """The sprite itself, upright, drawn at a fixed place into every frame of a real episode (cut so that it starts
+    with the agent turned, where the upright copy matches better than the agent). Before the motion prior the
+    detector locked onto the copy for the whole video (0% within 2 px on both games). Now: the video, and the same
+    frames fed one by one as the explorer does (no look ahead), follow the agent; a second pass (reset) too."""
+    frames, pos, sprites = episode_frames(game, seed=0, steps=300)
+    frames, pos = frames[5:], pos[5:]
+    H, W = frames[0].shape[:2]
+    x, y = (180, 300) if game == "flapper" else (182, 110)  # in the sky, right of the agent
+    for f in frames:
+        paste(f, sprites[0], x, y)
+    with VideoWriter(tmp_path / "v.mp4", 30, (W, H)) as w:
+        for f in frames:
+            w.write(f)
+    det = TemplateDetector(sprites)
+
+    def within2(track_pos):
+        return np.linalg.norm(track_pos - pos, axis=1) <= 2.0
+
+    for _ in range(2):  # the second video starts with the model of the first (what it remembers is verified)
+        tr = detect_video(tmp_path / "v.mp4", det, progress=False)
+        assert within2(tr.pos_px if game == "flapper" else tr.pos_tl_px).mean() >= 0.99
+    from vidimit.video import open_video
+
+    decoded = list(open_video(tmp_path / "v.mp4"))
+    for episode in range(2):  # frame by frame, as in the env: the copy may win until the model knows it is static
+        det = TemplateDetector(sprites) if episode == 0 else det
+        det.reset()
+        got = []
+        for f in decoded:
+            d = det.detect(f)
+            got.append((d.x, d.y) if game == "flapper" else (d.x_tl, d.y_tl))
+        ok = within2(np.array(got, np.float32))
+        assert ok[64:].all() and (episode == 0 or ok.all()), np.flatnonzero(~ok)  # 48 frames make a window
+
+
+def test_tracks_that_never_move_or_jump_get_one_warning_line(tmp_path):
+    """On both games: a video of one frozen frame (the agent never moves) and two episodes joined into one video (the
+    agent jumps from where one ended to where the next starts). `vidimit detect` writes the tracks and says so in
+    one line each, naming the video; an ordinary episode gets no warning."""
+    runs = {}
+    for game in ("flapper", "classic"):
+        a, pa, sprites = episode_frames(game, seed=0, steps=120)
+        b, pb, _ = episode_frames(game, seed=3, steps=200)
+        k = int(np.argmax(np.linalg.norm(pb[:-60] - pa[59], axis=1)))  # where b's agent is farthest from a's
+        assert np.linalg.norm(pb[k] - pa[59]) > 60
+        d = tmp_path / game
+        d.mkdir()
+        H, W = a[0].shape[:2]
+        for name, frames in (("frozen", [a[10]] * 60), ("joined", a[:60] + b[k:k + 60]), ("normal", a)):
+            with VideoWriter(d / f"{name}.mp4", 30, (W, H)) as w:
+                for f in frames:
+                    w.write(f)
+        pngs = [str(save_png(d / f"s{i}.png", s)) for i, s in enumerate(sprites)]
+        r = vidimit(d, "--detector", "template:" + ",".join(pngs), "--out", tmp_path / f"{game}_tracks", "--quiet")
+        assert r.returncode == 0, r.stderr
+        runs[game] = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    for game, lines in runs.items():
+        assert len(lines) == 2, (game, lines)
+        frozen = [ln for ln in lines if "frozen.mp4" in ln]
+        joined = [ln for ln in lines if "joined.mp4" in ln]
+        assert len(frozen) == 1 and "never moves" in frozen[0] and "--preview" in frozen[0], lines
+        assert len(joined) == 1 and "jumps" in joined[0] and "at frame 60" in joined[0], lines
+
+
+def test_learn_with_a_detector_that_finds_nothing_is_one_error_line(tmp_path):
+    """`vidimit learn` on a video without the agent: one line naming the video and what to do, exit 2, no run."""
+    d = tmp_path / "blank"
+    d.mkdir()
+    with VideoWriter(d / "sky.mp4", 30, (288, 512)) as w:
+        for _ in range(20):
+            w.write(np.full((512, 288, 3), (78, 192, 202), np.uint8))
+    r = subprocess.run([sys.executable, "-m", "vidimit.cli", "learn", str(d), "--out", str(tmp_path / "run"),
+                        "--preset", "tiny", "--rerun", "off", "--quiet"], capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "sky.mp4" in lines[0] and "0.0%" in lines[0] and "--detector" in lines[0] and lines[0].count("sky.mp4") == 1
+    assert not (tmp_path / "run").exists()

@@ -6,6 +6,8 @@ Nothing here reads a truth/ file: phi comes from the detector on the frames only
 
 from __future__ import annotations
 
+import sys
+
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,7 +70,7 @@ def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir:
     """
     from tqdm import tqdm
 
-    from vidimit.detectors import detect_video, load_track, save_track
+    from vidimit.detectors import detect_video, load_track, save_track, track_warnings
     from vidimit.phi import phi_from_track, resolve_phi_config
     from vidimit.video import open_video, probe_dataset
 
@@ -94,6 +96,8 @@ def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir:
             raise InputError(f"{path}: decoded {len(f80)} frames but the track has {len(track)}")
         if len(f80) < 3:
             raise InputError(f"{path}: only {len(f80)} frames; an expert video needs at least 3")
+        for w in track_warnings(track, str(path)):  # it never moves, or jumps: say so, once per video
+            sys.stderr.write(f"vidimit learn: {w}\n")
         tracks.append(track)
         frames.append(np.stack(f80))
     phi_cfg = resolve_phi_config(tracks, phi_cfg)
@@ -102,6 +106,6 @@ def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir:
         try:
             phi = phi_from_track(track, phi_cfg)
         except InputError as e:
-            raise InputError(f"{path}: {e}") from None
+            raise InputError(str(e) if str(path) in str(e) else f"{path}: {e}") from None
         out.append(ExpertVideo(path=Path(path), stem=stem, track=track, phi=phi, frames80=f80))
     return out, phi_cfg

@@ -37,6 +37,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import shutil
+    import sys
     import tempfile
     import time
     from pathlib import Path
@@ -108,6 +109,11 @@ def run(args: argparse.Namespace) -> int:
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 
+    from vidimit.detectors import track_warnings
+
+    for path, _, track, _ in results:  # a track that cannot be the agent: one line each, the tracks are still written
+        for w in track_warnings(track, str(path)):
+            sys.stderr.write(f"vidimit detect: {w}\n")
     width = max(len(p.name) for p, *_ in results)
     print(f"{'video':<{width}}  frames  found    fps  (decode + detect, {detector.name})")
     total_f = total_s = total_found = 0
