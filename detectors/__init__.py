@@ -4,9 +4,12 @@ Specs:
     NAME[:VARIANT]               an env's own detector, by its short name (flapper, flapper:night, catcher): the
                                  template detector on the sprites the env declares (detectors/env.py)
     env:ID                       the same for any env id that declares its sprites (module:ID too)
-    template:PATH[,PATH...]      sprite image(s), alpha = mask, one per animation frame (or a folder of PNGs)
+    template:PATH[,PATH...]      sprite image(s), alpha = mask, one per animation frame (or a folder of PNGs);
+                                 one-colour sprites go to the shape detector (detectors/shape.py)
+    colour:R,G,B[,TOL]           the blob of pixels of that colour (detectors/shape.py)
+    auto                         learn the agent's look by playing the env (detectors/auto.py)
 
-No spec means the env's own detector, for an env that declares its sprites.
+No spec means the env's own detector for an env that declares its sprites, else `auto`.
 
 `detect_video` streams a video through a detector into a `vidimit.types.Track`; `save_track` /
 `load_track` are its file format (what `vidimit detect --out` writes).
@@ -16,8 +19,9 @@ from __future__ import annotations
 
 import itertools
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,21 +44,26 @@ __all__ = [
 ]
 
 PRIME_FRAMES = 48  # frames a video shows a detector's model of what moves before detection starts (detect_video)
-SPEC_HELP = "NAME[:VARIANT] (an env's own, e.g. flapper, flapper:night, catcher) | env:ID | template:PATH[,PATH...]"
+SPEC_HELP = ("NAME[:VARIANT] (an env's own, e.g. flapper, flapper:night, catcher) | env:ID | template:PATH[,PATH...] "
+             "| colour:R,G,B[,TOL] | auto")
 
 
-def make_detector(spec: str | None, env_id: str | None = None) -> Detector:
-    """Build a detector from its spec; no spec means the env's own (env_id None: vidimit's default env)."""
+def make_detector(spec: str | None, env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None,
+                  seed: int = 0) -> Detector:
+    """Build a detector from its spec. No spec means the env's own (env_id None: vidimit's default env), or `auto`
+    for an env that declares no sprites. `auto` plays the env (with `env_kwargs`, seeded by `seed`) to learn what
+    its agent looks like (detectors/auto.py)."""
     from vidimit.detectors.env import declared_sprites, make_env_detector
     from vidimit.envs import DEFAULT_ENV_ID, ENV_ALIASES, resolve_env_id
 
-    if spec is None or not str(spec).strip() or str(spec).strip() == "auto":
+    if spec is None or not str(spec).strip() or str(spec).strip().lower() == "auto":
         env_id = resolve_env_id(env_id or DEFAULT_ENV_ID)
-        if declared_sprites(env_id) is None:
-            raise InputError(f"no default detector for env {env_id!r} (it declares no agent_sprites); "
-                             f"pass --detector {SPEC_HELP}")
-        short = {v: k for k, v in ENV_ALIASES.items()}.get(env_id)
-        return make_env_detector(env_id, name=short)
+        if (spec is None or not str(spec).strip()) and declared_sprites(env_id) is not None:
+            short = {v: k for k, v in ENV_ALIASES.items()}.get(env_id)
+            return make_env_detector(env_id, name=short)
+        from vidimit.detectors.auto import build_auto
+
+        return build_auto(env_id, dict(env_kwargs or {}), seed).detector
     spec = str(spec).strip()
     kind, _, arg = spec.partition(":")
     kind = kind.strip().lower()
@@ -66,6 +75,10 @@ def make_detector(spec: str | None, env_id: str | None = None) -> Detector:
         from vidimit.detectors.template import make_template_detector
 
         return make_template_detector(arg)
+    if kind in ("colour", "color"):
+        from vidimit.detectors.shape import make_colour_detector
+
+        return make_colour_detector(arg)
     raise InputError(f"bad detector spec {spec!r}: expected {SPEC_HELP}")
 
 

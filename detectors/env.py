@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from vidimit.detectors.template import TemplateConfig, TemplateDetector
+from vidimit.detectors.base import Detector
+from vidimit.detectors.template import TemplateConfig, sprite_detector
 from vidimit.errors import InputError
 
 
@@ -54,8 +55,9 @@ def declared_sprites(env_id: str) -> Callable[[str], list[np.ndarray]] | None:
 
 
 def make_env_detector(env_id: str, variant: str = "", name: str | None = None,
-                      cfg: TemplateConfig | None = None) -> TemplateDetector:
-    """The template detector on `env_id`'s declared sprites; InputError if it declares none or not this variant."""
+                      cfg: TemplateConfig | None = None) -> Detector:
+    """The detector for `env_id`'s declared sprites (`template.sprite_detector`: template matching, or the shape
+    detector for a one-colour sprite); InputError if it declares none or not this variant."""
     fn = declared_sprites(env_id)
     if fn is None:
         raise InputError(f"env {env_id!r} declares no agent sprites (agent_sprites); pass --detector "
@@ -64,4 +66,4 @@ def make_env_detector(env_id: str, variant: str = "", name: str | None = None,
         sprites = [np.ascontiguousarray(s, np.uint8) for s in fn(variant)]
     except ValueError as e:
         raise InputError(f"bad detector spec {name or env_id!r}: {e}") from None
-    return TemplateDetector(sprites, cfg, name=name or f"env:{env_id}")
+    return sprite_detector(sprites, name or f"env:{env_id}", cfg)

@@ -10,8 +10,8 @@ nothing else fits: an agent that has not moved yet is static too).
 Why "changed lately" and not a temporal median: a detector sees one frame at a time (the explorer's env
 frames come that way), scrolling backgrounds make a median meaningless, and the question asked is only
 "has anything moved here lately?" (not "ever": a pipe scrolling over a look-alike once must not make it
-the agent for the rest of the video). Cheap: a strided copy of the green channel (the luma's largest part)
-every `every` frames into a short ring; the comparison runs only when a detector asks (a whole-frame
+the agent for the rest of the video). Cheap: the luma of a strided sample of the frame every `every`
+frames into a short ring; the comparison runs only when a detector asks (a whole-frame
 search, a verification). The model is kept across `reset()` while the frame size stays the same: the
 scenery belongs to the game, not to one video, and the first frame after a reset is always sampled, so
 an agent that appears at its start pose is a change.
@@ -38,8 +38,8 @@ class StaticModel:
     the default detector's hot path); the comparison happens only when a detector asks.
     """
 
-    def __init__(self, cell: int = 2, every: int = 8, threshold: int = 14, window: int = 6,
-                 static_share: float = 0.9):
+    def __init__(self, cell: int = 2, every: int = 8, threshold: int = 24, window: int = 6,
+                 static_share: float = 0.8):
         self.cell, self.every, self.threshold = int(cell), int(every), int(threshold)
         self.window = int(window)
         self.static_share = float(static_share)  # a sprite-shaped place is static when this share of it is
@@ -51,7 +51,7 @@ class StaticModel:
         self._ring: deque[np.ndarray] = deque(maxlen=self.window)
         self._tick = 0
         self._cells: np.ndarray | None = None  # cached answer for the current ring
-        self._cells_tick = -1
+        self._cells_tick = (-1, -1)
         self._n = 0  # samples taken
 
     @property
@@ -65,53 +65,49 @@ class StaticModel:
         self._tick += 1
         if not force and (self._tick - 1) % self.every:
             return
-        c = self.cell
-        g = np.ascontiguousarray(frame_rgb[c // 2::c, c // 2::c, 1])  # green: the luma's largest part
+        g = self._sample(frame_rgb)
         if self._ring and self._ring[-1].shape != g.shape:
             self._ring.clear()
         self._ring.append(g)
         self._n += 1
+
+    def _sample(self, frame_rgb: np.ndarray) -> np.ndarray:
+        import cv2
+
+        c = self.cell
+        if c > 1:  # green, the luma's largest part: one strided copy, cheap enough for the default detector
+            return np.ascontiguousarray(frame_rgb[c // 2::c, c // 2::c, 1])
+        # every pixel (thin sprites): luma, since codecs keep it at full resolution while a thin stroke's colour
+        # bleeds (chroma is subsampled) with whatever moves beside it, so a static 1-px line would seem to change
+        return cv2.cvtColor(np.ascontiguousarray(frame_rgb), cv2.COLOR_RGB2GRAY)
 
     def prime(self, frames_rgb: list[np.ndarray]) -> None:
         """Sample a video's first frames (every `every`-th) before detecting in them."""
         for f in frames_rgb[::self.every]:
             self.observe(f, force=True)
 
-    def _static_cells(self) -> np.ndarray | None:
+    def _static_cells(self, frame_rgb: np.ndarray) -> np.ndarray | None:
+        """[h, w] bool: the cell kept its value over the ring's samples AND has it in `frame_rgb` (the frame being
+        searched: between samples the agent may have moved onto cells that were constant in every sample)."""
         if not self.ready:
             return None
-        if self._cells_tick != self._n:
+        if self._cells_tick != (self._n, self._tick):
             import cv2
 
-            mx = mn = self._ring[0]
-            for g in list(self._ring)[1:]:
+            mx = mn = self._sample(frame_rgb)
+            if mx.shape != self._ring[0].shape:
+                return None
+            for g in self._ring:
                 mx, mn = cv2.max(mx, g), cv2.min(mn, g)
             self._cells = cv2.subtract(mx, mn) <= self.threshold
-            self._cells_tick = self._n
+            self._cells_tick = (self._n, self._tick)
         return self._cells
 
-    def static_fraction(self, x0: float, y0: float, x1: float, y1: float) -> float:
-        """Fraction of the cells whose centre lies in the box [x0, x1) x [y0, y1) that are static (0 when the
-        model is not ready or the box holds no cell)."""
-        st = self._static_cells()
-        if st is None:
-            return 0.0
-        c, (h, w) = self.cell, st.shape
-        j0, j1 = max(0, int(np.ceil((x0 - c // 2) / c))), min(w, int(np.ceil((x1 - c // 2) / c)))
-        i0, i1 = max(0, int(np.ceil((y0 - c // 2) / c))), min(h, int(np.ceil((y1 - c // 2) / c)))
-        if j1 <= j0 or i1 <= i0:
-            return 0.0
-        return float(st[i0:i1, j0:j1].mean())
-
-    def is_static(self, x0: float, y0: float, x1: float, y1: float) -> bool:
-        """Nothing in the box changed lately (scenery), with enough evidence to say so."""
-        return self.static_fraction(x0, y0, x1, y1) >= 0.999
-
-    def is_static_under(self, mask: np.ndarray, x0: int, y0: int) -> bool:
+    def is_static_under(self, frame_rgb: np.ndarray, mask: np.ndarray, x0: int, y0: int) -> bool:
         """Whether (nearly: `static_share`, codec noise flickers) no pixel under `mask` [h, w] (nonzero = the
         sprite) placed with its top-left at frame pixel (x0, y0) changed lately; pixels outside the frame do not
         count. False when the model is not ready."""
-        st = self._static_cells()
+        st = self._static_cells(frame_rgb)
         if st is None:
             return False
         c = self.cell
@@ -120,9 +116,10 @@ class StaticModel:
         ok = (i >= 0) & (j >= 0) & (i < st.shape[0]) & (j < st.shape[1])
         return bool(ok.any()) and float(st[i[ok], j[ok]].mean()) >= self.static_share
 
-    def changed_mask(self, shape: tuple[int, int]) -> np.ndarray | None:
-        """[H, W] bool at frame resolution: pixels whose cell changed lately (None when not ready)."""
-        st = self._static_cells()
+    def changed_mask(self, frame_rgb: np.ndarray) -> np.ndarray | None:
+        """[H, W] bool at the frame's resolution: pixels whose cell changed lately (None when not ready)."""
+        shape = frame_rgb.shape[:2]
+        st = self._static_cells(frame_rgb)
         if st is None:
             return None
         c = self.cell
@@ -131,6 +128,19 @@ class StaticModel:
         h, w = min(shape[0], m.shape[0]), min(shape[1], m.shape[1])
         out[:h, :w] = m[:h, :w]
         return out
+
+
+def static_cell(sprites_rgba: list[np.ndarray]) -> int:
+    """The static model's grid for these sprites: a quarter of their thickness (twice the largest distance from a
+    pixel of the opaque mask to its edge), 1..4 px. A cell samples one pixel, so a 1-px stroke or a 4-px-tall
+    paddle needs every pixel, while a bird's body is seen at a sixteenth of the cost."""
+    import cv2
+
+    thick = []
+    for s in sprites_rgba:
+        m = np.pad((s[..., 3] >= 128).astype(np.uint8), 1)
+        thick.append(2.0 * float(cv2.distanceTransform(m, cv2.DIST_L2, 3).max()))
+    return int(np.clip(min(thick) // 4, 1, 4)) if thick else 1
 
 
 def track_warnings(track: Track, name: str | None = None, still_px: float = 1.0, min_frames: int = 10) -> list[str]:

@@ -34,8 +34,8 @@ from typing import NamedTuple
 import numpy as np
 
 from vidimit.detectors._kernels import fast_eval
-from vidimit.detectors.base import NOT_FOUND, Detection, pygame_rotated_size
-from vidimit.detectors.motion import StaticModel
+from vidimit.detectors.base import NOT_FOUND, Detection, Detector, pygame_rotated_size
+from vidimit.detectors.motion import StaticModel, static_cell
 from vidimit.errors import InputError
 
 
@@ -173,18 +173,12 @@ class TemplateDetector:
         # so the next first frame tries the strict fast match there before a whole-frame search (kept by reset)
         self._start_pose: tuple[float, float, int] | None = None
         # which parts of the scene never changed (kept by reset: the scenery is the game's, see motion.py)
-        self.static = StaticModel(cell=self._static_cell())
-        self._pad = self._half_ext  # the full frame's luma is padded by this, so a sprite may reach past the edge
+        self.static = StaticModel(cell=static_cell(self.sprites))
+        self._frame = np.zeros((1, 1, 3), np.uint8)  # the frame being searched (the static model compares it)
+        # the full frame's luma is padded by this, so a sprite may reach past the edge; even, so the half-resolution
+        # search samples the frame at the same phase as unpadded
+        self._pad = 2 * ((self._half_ext + 1) // 2)
         self.reset()
-
-    def _static_cell(self) -> int:
-        """The static model's grid: a quarter of the sprite's smaller side (its opaque part), 1..4 px, so even a
-        4-px-tall sprite covers a row of cells and a large one costs a sixteenth of the frame."""
-        sides = []
-        for s in self.sprites:
-            ys, xs = np.nonzero(s[..., 3] >= 128)
-            sides.append(min(ys.max() - ys.min() + 1, xs.max() - xs.min() + 1))
-        return int(np.clip(min(sides) // 6, 1, 4))
 
     def prime(self, frames_rgb: list[np.ndarray]) -> None:
         """Show the model of what changes the first frames of a video before detecting in them (detect_video
@@ -291,18 +285,36 @@ class TemplateDetector:
                radius: int, tpl: _Tpl | None = None) -> _Hit | None:
         """Best placement of template (s, ai) with its centre within `radius` of (cx, cy).
 
-        `gray` is a region of the frame's luma whose top-left is frame pixel (ox, oy).
+        `gray` is a region of the frame's luma whose top-left is frame pixel (ox, oy); it may reach past the
+        frame (padded, `_gray_full`). Placements inside the frame come first; only when none of them fits are
+        placements that reach past the edge tried (a sprite with a transparent margin touching the edge): the
+        padding's repeated pixels would otherwise pull a sprite that rests on the edge off it.
         """
+        t = tpl if tpl is not None else self._tpl(s, ai)
+        FH, FW = self._frame.shape[:2]
+        inside = self._match_in(gray, ox, oy, s, ai, cx, cy, radius, t, (0, 0, FW - t.w, FH - t.h))
+        if (inside is not None and self._ok(inside)) or (ox >= 0 and oy >= 0 and ox + gray.shape[1] <= FW
+                                                         and oy + gray.shape[0] <= FH):
+            return inside
+        past = self._match_in(gray, ox, oy, s, ai, cx, cy, radius, t, None)
+        return past if inside is None or (past is not None and past.rms < inside.rms) else inside
+
+    def _match_in(self, gray: np.ndarray, ox: int, oy: int, s: int, ai: int, cx: float, cy: float, radius: int,
+                  t: _Tpl, bounds: tuple[int, int, int, int] | None) -> _Hit | None:
+        """`_match` over top-left placements within `bounds` (x0, y0, x1, y1, inclusive) or all of `gray`."""
         import cv2
 
-        t = tpl if tpl is not None else self._tpl(s, ai)
         gh, gw = gray.shape
         tlx_c = round(cx - (t.w - 1) / 2)
         tly_c = round(cy - (t.h - 1) / 2)
-        x0 = max(tlx_c - radius, ox)
-        y0 = max(tly_c - radius, oy)
-        x1 = min(tlx_c + radius, ox + gw - t.w)
-        y1 = min(tly_c + radius, oy + gh - t.h)
+        lo_x, lo_y, hi_x, hi_y = (ox, oy, ox + gw - t.w, oy + gh - t.h)
+        if bounds is not None:
+            lo_x, lo_y = max(lo_x, bounds[0]), max(lo_y, bounds[1])
+            hi_x, hi_y = min(hi_x, bounds[2]), min(hi_y, bounds[3])
+        x0 = max(tlx_c - radius, lo_x)
+        y0 = max(tly_c - radius, lo_y)
+        x1 = min(tlx_c + radius, hi_x)
+        y1 = min(tly_c + radius, hi_y)
         if x1 < x0 or y1 < y0:
             return None
         roi = gray[y0 - oy:y1 - oy + t.h, x0 - ox:x1 - ox + t.w]
@@ -321,9 +333,9 @@ class TemplateDetector:
             den = a - 2 * best + c
             if den > 1e-9:
                 dy = float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
-        # a minimum on the window's edge (that is not the frame's edge) means the agent may lie beyond it
-        on_border = (i == 0 and x0 > ox) or (i == rw - 1 and x1 < ox + gw - t.w) or \
-                    (j == 0 and y0 > oy) or (j == rh - 1 and y1 < oy + gh - t.h)
+        # a minimum on the window's edge (that is not the search's limit) means the agent may lie beyond it
+        on_border = (i == 0 and x0 > lo_x) or (i == rw - 1 and x1 < hi_x) or \
+                    (j == 0 and y0 > lo_y) or (j == rh - 1 and y1 < hi_y)
         rms = math.sqrt(max(best, 0.0) / t.n)
         return _Hit(rms, s, ai, x0 + i, y0 + j, dx, dy, bool(on_border and radius > 1), rms / t.std)
 
@@ -602,7 +614,7 @@ class TemplateDetector:
         still: list[tuple[float, int, int, float, float]] = []  # the same, for places on never-changed scenery
         changed_half = None  # the fraction of each half-res pixel that changed lately, for the whole-frame search
         if window is None and self.static.ready:
-            cm = self.static.changed_mask((H, W))
+            cm = self.static.changed_mask(frame)
             cm = cv2.copyMakeBorder(cm.astype(np.uint8), P, P, P, P, cv2.BORDER_CONSTANT, value=0)[
                 y0 + P:y1 + P, x0 + P:x1 + P]
             changed_half = cv2.resize(cm.astype(np.float32), (half.shape[1], half.shape[0]),
@@ -640,7 +652,8 @@ class TemplateDetector:
         """Whether the sprite's pixels of template (s, ai) centred at (cx, cy) lie on scenery that has not changed
         lately (its transparent corners may show a moving background)."""
         t = self._tpl(s, ai)
-        return self.static.is_static_under(t.mask, round(cx - (t.w - 1) / 2), round(cy - (t.h - 1) / 2))
+        return self.static.is_static_under(self._frame, t.mask, round(cx - (t.w - 1) / 2),
+                                           round(cy - (t.h - 1) / 2))
 
     @staticmethod
     def _top(flat: np.ndarray, t: _Tpl, s: int, ai: int, x0: int, y0: int, width: int,
@@ -717,6 +730,7 @@ class TemplateDetector:
         if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
             raise ValueError(f"expected an RGB uint8 frame [H, W, 3], got {frame_rgb.shape} {frame_rgb.dtype}")
         self._gray = None
+        self._frame = frame_rgb
         self.static.observe(frame_rgb, force=self._fresh)  # a new video / episode's first frame always: the agent
         #                                                    appearing at its start pose is a change
         res = None
@@ -803,8 +817,19 @@ class TemplateDetector:
         self._global_wait, self._global_backoff = 0, 1
 
 
-def make_template_detector(arg: str, cfg: TemplateConfig | None = None) -> TemplateDetector:
-    """`PATH[,PATH...]` (or a folder: its *.png, sorted) -> TemplateDetector; InputError names a bad file."""
+def sprite_detector(sprites_rgba: list[np.ndarray], name: str, cfg: TemplateConfig | None = None) -> Detector:
+    """The detector for these sprites: `TemplateDetector`, or `shape.ShapeDetector` when every sprite is one colour
+    (a flat sprite has no contrast of its own to match by; see detectors/shape.py)."""
+    from vidimit.detectors.shape import ShapeDetector, is_flat
+
+    if sprites_rgba and all(is_flat(s) for s in sprites_rgba):
+        return ShapeDetector(sprites_rgba, name=name)
+    return TemplateDetector(sprites_rgba, cfg, name=name)
+
+
+def make_template_detector(arg: str, cfg: TemplateConfig | None = None) -> Detector:
+    """`PATH[,PATH...]` (or a folder: its *.png, sorted) -> the detector for those sprites (`sprite_detector`);
+    InputError names a bad file."""
     parts = [p.strip() for p in arg.split(",") if p.strip()]
     if not parts:
         raise InputError("bad detector spec 'template:': give the sprite image(s), e.g. template:bird0.png,bird1.png")
@@ -820,4 +845,4 @@ def make_template_detector(arg: str, cfg: TemplateConfig | None = None) -> Templ
             paths.append(p)
     # not cropped to the alpha: the game rotates the whole image about its centre, padding included
     sprites = [load_sprite(p) for p in paths]
-    return TemplateDetector(sprites, cfg, name="template:" + ",".join(str(p) for p in paths))
+    return sprite_detector(sprites, "template:" + ",".join(str(p) for p in paths), cfg)

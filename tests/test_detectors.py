@@ -151,8 +151,8 @@ def test_bad_specs_and_template_files(tmp_path):
         make_detector(f"template:{save_png(tmp_path / 'blank.png', blank)}")
     with pytest.raises(InputError, match="unknown theme"):
         make_detector("flapper:sunset")
-    with pytest.raises(InputError, match="no default detector"):
-        make_detector(None, "CartPole-v1")
+    with pytest.raises(InputError, match="auto: cannot make env"):  # no sprites declared: auto, which must play it
+        make_detector(None, "NoSuchGame-v0")
     assert make_detector("flapper:night").name == "flapper:night"
 
 
@@ -472,3 +472,32 @@ def test_learn_with_a_detector_that_finds_nothing_is_one_error_line(tmp_path):
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert "sky.mp4" in lines[0] and "0.0%" in lines[0] and "--detector" in lines[0] and lines[0].count("sky.mp4") == 1
     assert not (tmp_path / "run").exists()
+
+
+def test_sprite_with_a_transparent_margin_is_found_where_it_touches_the_frame_edge(tmp_path):
+    """Flapper's bird given as PNGs with a 12-px transparent margin, in an episode that flaps it against the ceiling:
+    the margin reaches past the frame's top there, and the bird is still found within 2 px in every frame (before,
+    placements had to fit inside the frame: found within 2 px in 49% of these frames). Catcher's walls:
+    tests/test_shape.py."""
+    import vidimit.envs  # noqa: F401
+    from vidimit.envs import make_env
+    from vidimit.envs.flapper import bird_sprites
+
+    env = make_env("vidimit/Flapper-v0")
+    obs, info = env.reset(seed=0)
+    frames, pos = [obs], [(info["bird_x"], info["bird_y"])]
+    for t in range(60):
+        obs, _, _, _, info = env.step(int(t % 3 == 0))
+        frames.append(obs)
+        pos.append((info["bird_x"], info["bird_y"]))
+    env.close()
+    pos = np.array(pos, np.float32)
+    assert (pos[:, 1] == 12).sum() >= 10  # the bird's top row is row 0 there
+    with VideoWriter(tmp_path / "ceiling.mp4", 30, (288, 512)) as w:
+        for f in frames:
+            w.write(f)
+    pngs = [save_png(tmp_path / f"b{i}.png", np.pad(s, ((12, 12), (12, 12), (0, 0)))) for i, s in
+            enumerate(bird_sprites())]
+    tr = detect_video(tmp_path / "ceiling.mp4", make_detector("template:" + ",".join(map(str, pngs))), progress=False)
+    err = np.linalg.norm(tr.pos_px - pos, axis=1)
+    assert tr.found.all() and (err <= 2).all(), (np.flatnonzero(~(err <= 2)), err.max())

@@ -115,17 +115,18 @@ def test_dqn_explores_continues_across_calls_and_saves(predictor, tmp_path):
 
 
 def test_episode_ends_when_the_agent_is_lost(predictor):
-    # Flapping every step presses the bird against the ceiling, where its clipped sprite is not detected.
+    # A detector for another look of the bird (the night theme's colours) does not find the day bird: the episode
+    # ends after `lost_patience` misses, long before the bird could crash.
     buf = ReplayBuffer()
     w = _wrapped(predictor, buf)
+    w.detector = make_detector("flapper:night")
     w.lost_patience = 3
     w.reset(seed=1)
-    misses, info, term = 0, {}, False
-    for _ in range(200):
-        _, r, term, trunc, info = w.step(1)
+    misses, info, term, steps = 0, {}, False, 0
+    for steps in range(1, 200):
+        _, r, term, trunc, info = w.step(steps % 8 == 0)
         misses = misses + 1 if not w.detector_found else 0
         if term or trunc:
             break
-    assert term and info["agent_lost"] and misses == 3 and r == 0.0
-    assert info["bird_y"] < 20  # it really was at the top
+    assert term and info["agent_lost"] and misses == 3 and r == 0.0 and steps <= 20
     assert w.lost_episodes == 1

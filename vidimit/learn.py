@@ -351,8 +351,9 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
             sys.stderr.write(f"vidimit learn: warning: the videos are {info0.width}x{info0.height} but {cfg.env_id} "
                              f"renders {env_wh[0]}x{env_wh[1]}, another shape (cropped?); the detector does not "
                              "search over scale, so a sprite drawn at another scale in the env will not be found\n")
-    experts, phi_cfg = load_experts(paths, make_detector(cfg.detector, cfg.env_id), cfg.phi, run / "tracks",
-                                    progress, viewer, infos, resize_to=resize_to)
+    detector = make_detector(cfg.detector, cfg.env_id, cfg.env_kwargs, cfg.seed)  # `auto` plays the env here
+    experts, phi_cfg = load_experts(paths, detector, cfg.phi, run / "tracks", progress, viewer, infos,
+                                    resize_to=resize_to)
     if phi_cfg != cfg.phi:  # config.json holds the resolved config (e.g. the anchor chosen on these videos)
         cfg = dataclasses.replace(cfg, phi=phi_cfg)
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
@@ -402,8 +403,9 @@ def make_explorer(env: Any, cfg: LearnConfig, run: Path, predictor: Any, names: 
 
     ckpt = run / "checkpoint"
     buffer = ReplayBuffer.load(ckpt / "replay.npz", cfg.replay) if cycle > 0 else ReplayBuffer(cfg.replay)
-    wrapped = EstimatedRewardEnv(env, make_detector(cfg.detector, cfg.env_id), OnlinePhi(cfg.phi), predictor,
-                                 cfg.reward, buffer, names, env_id=cfg.env_id, viewer=viewer, log=log,
+    wrapped = EstimatedRewardEnv(env, make_detector(cfg.detector, cfg.env_id, cfg.env_kwargs, cfg.seed),
+                                 OnlinePhi(cfg.phi), predictor, cfg.reward, buffer, names, env_id=cfg.env_id,
+                                 viewer=viewer, log=log,
                                  frame_log_every=cfg.explorer.frame_log_every,
                                  lost_patience=cfg.explorer.lost_patience,
                                  action_history=cfg.dynamics.max_history)

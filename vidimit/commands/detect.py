@@ -19,9 +19,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", default=None, metavar="SPEC",
                    help="NAME[:VARIANT] (an env's own detector: flapper, flapper:night, catcher; the default for "
                         "an env that declares its sprites) | env:ID | template:PATH[,PATH...] (sprite PNGs, "
-                        "alpha = mask, one per animation frame, or a folder of PNGs)")
+                        "alpha = mask, one per animation frame, or a folder of PNGs) | colour:R,G,B[,TOL] | auto "
+                        "(learn the agent's look by playing --env; the default for an env that declares no sprites)")
     p.add_argument("--env", default=None, metavar="ID",
-                   help="env whose own detector to use (default: vidimit/Flapper-v0)")
+                   help="env whose own detector to use, or that auto plays (default: vidimit/Flapper-v0)")
+    p.add_argument("--env-kwargs", nargs="*", default=[], metavar="K=V", help="env constructor arguments (for auto)")
+    p.add_argument("--seed", type=int, default=0, help="seed of auto's play (same seed -> same sprites)")
+    p.add_argument("--save-templates", default=None, metavar="DIR",
+                   help="write the detector's sprites as PNGs (auto: what it learned, and cuts/contact_sheet.png of "
+                        "the raw cuts), for a person to look at or to pass back as template:DIR")
     p.add_argument("--out", required=True, metavar="PATH", help="track.npz for one video; a folder for several")
     p.add_argument("--preview", default=None, metavar="PATH",
                    help="also write the video(s) with the detection drawn (a file for one video, else a folder)")
@@ -49,7 +55,11 @@ def run(args: argparse.Namespace) -> int:
     paths = list_videos(args.inputs)
     infos = probe_dataset(paths, allow_partial=args.allow_partial)
     resize = _parse_resize(args.resize, args.env)
-    detector = make_detector(args.detector, args.env)
+    from vidimit.runs import parse_kv
+
+    detector = make_detector(args.detector, args.env, dict(parse_kv(args.env_kwargs)), args.seed)
+    if args.save_templates and not getattr(detector, "sprites", None):
+        raise InputError(f"--save-templates: detector {detector.name!r} has no sprite templates to save")
     single = len(args.inputs) == 1 and not Path(args.inputs[0]).is_dir()
     out = Path(args.out)
     if single:
@@ -123,6 +133,11 @@ def run(args: argparse.Namespace) -> int:
         total_f, total_s, total_found = total_f + len(track), total_s + seconds, total_found + int(track.found.sum())
     if len(results) > 1:
         print(f"{'all':<{width}}  {total_f:6d}  {total_found / total_f:6.1%}  {total_f / total_s:5.0f}")
+    if args.save_templates:
+        from vidimit.detectors.auto import save_templates
+
+        saved = save_templates(detector, args.save_templates)
+        print(f"wrote {len(saved)} PNG(s) of {detector.name!r}'s templates to {args.save_templates}")
     print(f"wrote {targets[0] if single else out}" + (f" and previews in {args.preview}" if previews else ""))
     return 0
 
