@@ -7,7 +7,6 @@ Nothing here reads a truth/ file: phi comes from the detector on the frames only
 from __future__ import annotations
 
 import sys
-
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
