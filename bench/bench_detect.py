@@ -1,6 +1,12 @@
-"""Detector accuracy, speed and memory (issue 3's bars). Prints its figures; copy them to BENCHMARKS.md.
+"""Detector accuracy, speed and memory (issue 3's bars; issue 11's). Prints its figures; copy them to BENCHMARKS.md.
 
-1. `flapper` on recordings/flapper against truth/: found, within 2 px, median error.
+1. `flapper` on recordings/flapper against truth/: found, within 2 px, median error; the same for `auto` (the
+   sprites learned by playing the env, detectors/auto.py) and, on recordings/catcher, for Catcher's own detector
+   (its flat paddle goes to the shape detector), `auto`, `colour:` and, for comparison, the template detector
+   forced onto the paddle sprite (what Catcher's own detector was before).
+1b. scenery that looks like the agent: the bird's sprite drawn upright at a fixed place into Flapper episodes that
+   start with the bird turned (made here); one-line checks: a video whose agent never moves (one warning line), a
+   video without the agent through `vidimit learn` (one error line, exit 2).
 2. `template:` given only the PNG sprites of another theme (other palette + noise texture), on videos of the
    recorded episodes re-rendered with that theme (replaying truth/ actions from the same seeds; made here, in a
    temporary folder, never shipped).
@@ -10,6 +16,7 @@
    concatenating the recordings), measured as the child process's max RSS.
 
     .venv/bin/python bench/bench_detect.py [--videos 10] [--alt-videos 3] [--repeats 3] [--long-frames 108000]
+        [--catcher-videos 10] [--skip-issue11]
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 REC = ROOT / "recordings" / "flapper"
+CATCHER = ROOT / "recordings" / "catcher"
 ALT_THEME = dict(sky=(40, 40, 90), cloud=(90, 60, 120), city=(60, 90, 60), bush=(30, 80, 30), pipe=(180, 60, 60),
                  pipe_light=(220, 120, 120), pipe_dark=(100, 30, 30), bird_body=(80, 160, 250),
                  bird_belly=(190, 225, 255), bird_wing=(230, 240, 255), bird_beak=(250, 170, 30),
@@ -45,17 +53,117 @@ def report(name, founds, errs):
           f"median {np.median(e):.3f} px  p99 {np.percentile(e, 99):.3f}  max {e.max():.2f}")
 
 
-def bench_flapper(videos):
-    from vidimit.detectors import detect_video, make_detector
+def on_recordings(name, det, videos, rec=REC):
+    """`det` on every video against rec/truth/; prints one report line."""
+    from vidimit.detectors import detect_video, track_warnings
 
+    founds, errs, warnings = [], [], 0
+    for v in videos:
+        truth = np.load(rec / "truth" / f"{v.stem}.npz")
+        tr = detect_video(v, det, progress=False)
+        warnings += len(track_warnings(tr))
+        f, e = accuracy(tr, truth["pos_px"])
+        founds.append(f)
+        errs.append(e)
+    report(name, founds, errs)
+    if warnings:
+        print(f"{'':<34} {warnings} track warning(s)")
+
+
+def bench_flapper(videos):
+    from vidimit.detectors import make_detector
+
+    on_recordings("flapper on recordings/flapper", make_detector("flapper"), videos)
+
+
+def bench_auto(videos, catcher_videos) -> None:
+    """`auto` on both games' recordings, and the other detectors of Catcher's flat paddle, in one run."""
+    from vidimit.detectors import make_detector
+    from vidimit.detectors.auto import build_auto
+    from vidimit.detectors.template import TemplateDetector
+    from vidimit.envs.catcher import PADDLE_COLOR, paddle_sprite
+
+    for env_id, vids, rec in (("vidimit/Flapper-v0", videos, REC), ("vidimit/Catcher-v0", catcher_videos, CATCHER)):
+        if not vids:
+            continue
+        t0 = time.perf_counter()
+        res = build_auto(env_id, seed=0)
+        print(f"auto on {env_id}: built in {time.perf_counter() - t0:.1f} s (seed 0): {len(res.sprites)} sprite(s) "
+              f"{[s.shape[:2] for s in res.sprites]}, {type(res.detector).__name__}; {res.info}")
+        on_recordings(f"auto on recordings/{rec.name}", res.detector, vids, rec)
+    if catcher_videos:
+        import cv2
+
+        png = Path(tempfile.mkdtemp(prefix="bench_paddle_")) / "paddle.png"
+        cv2.imwrite(str(png), cv2.cvtColor(paddle_sprite(), cv2.COLOR_RGBA2BGRA))
+        on_recordings("template:paddle.png on catcher", make_detector(f"template:{png}"), catcher_videos, CATCHER)
+        on_recordings("catcher (own: shape) on catcher", make_detector(None, "vidimit/Catcher-v0"), catcher_videos,
+                      CATCHER)
+        on_recordings("colour:paddle on recordings/catcher", make_detector("colour:{},{},{}".format(*PADDLE_COLOR)),
+                      catcher_videos, CATCHER)
+        on_recordings("template forced, catcher (before)", TemplateDetector([paddle_sprite()]), catcher_videos,
+                      CATCHER)
+
+
+def bench_scenery(videos, tmp: Path) -> None:
+    """The bird's own sprite drawn upright at (180, 300) into each recorded episode, replayed from frame 5 on (the
+    bird is turned there, so the still copy matches better than the bird): the default detector must follow the
+    bird. Then the one-line checks of issue 11."""
+    import vidimit.envs  # noqa: F401
+    from vidimit.detectors import detect_video, make_detector, track_warnings
+    from vidimit.envs import make_env
+    from vidimit.envs.flapper import bird_sprites
+    from vidimit.video import VideoWriter
+
+    copy = bird_sprites()[0]
+    a = copy[..., 3:4].astype(np.float32) / 255
     det = make_detector("flapper")
     founds, errs = [], []
     for v in videos:
         truth = np.load(REC / "truth" / f"{v.stem}.npz")
-        f, e = accuracy(detect_video(v, det, progress=False), truth["pos_px"])
-        founds.append(f)
+        env = make_env("vidimit/Flapper-v0")
+        obs, _ = env.reset(seed=int(truth["seed"]))
+        frames = [obs]
+        for act in truth["actions"]:
+            obs, _, term, trunc, _ = env.step(int(act))
+            frames.append(obs)
+            if term or trunc:
+                break
+        env.close()
+        out = tmp / f"scenery_{v.stem}.mp4"
+        with VideoWriter(out, 30, (288, 512)) as w:
+            for f in frames[5:]:
+                f = f.copy()
+                roi = f[300:325, 180:215].astype(np.float32)
+                f[300:325, 180:215] = (roi * (1 - a) + copy[..., :3] * a + 0.5).astype(np.uint8)
+                w.write(f)
+        tr = detect_video(out, det, progress=False)
+        f_, e = accuracy(tr, truth["pos_px"][5:len(frames)])
+        founds.append(f_)
         errs.append(e)
-    report("flapper on recordings/flapper", founds, errs)
+    report("flapper, a still copy of the bird", founds, errs)
+    frozen = tmp / "frozen" / "frozen.mp4"
+    frozen.parent.mkdir()
+    with VideoWriter(frozen, 30, (288, 512)) as w:
+        for _ in range(100):
+            w.write(frames[40])
+    r = subprocess.run([sys.executable, "-m", "vidimit.cli", "detect", str(frozen), "--out", str(tmp / "fz.npz"),
+                        "--quiet"], capture_output=True, text=True)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    print(f"a video whose agent never moves, vidimit detect: exit {r.returncode}, {len(lines)} stderr line(s): "
+          f"{lines[0][:150] if lines else ''}...")
+    assert not track_warnings(detect_video(REC / f"{videos[0].stem}.mp4", det, progress=False))
+    blank = tmp / "blank"
+    blank.mkdir()
+    with VideoWriter(blank / "sky.mp4", 30, (288, 512)) as w:
+        for _ in range(30):
+            w.write(np.full((512, 288, 3), (78, 192, 202), np.uint8))
+    for cmd in (["detect", str(blank / "sky.mp4"), "--out", str(tmp / "sky.npz")],
+                ["learn", str(blank), "--out", str(tmp / "run"), "--preset", "tiny", "--rerun", "off"]):
+        r = subprocess.run([sys.executable, "-m", "vidimit.cli", *cmd, "--quiet"], capture_output=True, text=True)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        print(f"a video without the agent, vidimit {cmd[0]}: exit {r.returncode}, {len(lines)} stderr line(s): "
+              f"{lines[0] if lines else ''}")
 
 
 def rerender(video: Path, out: Path, theme) -> np.ndarray:
@@ -159,6 +267,9 @@ def main() -> int:
     ap.add_argument("--long-video", type=Path, default=None,
                     help="reuse this long video (made if missing; kept), instead of a temporary one")
     ap.add_argument("--cpu", type=int, default=0, help="the core this process is pinned to")
+    ap.add_argument("--catcher-videos", type=int, default=10)
+    ap.add_argument("--scenery-videos", type=int, default=3)
+    ap.add_argument("--skip-issue11", action="store_true", help="only issue 3's figures")
     args = ap.parse_args()
     import vidimit  # noqa: F401
 
@@ -172,6 +283,9 @@ def main() -> int:
     bench_flapper(videos)
     with tempfile.TemporaryDirectory(prefix="bench_detect_") as td:
         tmp = Path(td)
+        if not args.skip_issue11:
+            bench_auto(videos, sorted(CATCHER.glob("*.mp4"))[: args.catcher_videos])
+            bench_scenery(videos[: args.scenery_videos], tmp)
         alt_video, alt_spec = bench_template(videos[: args.alt_videos], tmp)
         for v in videos[: args.speed_videos]:
             speed(v, "flapper", args.repeats)

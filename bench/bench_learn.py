@@ -1,7 +1,7 @@
 """Benchmark: the full default `vidimit learn` on recordings/flapper, scored against the truth it never saw.
 
     .venv/bin/python bench/bench_learn.py [--videos recordings/flapper] [--out runs/bench-learn] [--seed 0]
-                                          [--preset default] [--steps N] [--eval-episodes 20]
+                                          [--preset default] [--steps N] [--eval-episodes 20] [--detector SPEC]
 
 Runs the real CLI (`vidimit learn DIR --out RUN --rerun off`), then prints: inferred-action agreement with
 truth/ (overall, per video, on flap and no-flap steps), env steps, cycles, wall time, the predictor's
@@ -30,6 +30,7 @@ def main() -> int:
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench-learn"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--preset", default="default")
+    ap.add_argument("--detector", default=None, metavar="SPEC", help="passed to learn (default: the env's own)")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--eval-episodes", type=int, default=0, help="also evaluate the policy (0: skip)")
     args = ap.parse_args()
@@ -40,7 +41,7 @@ def main() -> int:
             sys.exit(f"{out} exists and is not a run folder; choose another --out")
         shutil.rmtree(out)
     cmd = [sys.executable, "-m", "vidimit.cli", "learn", args.videos, "--out", str(out), "--seed", str(args.seed),
-           "--preset", args.preset, "--rerun", "off"]
+           "--preset", args.preset, "--rerun", "off"] + (["--detector", args.detector] if args.detector else [])
     if args.steps:
         cmd += ["--steps", str(args.steps)]
     print("$", " ".join(cmd[2:]), flush=True)

@@ -613,6 +613,7 @@ class TemplateDetector:
         cands: list[tuple[float, int, int, float, float]] = []  # (mse, sprite, ai, cx, cy) full-res centre
         still: list[tuple[float, int, int, float, float]] = []  # the same, for places on never-changed scenery
         changed_half = None  # the fraction of each half-res pixel that changed lately, for the whole-frame search
+        full = None  # (luma, luma^2, changed) at full resolution, made only for a tiny sprite
         if window is None and self.static.ready:
             cm = self.static.changed_mask(frame)
             cm = cv2.copyMakeBorder(cm.astype(np.uint8), P, P, P, P, cv2.BORDER_CONSTANT, value=0)[
@@ -625,24 +626,30 @@ class TemplateDetector:
         stride = self._coarse if window is not None else 3 * self._coarse // 2
         for s in sprites:
             for ai in range(self._ai0 % stride, len(self.angles_deg), stride):
-                t = self._tpl_half(s, ai)
-                if t is None or t.w > half.shape[1] or t.h > half.shape[0]:
+                t, img, img2, chg_map, scale = self._tpl_half(s, ai), half_f, half2, changed_half, 2
+                if t is None:  # a sprite too small to survive half resolution (a few pixels tall): full resolution
+                    t, scale = self._tpl(s, ai), 1
+                    if full is None:
+                        full = (region.astype(np.float32), region.astype(np.float32) ** 2,
+                                cm.astype(np.float32) if changed_half is not None else None)
+                    img, img2, chg_map = full
+                if t.w > img.shape[1] or t.h > img.shape[0]:
                     continue
                 # masked SSD as sum(m I^2) - 2 sum(m T I) + sum(m T^2): two unmasked correlations are ~3x
                 # cheaper than OpenCV's masked matching on a whole frame
                 tm = t.gray.astype(np.float32) * t.mask
-                ssd = cv2.matchTemplate(half2, t.mask, cv2.TM_CCORR) - 2 * cv2.matchTemplate(half_f, tm, cv2.TM_CCORR)
+                ssd = cv2.matchTemplate(img2, t.mask, cv2.TM_CCORR) - 2 * cv2.matchTemplate(img, tm, cv2.TM_CCORR)
                 ssd += float((tm * t.gray).sum())
                 # a few best placements per template, not only the best one: the right one may be 2nd
                 flat = ssd.ravel()
                 static = None
-                if changed_half is not None:  # placements with no changed pixel under the sprite's mask are scenery
-                    chg = cv2.matchTemplate(changed_half, t.mask, cv2.TM_CCORR)
+                if chg_map is not None:  # placements with no changed pixel under the sprite's mask are scenery
+                    chg = cv2.matchTemplate(chg_map, t.mask, cv2.TM_CCORR)
                     static = (chg < (1.0 - self.static.static_share) * t.n).ravel()
                     if not moving_only:
-                        self._top(np.where(static, flat, np.inf), t, s, ai, x0, y0, ssd.shape[1], still)
+                        self._top(np.where(static, flat, np.inf), t, s, ai, x0, y0, ssd.shape[1], still, scale)
                     flat = np.where(static, np.inf, flat)
-                self._top(flat, t, s, ai, x0, y0, ssd.shape[1], cands)
+                self._top(flat, t, s, ai, x0, y0, ssd.shape[1], cands, scale)
         best = self._refine_candidates(frame, gray, self._distinct(cands, n_cands), moving=changed_half is not None)
         if best is None and still:  # nothing that moves fits: an agent that has not moved yet is static too
             best = self._refine_candidates(frame, gray, self._distinct(still, n_cands))
@@ -657,13 +664,18 @@ class TemplateDetector:
 
     @staticmethod
     def _top(flat: np.ndarray, t: _Tpl, s: int, ai: int, x0: int, y0: int, width: int,
-             out: list[tuple[float, int, int, float, float]], k: int = 3) -> None:
-        """The k best finite placements of a half-resolution SSD map, as (mse, sprite, ai, full-res centre)."""
+             out: list[tuple[float, int, int, float, float]], scale: int = 2, k: int = 3) -> None:
+        """The k best finite placements of an SSD map at 1/`scale` resolution, as (mse, sprite, ai, full-res
+        centre)."""
         k = min(k, flat.size)
         for idx in np.argpartition(flat, k - 1)[:k]:
             if np.isfinite(flat[idx]):
                 j, i = divmod(int(idx), width)
-                out.append((float(flat[idx]) / t.n, s, ai, x0 + 2 * (i + t.w / 2) - 0.5, y0 + 2 * (j + t.h / 2) - 0.5))
+                if scale == 2:
+                    cx, cy = x0 + 2 * (i + t.w / 2) - 0.5, y0 + 2 * (j + t.h / 2) - 0.5
+                else:
+                    cx, cy = x0 + i + (t.w - 1) / 2, y0 + j + (t.h - 1) / 2
+                out.append((float(flat[idx]) / t.n, s, ai, cx, cy))
 
     @staticmethod
     def _distinct(cands: list[tuple[float, int, int, float, float]],

@@ -19,7 +19,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--env-kwargs", nargs="*", default=None, metavar="K=V",
                    help="extra env arguments; V is read as a Python literal where it is one")
     p.add_argument("--detector", default=None, metavar="SPEC",
-                   help="flapper | template:PATH[,PATH...] | colour:R,G,B[,TOL] (default: the env's own)")
+                   help="NAME[:VARIANT] (an env's own: flapper, catcher) | template:PATH[,PATH...] | "
+                        "colour:R,G,B[,TOL] | auto (learned by playing --env, seeded by --seed) (default: the env's "
+                        "own, else auto)")
     p.add_argument("--out", default=None, metavar="RUN", help="run folder to create (default runs/<timestamp>)")
     p.add_argument("--force-new", action="store_true",
                    help="replace an existing run folder given as --out (only one that holds a vidimit run)")
