@@ -617,31 +617,3 @@ def test_a_tiny_learn_and_evaluate_record_every_entity_with_the_rows_of_the_run(
     assert learn_s.rows("explorer/episode_length") == len(metrics["explorer/episode_length"]) > 0
     assert eval_s.rows("eval/action") == sum(ev["lengths"]) and eval_s.rows("eval/return") == 2
     assert learn_s.blueprint_views and eval_s.blueprint_views
-
-
-def test_display_answers_only_where_a_display_server_listens(monkeypatch, tmp_path):
-    # the spawn fallback must not depend on how fast a doomed viewer exits: a display is judged by its socket
-    from vidimit.viewer.sinks import display_answers
-
-    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    number = 900 + os.getpid() % 90
-    monkeypatch.setenv("DISPLAY", f":{number}")
-    assert display_answers() == (False, f":{number}")
-    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    server.bind(f"\0/tmp/.X11-unix/X{number}")  # Linux's abstract namespace: no file left behind
-    server.listen(1)
-    try:
-        assert display_answers() == (True, f":{number}")
-    finally:
-        server.close()
-    monkeypatch.delenv("DISPLAY")
-    wl = tmp_path / "wayland-0"
-    monkeypatch.setenv("WAYLAND_DISPLAY", str(wl))
-    assert display_answers()[0] is False  # no such socket
-    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    server.bind(str(wl))
-    server.listen(1)
-    try:
-        assert display_answers()[0] is True
-    finally:
-        server.close()

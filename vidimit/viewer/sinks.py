@@ -92,10 +92,6 @@ def spawn_native(rrd_path: Path | None) -> str | None:
     url = f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"
     if port_open("127.0.0.1", SPAWN_PORT, 0.3):
         return url  # a viewer is already open: stream into it
-    answers, where = display_answers()
-    if not answers:
-        warn(f"the rerun viewer did not start (the display {where} does not answer); saving to {target} instead")
-        return None
     env = dict(os.environ, RERUN_APP_ONLY="true")
     try:
         proc = subprocess.Popen(
@@ -119,59 +115,6 @@ def spawn_native(rrd_path: Path | None) -> str | None:
     if code is None:
         proc.terminate()
     return None
-
-
-def display_answers() -> tuple[bool, str]:
-    """Whether the X11 or Wayland display named in the environment accepts a connection, and which it is.
-
-    The native viewer opens its gRPC port before it opens its window, so on a display nobody serves it listens
-    for a moment and then exits: watching the port alone races the viewer's own start-up on a busy machine.
-    Connecting to the display's socket is an answer that does not depend on timing."""
-    import socket
-
-    if sys.platform == "darwin" or sys.platform.startswith("win"):
-        return True, "native"
-    tried = []
-    wayland = os.environ.get("WAYLAND_DISPLAY")
-    if wayland:
-        path = wayland if wayland.startswith("/") else os.path.join(os.environ.get("XDG_RUNTIME_DIR", ""), wayland)
-        tried.append(wayland)
-        if _unix_socket_answers(path):
-            return True, wayland
-    display = os.environ.get("DISPLAY")
-    if display:
-        tried.append(display)
-        host, _, rest = display.rpartition(":")
-        number = rest.split(".")[0]
-        if not number.isdigit():
-            return False, display
-        if host in ("", "unix"):
-            sock_path = f"/tmp/.X11-unix/X{number}"
-            if _unix_socket_answers(sock_path) or _unix_socket_answers("\0" + sock_path):  # file or abstract
-                return True, display
-        else:
-            try:
-                with socket.create_connection((host, 6000 + int(number)), timeout=2.0):
-                    return True, display
-            except OSError:
-                pass
-    return False, " / ".join(tried) or "(none)"
-
-
-def _unix_socket_answers(path: str) -> bool:
-    import socket
-
-    if not path.startswith("\0") and not os.path.exists(path):
-        return False
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.settimeout(2.0)
-    try:
-        s.connect(path)
-        return True
-    except OSError:
-        return False
-    finally:
-        s.close()
 
 
 def has_display() -> bool:
