@@ -13,14 +13,14 @@ ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy", "PY
 
 
 def interrupt_cli(args: Sequence[str], ready: Callable[[], bool], timeout: float = 240,
-                  poll: float = 0.2) -> tuple[int, str]:
+                  poll: float = 0.2, env: dict[str, str] | None = None) -> tuple[int, str]:
     """Start `vidimit ARGS`, wait until `ready()` says the moment has come, send SIGINT; -> (exit code, stderr).
 
     SIGINT goes back to its default in the child: a suite started in the background of a non-interactive shell
     (`make test &`) runs with SIGINT ignored, which every child inherits, and the CLI would then not see Ctrl-C.
     """
     p = subprocess.Popen([sys.executable, "-m", "vidimit.cli", *map(str, args)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=ENV,
+                         stderr=subprocess.PIPE, text=True, env=env or ENV,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + timeout
     while time.time() < deadline and p.poll() is None:

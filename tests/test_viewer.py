@@ -96,6 +96,8 @@ def _log_everything(v, n_videos=2, n_frames=12, n_steps=40, n_episodes=3, ep_len
             v.eval_action(ep, s, s % 2)
         v.eval_return(ep, float(ep_len))
     v.scalar("learn/iteration_s", 0, 1.25)
+    for k in range(3):
+        v.refine_signal("refine/mean_length", 1000 * k, 100.0 + k)
     n_vid = n_videos * n_frames
     every_x, every_e = v.cfg.explorer_frame_every, v.cfg.eval_frame_every
     return {
@@ -106,7 +108,7 @@ def _log_everything(v, n_videos=2, n_frames=12, n_steps=40, n_episodes=3, ep_len
         "explorer/return": n_steps // 10, "dynamics/loss": n_steps, "policy/loss": n_steps,
         "policy/balanced_accuracy": n_steps,
         "eval/frame": n_episodes * -(-ep_len // every_e), "eval/action": n_episodes * ep_len,
-        "eval/return": n_episodes, "learn/iteration_s": 1, "_misses": misses,
+        "eval/return": n_episodes, "learn/iteration_s": 1, "refine/mean_length": 3, "_misses": misses,
     }
 
 

@@ -54,6 +54,7 @@ from vidimit.inference import InferenceConfig
 from vidimit.phi import PhiConfig
 from vidimit.policy import PolicyConfig
 from vidimit.predictor import PredictorConfig
+from vidimit.refine import RefineConfig
 from vidimit.replay import ReplayConfig
 from vidimit.reward import RewardConfig
 from vidimit.runs import (
@@ -74,6 +75,7 @@ from vidimit.runs import (
 
 DEFAULT_ENV = "vidimit/Flapper-v0"
 LEARN_FORMAT = 1
+REFINE_FILE = "refine.json"  # refine's figures; written when refine has finished
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,7 @@ class LearnConfig:
     inference: InferenceConfig = field(default_factory=InferenceConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     phi: PhiConfig = field(default_factory=PhiConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)  # vidimit.refine; refine.env_steps = 0: off
 
     def __post_init__(self) -> None:
         if self.budget_steps < 1 or self.steps_per_cycle < 1:
@@ -131,6 +134,8 @@ def preset(name: str, **overrides: Any) -> LearnConfig:
                                     target_update_interval=250, train_freq=8),
             dynamics=DynamicsConfig(steps=2_500),
             policy=PolicyConfig(epochs=2, evals_per_epoch=1),
+            refine=RefineConfig(env_steps=1_500, rounds=2, play_episodes=2, select_episodes=2, signal_episodes=1,
+                                max_episode_steps=100, epochs=1.0),
         )
     else:
         raise InputError(f"unknown --preset {name!r}; choose one of {', '.join(PRESETS)}")
@@ -153,13 +158,22 @@ def _sub(cls: type, d: dict[str, Any] | None) -> Any:
     return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
 
+def made_before_refine(d: dict[str, Any]) -> bool:
+    """Whether RUN/config.json comes from a vidimit without refine (it has no `refine` settings)."""
+    return "refine" not in d
+
+
 def config_from_dict(d: dict[str, Any]) -> LearnConfig:
-    """Inverse of `config_to_dict` (RUN/config.json -> LearnConfig), for --resume."""
+    """Inverse of `config_to_dict` (RUN/config.json -> LearnConfig), for --resume. A run made before refine existed
+    is finished as it was configured: without refine."""
     d = dict(d)
     d.pop("format", None)
     d.pop("videos", None)
+    if made_before_refine(d):
+        d["refine"] = {"env_steps": 0}
     sub = {"predictor": PredictorConfig, "reward": RewardConfig, "explorer": ExplorerConfig, "replay": ReplayConfig,
-           "dynamics": DynamicsConfig, "inference": InferenceConfig, "policy": PolicyConfig, "phi": PhiConfig}
+           "dynamics": DynamicsConfig, "inference": InferenceConfig, "policy": PolicyConfig, "phi": PhiConfig,
+           "refine": RefineConfig}
     for k, cls in sub.items():
         if k in d:
             d[k] = _sub(cls, d[k])
@@ -185,6 +199,8 @@ class _Log:
             v.policy_loss(step, value)
         elif metric == "policy/balanced_accuracy":
             v.policy_balanced_accuracy(step, value)
+        elif metric.startswith("refine/"):  # against refine's env steps, a timeline of its own
+            v.refine_signal(metric, step, value)
         elif metric not in ("explorer/return", "explorer/td_loss"):  # the explorer logs these two itself
             v.scalar(metric, step, value)
 
@@ -280,7 +296,10 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
                              f"inferred actions changed {100 * changed:.2f}%, action-1 rate "
                              f"{100 * float(np.mean(np.concatenate(actions) == 1)):.1f}%\n")
 
-    # 5. Summary (also after a resume of a finished run: it is rebuilt from the files).
+    # 5. Refine the clone by playing (vidimit.refine): policy_bc.pt keeps the clone, policy.pt the best so far.
+    refined = refine_clone(env, experts, predictor, dynamics, names, cfg, run, viewer, log, progress)
+
+    # 6. Summary (also after a resume of a finished run: it is rebuilt from the files).
     if inferred is None:
         inferred_arrays = [_load_inferred(run, e.stem) for e in experts]
     else:
@@ -293,6 +312,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
                         wall_seconds=wall_before + time.perf_counter() - t_start, resumed=resume)
     summary["dynamics_history"] = int(getattr(dynamics, "history", 0))
     summary["merged_actions"] = [list(g) for g in merged]
+    summary.update({k: v for k, v in refined.items() if k != "refine_candidates"})
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
         summary["truth_agreement"] = float(np.mean(agree))
@@ -494,6 +514,55 @@ def clone_policy(experts: Sequence[ExpertVideo], inferred: Sequence[Any], n_acti
     return policy
 
 
+def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynamics: Any, names: tuple[str, ...],
+                 cfg: LearnConfig, run: Path, viewer: Any, log: LogFn, progress: bool) -> dict[str, Any]:
+    """The clone (RUN/policy_bc.pt) refined by playing the env (vidimit.refine); RUN/policy.pt is the best policy
+    so far at every moment (the clone first), so a Ctrl-C during refine leaves it playable. RUN/refine.json
+    (written last) says refine is done; a resumed run without it restarts refine from the clone, with the same
+    seeds, so it ends as an uninterrupted run would. Returns refine's figures for the summary."""
+    from vidimit.detectors import make_detector
+    from vidimit.phi import OnlinePhi
+    from vidimit.policy import load_policy, save_policy
+    from vidimit.refine import Signals, refine_policy
+    from vidimit.runs import atomic_write_bytes
+
+    done = run / REFINE_FILE
+    if cfg.refine.env_steps <= 0:
+        return {"refine_env_steps": 0}
+    if done.is_file():
+        return json.loads(done.read_text())
+    bc = run / "policy_bc.pt"
+    if not bc.is_file():  # the clone, kept before refine may replace policy.pt
+        atomic_write_bytes(bc, (run / "policy.pt").read_bytes())
+    clone, meta = load_policy(bc)
+    data = [load_npz(run / "inferred" / f"{e.stem}.npz", required=("actions", "confidence", "valid")) for e in experts]
+    valid = [d["valid"].astype(bool) & (d["confidence"] >= cfg.min_confidence) for d in data]
+    signals = Signals(make_detector(cfg.detector, cfg.env_id), OnlinePhi(cfg.phi), predictor, names, cfg.reward,
+                      dynamics)
+
+    def on_best(policy: Any, row: dict[str, Any]) -> None:
+        save_policy(run / "policy.pt", policy, {**meta, "refine_round": int(row["round"])})
+
+    t0 = time.perf_counter()
+    res = refine_policy(clone, env, [e.frames80 for e in experts], [d["actions"].astype(np.int64) for d in data],
+                        valid, cfg.refine, cfg.seed, signals=signals, log=log, on_best=on_best, progress=progress)
+    out = {"refine_env_steps": int(res.env_steps), "refine_best_round": int(res.best_round),
+           "refine_rounds": max(0, len(res.rounds) - 1), "refine_seconds": time.perf_counter() - t0,
+           "refine_method": cfg.refine.method, "refine_candidates": res.rounds}
+    if res.rounds:
+        out["refine_clone_mean_length"] = float(res.rounds[0]["mean_length"])
+        out["refine_best_mean_length"] = float(res.rounds[res.best_round]["mean_length"])
+    if not res.rounds:
+        sys.stderr.write(f"vidimit learn: refine: {cfg.refine.env_steps} env steps cannot score even the clone "
+                         f"({cfg.refine.select_episodes} episodes of up to {res.episode_limit} steps); refine "
+                         "skipped, policy.pt is the clone\n")
+    elif not res.improved:
+        sys.stderr.write("vidimit learn: refine: no refined policy played longer than the clone on refine's own "
+                         "episodes; policy.pt is the clone\n")
+    atomic_write_json(done, out)
+    return out
+
+
 def log_inferred_actions(inferred: Sequence[tuple[np.ndarray, np.ndarray]], truths: Sequence[np.ndarray | None],
                          viewer: Any) -> None:
     """The final inferred actions (and margins) on the expert videos, with the true ones beside them if given."""
@@ -570,7 +639,7 @@ def plot_metrics(run: str | Path) -> list[Path]:
             ax.plot(steps, values, lw=1)
             ax.set_title(m, fontsize=9)
             ax.grid(alpha=0.3)
-        axes[-1, 0].set_xlabel("step (cycle for inference/*)")
+        axes[-1, 0].set_xlabel({"inference": "cycle", "refine": "refine's env steps"}.get(stage, "step"))
         fig.tight_layout()
         path = run / "plots" / f"{stage}.png"
         with atomic_path(path) as tmp:
@@ -603,6 +672,13 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
                                                    for g in s["merged_actions"])))
     if "policy_train_balanced_accuracy" in s:
         rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
+    if s.get("refine_env_steps"):
+        rows.append(("refine", f"{s['refine_env_steps']} env steps, {s['refine_rounds']} rounds "
+                               f"({s['refine_method']}), kept round {s['refine_best_round']} (0 = the clone): "
+                               f"mean episode length {s['refine_clone_mean_length']:.0f} -> "
+                               f"{s['refine_best_mean_length']:.0f} on refine's episodes, {s['refine_seconds']:.0f} s"))
+    else:
+        rows.append(("refine", "off"))
     rows.append(("wall time", f"{s['wall_seconds']:.0f} s"))
     return format_rows(rows)
 
@@ -615,7 +691,8 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
 def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str | None = None,
                   force_new: bool = False, env: str | None = None, env_kwargs: Sequence[str] | None = None,
                   detector: str | None = None, seed: int | None = None, steps: int | None = None,
-                  device: str | None = None, preset_name: str | None = None, settings: Sequence[str] | None = None,
+                  refine_steps: int | None = None, device: str | None = None, preset_name: str | None = None,
+                  settings: Sequence[str] | None = None,
                   dynamics: str | None = None, truth: str | None = None, progress: bool = True,
                   open_viewer: Callable[[Path, str], Any] | None = None) -> dict[str, Any]:
     """`vidimit learn`: check everything, make (or reopen) the run folder, learn; returns the summary.
@@ -625,13 +702,15 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
     an old one; a new run that fails on its input leaves no folder. env_kwargs / settings are K=V words
     (`--env-kwargs`, `--set`: STAGE__FIELD reaches into a stage's config). open_viewer(run_dir, name): the
     viewer (side channel) for the run, or None for none. Ctrl-C leaves the last completed cycle and says how to
-    go on.
+    go on. refine_steps: refine's env-step budget (None: the preset's; 0: off).
     """
     if truth is not None and not Path(truth).is_dir():
         raise InputError(f"--truth {truth}: no such folder (give a recordings folder or its truth/)")
     if _wants_state_demos(inputs, resume):
         from vidimit.continuous import learn_demos_command
 
+        if refine_steps is not None:
+            raise InputError("--refine-steps applies to videos (a frame-stack policy); state demos have no refine")
         return learn_demos_command(inputs, resume=resume, out=out, force_new=force_new, env=env,
                                    env_kwargs=env_kwargs, seed=seed, steps=steps, device=device,
                                    preset_name=preset_name, settings=settings, dynamics=dynamics, progress=progress,
@@ -642,7 +721,8 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
     if resume:
         clash = [f for f, v in (("VIDEO", inputs), ("--env", env), ("--env-kwargs", env_kwargs),
                                 ("--detector", detector), ("--out", out), ("--seed", seed), ("--steps", steps),
-                                ("--preset", preset_name), ("--set", settings)) if v]
+                                ("--preset", preset_name), ("--set", settings),
+                                ("--refine-steps", refine_steps is not None)) if v]
         if clash:
             raise InputError(f"--resume continues the run with its own settings (RUN/config.json); drop "
                              f"{', '.join(clash)}")
@@ -653,6 +733,9 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
             cfg = config_from_dict(d)
         except (ValueError, KeyError, TypeError) as e:
             raise InputError(f"{run_dir / 'config.json'}: corrupt run config ({type(e).__name__}: {e})") from None
+        if made_before_refine(d):
+            sys.stderr.write(f"vidimit learn: {run_dir} was made before refine existed; it is finished as it was "
+                             "configured, without refine (a new run refines its policy)\n")
         if device:
             cfg = dataclasses.replace(cfg, device=device)
         viewer_name = "run-resumed"
@@ -674,6 +757,10 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
                 raise InputError(f"--steps must be >= 1, got {steps}")
             overrides["budget_steps"] = steps
         cfg = apply_settings(preset(preset_name or "default", **overrides), settings)
+        if refine_steps is not None:
+            if refine_steps < 0:
+                raise InputError(f"--refine-steps must be >= 0 (0 turns refine off), got {refine_steps}")
+            cfg = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, env_steps=refine_steps))
         _probe_env(cfg.env_id, cfg.env_kwargs)
         run_dir = new_run_dir(out, force_new)
         viewer_name = "run"

@@ -275,6 +275,7 @@ class RefineResult:
     seconds: float
     train_seconds: float
     play_seconds: float
+    episode_limit: int = 0  # the cap on one episode that refine used
 
     @property
     def improved(self) -> bool:
@@ -311,6 +312,9 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     t0 = time.perf_counter()
     if cfg.method == "dagger" and (signals is None or signals.dynamics is None):
         raise ValueError("refine method 'dagger' needs signals with the dynamics f")
+    if cfg.method == "dagger" and int(getattr(signals.dynamics, "history", 0)) > 0:
+        raise InputError("refine method 'dagger' labels with f(phi, a); this run's f also takes previous actions "
+                         "(dynamics history > 0): use refine__method=self_imitation")
     n = int(policy.n_actions)
     env_n = getattr(getattr(env, "action_space", None), "n", None)
     if env_n is not None and int(env_n) != n:
@@ -346,7 +350,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
 
     try:
         if cfg.env_steps < len(sel) * limit:  # not even the clone's score fits: refine is off
-            return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0)
+            return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit)
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
         row["best"] = True
@@ -415,5 +419,5 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     finally:
         bar.close()
         torch.set_num_threads(prev_threads)
-    return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s)
+    return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit)
 

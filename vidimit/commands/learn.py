@@ -28,6 +28,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     p.add_argument("--steps", type=int, default=None, metavar="N",
                    help="explorer env-step budget (default: the preset's, 30000)")
+    p.add_argument("--refine-steps", type=int, default=None, metavar="N",
+                   help="env steps for refining the cloned policy by playing (vidimit.refine; default: the "
+                        "preset's, 120000); 0 = off, policy.pt is then the clone")
     p.add_argument("--device", default=None, choices=("cpu", "cuda"), help="torch device for the DQN and the policy")
     p.add_argument("--preset", default=None, metavar="NAME",
                    help="videos: default (the benchmarked settings) or tiny (seconds; for tests); "
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     learn_command(args.inputs, resume=args.resume, out=args.out, force_new=args.force_new, env=args.env,
                   env_kwargs=args.env_kwargs, detector=args.detector, seed=args.seed, steps=args.steps,
+                  refine_steps=args.refine_steps,
                   device=args.device, preset_name=args.preset, settings=args.set, dynamics=args.dynamics,
                   truth=args.truth, progress=not args.quiet,
                   open_viewer=lambda run_dir, name: make_viewer_from_args(args, run_dir, name=name))

@@ -34,11 +34,13 @@ POLICY_BALANCED_ACCURACY = "policy/balanced_accuracy"
 EVAL_FRAME = "eval/frame"
 EVAL_ACTION = "eval/action"
 EVAL_RETURN = "eval/return"
+REFINE_MEAN_LENGTH = "refine/mean_length"  # and every other refine/... curve, on the refine_env_steps timeline
 
 ENTITY_PATHS = (
     VIDEO_FRAME, VIDEO_PHI, VIDEO_GAP, PREDICTOR_NEXT_PHI, PREDICTOR_ERROR, REWARD_ESTIMATED, EXPLORER_RETURN,
     EXPLORER_TD_LOSS, EXPLORER_FRAME, DYNAMICS_LOSS, INFERENCE_ACTION, INFERENCE_CONFIDENCE, INFERENCE_TRUE_ACTION,
     INFERENCE_AGREEMENT, POLICY_LOSS, POLICY_BALANCED_ACCURACY, EVAL_FRAME, EVAL_ACTION, EVAL_RETURN,
+    REFINE_MEAN_LENGTH,
 )
 
 NO_XY = np.zeros((0, 2), np.float32)  # an empty batch of positions: "nothing here at this time"
@@ -142,6 +144,10 @@ class Viewer:
 
     def eval_return(self, episode: int, ret: float) -> None:
         """The return of evaluation episode `episode` (log it after the episode's frames)."""
+
+    def refine_signal(self, metric: str, env_steps: int, value: float) -> None:
+        """A point of the refine curve (`refine/...`, e.g. the candidates' mean episode length) against refine's
+        own env steps, on the `refine_env_steps` timeline."""
 
     def scalar(self, metric: str, step: int, value: float) -> None:
         """Any training metric named `stage/metric` on the `step` timeline (`policy/loss` is the same entity as

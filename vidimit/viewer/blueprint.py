@@ -20,6 +20,7 @@ from vidimit.viewer.base import (
     POLICY_LOSS,
     PREDICTOR_ERROR,
     PREDICTOR_NEXT_PHI,
+    REFINE_MEAN_LENGTH,
     REWARD_ESTIMATED,
     VIDEO_FRAME,
     VIDEO_GAP,
@@ -59,6 +60,8 @@ def default_blueprint(evaluation: bool = False) -> Any:
         rrb.TimeSeriesView(name="dynamics loss", origin=f"/{DYNAMICS_LOSS}"),
         rrb.TimeSeriesView(name="policy loss", origin=f"/{POLICY_LOSS}"),
         rrb.TimeSeriesView(name="policy balanced accuracy", origin=f"/{POLICY_BALANCED_ACCURACY}"),
+        rrb.TimeSeriesView(name="refine: mean episode length (timeline: refine_env_steps)",
+                           origin=f"/{REFINE_MEAN_LENGTH}"),
         grid_columns=4,
         name="training (timeline: step)",
     )

@@ -367,6 +367,13 @@ class RerunViewer(Viewer):
         rec.set_time("eval_step", sequence=self._episode_last[ep])
         self._scalar(EVAL_RETURN, ret)
 
+    # ---- refine's curve (refine_env_steps) --------------------------------------------------------------------
+    def refine_signal(self, metric: str, env_steps: int, value: float) -> None:
+        if not metric.startswith("refine/"):
+            raise ValueError(f"refine curves are 'refine/...', got {metric!r}")
+        self._set((("refine_env_steps", int(env_steps)),))
+        self._scalar(metric, value)
+
     # ---- any other stage/metric (step) -----------------------------------------------------------------------
     def scalar(self, metric: str, step: int, value: float) -> None:
         if "/" not in metric or metric.startswith("/"):

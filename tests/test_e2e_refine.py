@@ -1,0 +1,141 @@
+"""`vidimit learn` with refine through the CLI (issue 10), on two short recorded videos and the tiny preset:
+the clone and the refined policy, the refine curve in metrics.jsonl, the plot and the .rrd; the env's reward
+replaced by NaN changes nothing (bit-identical); Ctrl-C during refine leaves a playable policy.pt and --resume
+finishes it exactly as an uninterrupted run; a run made before refine existed resumes without it; bad flags."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _cli import ENV, interrupt_cli
+
+VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
+TESTS = Path(__file__).resolve().parent
+NAN_ENV = {**ENV, "PYTHONPATH": os.pathsep.join([str(TESTS), ENV.get("PYTHONPATH", "")])}
+
+
+def cli(*args: str, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([*VIDIMIT, *args], capture_output=True, text=True, timeout=timeout, env=env or ENV)
+
+
+def _one_line_exit_2(r: subprocess.CompletedProcess) -> None:
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rec") / "flapper"
+    r = cli("record", "--env", "vidimit/Flapper-v0", "--episodes", "2", "--seed", "3", "--max-steps", "300",
+            "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def run(rec, tmp_path_factory) -> Path:
+    """One uninterrupted tiny learn, refine included (the tiny preset's own refine settings)."""
+    run_dir = tmp_path_factory.mktemp("runs") / "tiny"
+    r = cli("learn", str(rec), "--preset", "tiny", "--out", str(run_dir), "--seed", "0", "--quiet")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "refine" in r.stdout  # the summary table has a refine row
+    return run_dir
+
+
+def _weights(path: Path) -> dict[str, np.ndarray]:
+    import torch
+
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    return {**{k: v.numpy() for k, v in ck["state_dict"].items()}, "bias": np.asarray(ck["bias"])}
+
+
+def _same(a: Path, b: Path) -> bool:
+    wa, wb = _weights(a), _weights(b)
+    return wa.keys() == wb.keys() and all(np.array_equal(wa[k], wb[k]) for k in wa)
+
+
+def _refine_rows(run_dir: Path) -> list[dict]:
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in rows if r["metric"].startswith("refine/")]
+
+
+def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
+    for name in ("policy_bc.pt", "policy.pt", "plots/refine.png", "summary.json", "run.rrd"):
+        assert (run / name).is_file(), name
+    s = json.loads((run / "summary.json").read_text())
+    cfg = json.loads((run / "config.json").read_text())
+    assert 0 < s["refine_env_steps"] <= cfg["refine"]["env_steps"]
+    rows = _refine_rows(run)
+    lengths = [r for r in rows if r["metric"] == "refine/mean_length"]
+    assert len(lengths) == 1 + s["refine_rounds"] >= 2  # the clone's score, then one per round
+    assert [r["step"] for r in lengths] == sorted(r["step"] for r in lengths)  # against refine's env steps
+    assert lengths[-1]["step"] <= s["refine_env_steps"]
+    # policy.pt is the best candidate by episode length, then estimated reward: the clone when nothing beat it
+    est = [r["value"] for r in rows if r["metric"] == "refine/estimated_reward"]
+    assert len(est) == len(lengths)
+    best = max(range(len(lengths)), key=lambda i: (lengths[i]["value"], est[i], -i))
+    assert s["refine_best_round"] == best
+    assert _same(run / "policy.pt", run / "policy_bc.pt") == (best == 0)
+    from vidimit.viewer import read_rrd_summary
+
+    entities = read_rrd_summary(run / "run.rrd").entities
+    assert "/refine/mean_length" in entities and "/refine/estimated_reward" in entities, sorted(entities)
+    e = cli("evaluate", str(run), "--episodes", "1", "--max-steps", "40", "--json", "--quiet")
+    assert e.returncode == 0, e.stderr[-2000:]
+
+
+def test_nan_reward_interrupted_in_refine_and_resumed_is_bit_identical(run, rec, tmp_path):
+    """The env's reward replaced by NaN (tests/nan_reward_env.py) must change nothing that learn makes; a Ctrl-C
+    during refine leaves the best policy so far as a playable policy.pt, and --resume restarts refine from the
+    clone (policy_bc.pt) with the same seeds, so the finished run equals the uninterrupted one, bit for bit."""
+    run_dir = tmp_path / "nan"
+    metrics = run_dir / "metrics.jsonl"
+    rc, err = interrupt_cli(
+        ["learn", rec, "--preset", "tiny", "--out", run_dir, "--seed", "0", "--quiet", "--env",
+         "nan_reward_env:NaNRewardFlapper-v0", "--detector", "env:vidimit/Flapper-v0"],
+        lambda: metrics.is_file() and "refine/mean_length" in metrics.read_text(), env=NAN_ENV)
+    assert rc == 130, err[-2000:]
+    assert (run_dir / "policy_bc.pt").is_file() and not (run_dir / "summary.json").exists()
+    e = cli("evaluate", str(run_dir / "policy.pt"), "--env", "vidimit/Flapper-v0", "--episodes", "1",
+            "--max-steps", "40", "--json", "--quiet")
+    assert e.returncode == 0, e.stderr[-2000:]
+    r = cli("learn", "--resume", str(run_dir), "--quiet", env=NAN_ENV)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert _same(run_dir / "policy_bc.pt", run / "policy_bc.pt")
+    assert _same(run_dir / "policy.pt", run / "policy.pt")
+    a = json.loads((run / "summary.json").read_text())
+    b = json.loads((run_dir / "summary.json").read_text())
+    assert a["refine_env_steps"] == b["refine_env_steps"] and a["refine_best_round"] == b["refine_best_round"]
+
+
+def test_resume_of_a_run_made_before_refine_finishes_without_it(run, tmp_path):
+    old = tmp_path / "old"
+    for p in run.rglob("*"):
+        if p.is_file() and p.name not in ("policy_bc.pt", "refine.json", "run.rrd"):
+            dst = old / p.relative_to(run)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.write_bytes(p.read_bytes())
+    (old / "policy.pt").write_bytes((run / "policy_bc.pt").read_bytes())  # what learn made then: the clone
+    cfg = json.loads((old / "config.json").read_text())
+    del cfg["refine"]
+    (old / "config.json").write_text(json.dumps(cfg))
+    policy = (old / "policy.pt").read_bytes()
+    r = cli("learn", "--resume", str(old), "--quiet", "--rerun", "off")
+    assert r.returncode == 0, r.stderr[-2000:]
+    said = [ln for ln in r.stderr.splitlines() if "refine" in ln]
+    assert len(said) == 1 and "before refine" in said[0], r.stderr
+    assert (old / "policy.pt").read_bytes() == policy and not (old / "policy_bc.pt").exists()
+    assert json.loads((old / "summary.json").read_text())["refine_env_steps"] == 0
+
+
+@pytest.mark.parametrize("value", ["-1", "abc", "1.5"])
+def test_bad_refine_steps_is_one_line(value, rec, tmp_path):
+    _one_line_exit_2(cli("learn", str(rec), "--refine-steps", value, "--out", str(tmp_path / "x"), "--quiet"))
+    assert not (tmp_path / "x").exists()
