@@ -83,8 +83,11 @@ def main() -> int:
     ap.add_argument("--reuse", action="store_true", help="reuse a finished learn run in ROOT/sS")
     ap.add_argument("--learn-args", nargs="*", default=[], help="extra `vidimit learn` arguments")
     ap.add_argument("--json", default="bench/results/refine.json")
+    ap.add_argument("--only", default="clone,refined,control,bc_true",
+                    help="which policies to evaluate (a busy machine may not have time for all)")
     ap.add_argument("--skip-expert", action="store_true",
-                    help="do not play the scripted expert (its figure is in another run's JSON)")
+                    help="do not play the scripted expert; use --expert-return (measured by an earlier run)")
+    ap.add_argument("--expert-return", type=float, default=None, help="with --skip-expert: the expert's mean return")
     args = ap.parse_args()
     torch.set_num_threads(1)
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -113,16 +116,21 @@ def main() -> int:
         clone, _ = load_policy(run / "policy_bc.pt")
         refined, _ = load_policy(run / "policy.pt")
         n_actions = clone.n_actions
+        only = args.only.split(",")
         frames, acts, valid = expert_data(run)
-        ctrl, ctrl_s, ctrl_rounds = control(clone, frames, acts, valid, float(s.get("refine_seconds", 0.0)), rcfg,
-                                            seed)
-        t_bc = time.perf_counter()
-        bc = bc_from_true_actions([args.videos], n_actions, seed=seed, frames80=frames, env_id=args.env)
-        bc_s = time.perf_counter() - t_bc
+        ctrl, ctrl_s, ctrl_rounds, bc, bc_s = None, 0.0, 0, None, 0.0
+        if "control" in only:
+            ctrl, ctrl_s, ctrl_rounds = control(clone, frames, acts, valid, float(s.get("refine_seconds", 0.0)),
+                                                rcfg, seed)
+        if "bc_true" in only:
+            t_bc = time.perf_counter()
+            bc = bc_from_true_actions([args.videos], n_actions, seed=seed, frames80=frames, env_id=args.env)
+            bc_s = time.perf_counter() - t_bc
         res = {}
         for name, pol in (("clone", clone), ("refined", refined), ("control", ctrl), ("bc_true", bc)):
-            res[name] = row(evaluate(pol, args.env, {}, episodes=args.episodes, seed=args.eval_seed,
-                                     progress=False))
+            if name in only:
+                res[name] = row(evaluate(pol, args.env, {}, episodes=args.episodes, seed=args.eval_seed,
+                                         progress=False))
         out["seeds"][str(seed)] = {
             **res, "learn_wall_seconds": s.get("wall_seconds"), "learn_process_seconds": learn_wall,
             "refine_seconds": s.get("refine_seconds"), "explore_env_steps": s.get("env_steps"),
@@ -132,27 +140,28 @@ def main() -> int:
             "control_rounds": ctrl_rounds, "bc_true_seconds": bc_s,
         }
         d = out["seeds"][str(seed)]
-        print(f"seed {seed}: clone {res['clone']['mean_return']:.2f} ({res['clone']['crashes']} crashes)  "
-              f"refined {res['refined']['mean_return']:.2f} ({res['refined']['crashes']})  "
-              f"control {res['control']['mean_return']:.2f} ({res['control']['crashes']})  "
-              f"bc-true {res['bc_true']['mean_return']:.2f} ({res['bc_true']['crashes']})  "
-              f"learn {d['learn_wall_seconds']:.0f} s (refine {d['refine_seconds']:.0f} s)  "
+        figs = "  ".join(f"{k} {v['mean_return']:.2f} ({v['crashes']} crashes)" for k, v in res.items())
+        print(f"seed {seed}: {figs}  learn {d['learn_wall_seconds']:.0f} s (refine {d['refine_seconds']:.0f} s)  "
               f"env steps {d['explore_env_steps']} + {d['refine_env_steps']} = {d['env_steps_total']}", flush=True)
         atomic_write_json(args.json, out)
-    ex = expert.mean_return if expert else float("nan")
-    print("\n| seed | clone | control | refined | BC true | crashes clone / refined | learn s | env steps |")
+    ex = expert.mean_return if expert else (args.expert_return or float("nan"))  # (crashes per 50 in brackets)
+    out["expert_mean_return"] = ex
+    def f(d: dict, k: str) -> str:
+        return f"{d[k]['mean_return']:.1f} ({d[k]['crashes']})" if k in d else "-"
+
+    print("\n| seed | clone | control | refined | BC true | refined / expert | learn s | env steps |")
     print("|---|---|---|---|---|---|---|---|")
     for seed, d in out["seeds"].items():
-        print(f"| {seed} | {d['clone']['mean_return']:.1f} | {d['control']['mean_return']:.1f} | "
-              f"**{d['refined']['mean_return']:.1f}** ({d['refined']['mean_return'] / ex:.2f}) | "
-              f"{d['bc_true']['mean_return']:.1f} | {d['clone']['crashes']} / {d['refined']['crashes']} | "
-              f"{d['learn_wall_seconds']:.0f} | {d['env_steps_total']:,} |")
+        print(f"| {seed} | {f(d, 'clone')} | {f(d, 'control')} | **{f(d, 'refined')}** | {f(d, 'bc_true')} | "
+              f"{d['refined']['mean_return'] / ex:.3f} | {d['learn_wall_seconds']:.0f} | {d['env_steps_total']:,} |")
     gains = [(d["control"]["mean_return"] - d["clone"]["mean_return"],
-              d["refined"]["mean_return"] - d["control"]["mean_return"]) for d in out["seeds"].values()]
-    out["gain_training_mean"] = float(np.mean([g[0] for g in gains]))
-    out["gain_playing_mean"] = float(np.mean([g[1] for g in gains]))
-    print(f"gain from training alone (control - clone): {out['gain_training_mean']:+.1f}; "
-          f"from playing (refined - control): {out['gain_playing_mean']:+.1f} (means over seeds)")
+              d["refined"]["mean_return"] - d["control"]["mean_return"]) for d in out["seeds"].values()
+             if "control" in d]
+    if gains:
+        out["gain_training_mean"] = float(np.mean([g[0] for g in gains]))
+        out["gain_playing_mean"] = float(np.mean([g[1] for g in gains]))
+        print(f"gain from training alone (control - clone): {out['gain_training_mean']:+.1f}; "
+              f"from playing (refined - control): {out['gain_playing_mean']:+.1f} (means over seeds)")
     atomic_write_json(args.json, out)
     return 0
 
