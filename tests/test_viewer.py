@@ -233,6 +233,34 @@ v.close()
     assert read_rrd_summary(tmp_path / "run.rrd").rows("dynamics/loss") == 1
 
 
+def test_display_reachable_asks_the_display_not_the_variable(tmp_path, monkeypatch):
+    """spawn starts no viewer on a display that does not answer: rerun listens on its port ~50 ms before it fails to
+    open its window, so on a busy machine such a viewer looked started. A listening socket is a display, a name
+    in DISPLAY is not."""
+    from vidimit.viewer.sinks import display_reachable
+
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setenv("DISPLAY", ":97")  # nobody serves it (as in the broken-display test above)
+    assert not display_reachable()
+    with socket.socket() as srv:  # an X server over TCP is a listener on 6000 + n
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        port = srv.getsockname()[1]
+        assert port > 6000
+        monkeypatch.setenv("DISPLAY", f"127.0.0.1:{port - 6000}.0")
+        assert display_reachable()
+    assert not display_reachable()  # closed
+    monkeypatch.delenv("DISPLAY")
+    path = tmp_path / "wl"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as wl:  # a Wayland compositor's socket
+        wl.bind(str(path))
+        wl.listen()
+        monkeypatch.setenv("WAYLAND_DISPLAY", str(path))
+        assert display_reachable()
+    path.unlink()
+    assert not display_reachable()
+
+
 def test_frame_strides_do_not_compound_with_a_caller_that_already_thins(tmp_path):
     v = make_viewer("save", tmp_path, config=ViewerConfig(explorer_frame_every=10, eval_frame_every=3))
     for s in range(0, 1000, 50):  # the explorer logs one frame per 50 steps itself: keep them all

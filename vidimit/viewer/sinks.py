@@ -92,6 +92,12 @@ def spawn_native(rrd_path: Path | None) -> str | None:
     url = f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"
     if port_open("127.0.0.1", SPAWN_PORT, 0.3):
         return url  # a viewer is already open: stream into it
+    if not display_reachable():
+        # rerun listens on its port ~50 ms before it fails to open the window, so a viewer started on a display
+        # that is not there can look started (and lose what is streamed to it) when the machine is busy
+        warn(f"the rerun viewer did not start (the display in DISPLAY/WAYLAND_DISPLAY does not answer); saving to "
+             f"{target} instead (open it later with: vidimit inspect {target.parent})")
+        return None
     env = dict(os.environ, RERUN_APP_ONLY="true")
     try:
         proc = subprocess.Popen(
@@ -104,7 +110,7 @@ def spawn_native(rrd_path: Path | None) -> str | None:
         return None
     deadline = time.monotonic() + SPAWN_WAIT_S
     while time.monotonic() < deadline:
-        if port_open("127.0.0.1", SPAWN_PORT, 0.2):
+        if port_open("127.0.0.1", SPAWN_PORT, 0.2) and proc.poll() is None:
             return url
         if proc.poll() is not None:
             break
@@ -122,6 +128,40 @@ def has_display() -> bool:
     if sys.platform == "darwin" or sys.platform.startswith("win"):
         return True
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def display_reachable() -> bool:
+    """Whether the display that DISPLAY / WAYLAND_DISPLAY names answers: its socket accepts a connection (a local
+    X server's /tmp/.X11-unix/X<n>, as a file or Linux's abstract name; TCP 6000+n for host:n; the Wayland
+    socket in XDG_RUNTIME_DIR). macOS and Windows: always. A display given in a form not known here: True."""
+    if sys.platform == "darwin" or sys.platform.startswith("win"):
+        return True
+    wayland = os.environ.get("WAYLAND_DISPLAY")
+    if wayland:
+        path = wayland if os.path.isabs(wayland) else os.path.join(os.environ.get("XDG_RUNTIME_DIR", ""), wayland)
+        if _unix_socket_answers(path):
+            return True
+    display = os.environ.get("DISPLAY", "")
+    if not display:
+        return False
+    host, sep, rest = display.rpartition(":")
+    number = rest.split(".")[0]
+    if not sep or not number.isdigit():
+        return True
+    if host in ("", "unix"):
+        path = f"/tmp/.X11-unix/X{number}"
+        return _unix_socket_answers(path) or _unix_socket_answers("\0" + path)
+    return port_open(host, 6000 + int(number), 0.5)
+
+
+def _unix_socket_answers(path: str) -> bool:
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(0.5)
+            s.connect(path)
+            return True
+    except OSError:
+        return False
 
 
 def rerun_executable() -> Path:
