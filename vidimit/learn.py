@@ -89,6 +89,8 @@ class LearnConfig:
     converge_tol of the steps for converge_patience consecutive cycles (and at least min_cycles ran).
     min_confidence: inferred actions whose margin (phi units) is below this are left out of policy training.
     threads: torch CPU threads (1 keeps results reproducible and leaves a core for the env and detector).
+    frame_stride: video frames per env step (a 60 fps capture of a game that steps at 15: 4); 0 finds it from
+    the videos' repeated pictures, checked against the env's own frames (vidimit.stride).
     """
 
     env_id: str = DEFAULT_ENV
@@ -104,6 +106,7 @@ class LearnConfig:
     min_cycles: int = 2
     min_confidence: float = 0.0
     threads: int = 1
+    frame_stride: int = 0  # video frames per env step; 0: found from the videos (vidimit.stride)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     explorer: ExplorerConfig = field(default_factory=ExplorerConfig)
@@ -117,6 +120,8 @@ class LearnConfig:
     def __post_init__(self) -> None:
         if self.budget_steps < 1 or self.steps_per_cycle < 1:
             raise InputError(f"--steps must be >= 1 (got budget {self.budget_steps}, cycle {self.steps_per_cycle})")
+        if self.frame_stride < 0:
+            raise InputError(f"--frame-stride must be >= 1 (or 0: find it from the videos), got {self.frame_stride}")
 
 
 PRESETS = ("default", "tiny")
@@ -377,6 +382,7 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
     if phi_cfg != cfg.phi:  # config.json holds the resolved config (e.g. the anchor chosen on these videos)
         cfg = dataclasses.replace(cfg, phi=phi_cfg)
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
+    experts = at_env_steps(experts, cfg)
     names = tuple(experts[0].phi.names)
     if any(tuple(e.phi.names) != names for e in experts):
         raise InputError("the videos gave phi with different components; use one detector for all of them")
@@ -386,6 +392,46 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
         for t in range(len(e.phi)):
             viewer.video_phi(i, t, e.track.pos_px[t] if e.track.found[t] else None, "agent")
     return experts, cfg
+
+
+def at_env_steps(experts: Sequence[ExpertVideo], cfg: LearnConfig) -> list[ExpertVideo]:
+    """The videos at one frame per env step: the frame stride given (--frame-stride) or found from the videos and the
+    env's own frames (vidimit.stride; one line on stderr says what was chosen). Tracks and frames are subsampled
+    once here, so every later step (phi, predictor, inference, policy) pairs one frame with one env step."""
+    from vidimit.explorer import make_env, render_rgb
+    from vidimit.frames import preprocess
+    from vidimit.phi import phi_from_track
+    from vidimit.stride import StrideEstimate, estimate_stride, step_frames, subsample_track
+
+    if cfg.frame_stride:
+        est = StrideEstimate(cfg.frame_stride, tuple(0 for _ in experts), 0.0, 0.0, float("nan"), given=True)
+    else:
+        env = make_env(cfg.env_id, cfg.env_kwargs)  # its own env: the run's env and its RNG are left untouched
+        try:
+            env.reset(seed=cfg.seed)
+            rng = np.random.default_rng(cfg.seed)
+            frames = [preprocess(render_rgb(env, cfg.env_id))]
+            for _ in range(60):
+                _, _, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))
+                frames.append(preprocess(render_rgb(env, cfg.env_id)))
+                if term or trunc:
+                    break
+        finally:
+            env.close()
+        est = estimate_stride([e.frames80 for e in experts], np.stack(frames))
+    sys.stderr.write(f"vidimit learn: {est.line()}\n")
+    if est.stride == 1:
+        return list(experts)
+    out = []
+    for e, phase in zip(experts, est.phases, strict=True):
+        track = subsample_track(e.track, est.stride, phase)
+        try:
+            phi = phi_from_track(track, cfg.phi)
+        except InputError as err:
+            raise InputError(f"{e.path}: {err}") from None
+        out.append(dataclasses.replace(e, track=track, phi=phi,
+                                       frames80=e.frames80[step_frames(len(e.frames80), est.stride, phase)]))
+    return out
 
 
 def fit_predictor(experts: Sequence[ExpertVideo], cfg: LearnConfig, run: Path, names: tuple[str, ...],

@@ -32,6 +32,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="env steps for refining the cloned policy by playing (vidimit.refine; default: the "
                         "preset's, 120000); 0 = off, policy.pt is then the clone")
     p.add_argument("--device", default=None, choices=("cpu", "cuda"), help="torch device for the DQN and the policy")
+    p.add_argument("--frame-stride", type=int, default=None, metavar="K",
+                   help="video frames per env step (e.g. 2 for a video with every frame shown twice; default: "
+                        "found from the videos, and one line says what was chosen)")
     p.add_argument("--preset", default=None, metavar="NAME",
                    help="videos: default (the benchmarked settings) or tiny (seconds; for tests); "
                         "state demos: see vidimit.continuous")
@@ -58,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
     learn_command(args.inputs, resume=args.resume, out=args.out, force_new=args.force_new, env=args.env,
                   env_kwargs=args.env_kwargs, detector=args.detector, seed=args.seed, steps=args.steps,
                   refine_steps=args.refine_steps,
-                  device=args.device, preset_name=args.preset, settings=args.set, dynamics=args.dynamics,
+                  device=args.device, preset_name=args.preset, dynamics=args.dynamics,
+                  settings=[*(args.set or []), *([f"frame_stride={args.frame_stride}"] if args.frame_stride is not None
+                                                 else [])] or None,
                   truth=args.truth, progress=not args.quiet,
                   open_viewer=lambda run_dir, name: make_viewer_from_args(args, run_dir, name=name))
     return 0
