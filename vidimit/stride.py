@@ -49,13 +49,13 @@ class StrideEstimate:
 
     def line(self) -> str:
         if self.given:
-            return f"frame stride {self.stride} (given): every {self.stride}th video frame is one env step"
+            return f"frame stride {self.stride} (given): one video frame in {self.stride} is used per env step"
         if self.stride == 1:
             return (f"frame stride 1: every video frame is one env step (no stride up to {MAX_STRIDE} repeats the "
                     f"picture within a step; the env's frame changes by {self.env_change:.1f} grey levels a step)")
         return (f"frame stride {self.stride}: the videos repeat each picture for {self.stride} frames (change "
                 f"within a step {self.within:.2f} vs {self.across:.2f} across, the env's own {self.env_change:.2f} "
-                f"a step), so every {self.stride}th frame is one env step; override with --frame-stride K")
+                f"a step), so one frame in {self.stride} is used per env step; override with --frame-stride K")
 
 
 def frame_changes(frames80: np.ndarray) -> np.ndarray:
