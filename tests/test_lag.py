@@ -140,3 +140,26 @@ def test_replay_keeps_previous_actions(tmp_path):
     back = ReplayBuffer.load(tmp_path / "r.npz").as_transitions()
     assert back.prev_actions is not None and back.prev_actions.shape == (6, 2)
     assert back.prev_actions[3].tolist() == [2, -1] and back.prev_actions[0, 0] == -1
+
+
+def test_pinned_at_a_wall_the_decoder_prefers_the_common_action(fitted):
+    """At a wall, NOOP, a press into it and a press the next one cancels all leave the paddle still: phi cannot
+    tell them apart there, and the action prior of the first pass (the expert mostly waits) settles the tie."""
+    game, dyn, _ = fitted
+    if game != "catcher":
+        pytest.skip("the wall is Catcher's")
+    from vidimit.envs import catcher as C  # noqa: N812
+
+    def hug_left_wall(info, rng):  # run to the left wall and wait there (as the expert would), come back now and then
+        t, settled = info["step"], info["paddle_x"] + info["pending_dx"]
+        if t % 100 < 70:
+            return 2 if settled > 0 else 0
+        return 1 if settled < 60 else 0
+
+    phi, acts = play(game, hug_left_wall, 5, 600)
+    at_wall = phi.values[:-1, 0] == (C.PADDLE_W - 1) / 2
+    assert at_wall.mean() > 0.3
+    inferred, _ = infer_all([phi], dyn)
+    assert agreement(inferred[0], acts, inferred[0].valid) >= 0.97
+    no_prior, _ = infer_all([phi], dyn, InferenceConfig(prior_weight=0.0))
+    assert agreement(inferred[0], acts) >= agreement(no_prior[0], acts)

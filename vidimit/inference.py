@@ -44,10 +44,16 @@ class InferenceConfig:
     action effect (the largest median gap between two actions' predictions) are the same for f at a step;
     merge_quantile: ... at this fraction of the expert's steps or more, they are merged. Relative, so no game's
     pixel scale is built in: on Flapper and Catcher a copied action's gap stays under 0.05 of the effect at
-    99.5% of the steps, the closest real pair's over 0.1 at 99.5% (tests/test_lag.py)."""
+    99.5% of the steps, the closest real pair's over 0.1 at 99.5% (tests/test_lag.py).
+
+    prior_weight: with an action history, the decoder adds prior_weight x that effect x -log p(a_t), p the action
+    rates of a first decoding: a tie-breaker where phi cannot tell (the agent pinned at a wall, where NOOP, a
+    press into the wall and a press cancelled by the next one all leave it still), too small to outvote a real
+    difference (Catcher: 0.42 px per nat against 3 px for one step of a press)."""
 
     merge_tol: float = 0.1
     merge_quantile: float = 0.995
+    prior_weight: float = 0.05  # sequence decoding: x the largest typical action effect, per nat of -log p(action)
 
 
 def _history(dynamics: object) -> int:
@@ -110,6 +116,30 @@ def decode(costs: np.ndarray, n_actions: int, history: int,
     return actions, np.nan_to_num(margin, nan=np.inf).astype(np.float32)
 
 
+def _pair_gaps(preds: list[np.ndarray], n: int, H: int) -> dict[tuple[int, int], np.ndarray]:
+    """Per pair of actions, per step: how far swapping them in some position of the window moves f's prediction
+    (averaged over the window's other actions)."""
+    P = np.concatenate([np.asarray(p, np.float64) for p in preds if len(p)], axis=0)
+    T, D = len(P), P.shape[-1]
+    grid = P.reshape((T,) + (n,) * (H + 1) + (D,))
+    gaps: dict[tuple[int, int], np.ndarray] = {}
+    for a in range(n):
+        for b in range(a + 1, n):
+            gap = np.zeros(T)
+            for j in range(H + 1):
+                d = np.linalg.norm(np.take(grid, a, axis=1 + j) - np.take(grid, b, axis=1 + j), axis=-1)
+                gap = np.maximum(gap, d.reshape(T, -1).mean(axis=1))
+            gaps[a, b] = gap
+    return gaps
+
+
+def effect_scale(preds: list[np.ndarray], n_actions: int, history: int) -> float:
+    """The largest typical action effect: the largest median (over steps) gap between two actions' predictions."""
+    if not any(len(p) for p in preds) or n_actions < 2:
+        return 0.0
+    return max(float(np.median(g)) for g in _pair_gaps(preds, n_actions, history).values())
+
+
 def indistinguishable(errors_or_preds: list[np.ndarray], n_actions: int, history: int,
                       cfg: InferenceConfig = InferenceConfig()) -> list[tuple[int, ...]]:
     """Groups (of 2 or more) of actions that f cannot tell apart at the expert's steps.
@@ -121,19 +151,9 @@ def indistinguishable(errors_or_preds: list[np.ndarray], n_actions: int, history
     1 - merge_quantile of the steps.
     """
     n, H = int(n_actions), int(history)
-    P = np.concatenate([np.asarray(p, np.float64) for p in errors_or_preds if len(p)], axis=0)
-    if len(P) == 0 or n < 2:
+    if not any(len(p) for p in errors_or_preds) or n < 2:
         return []
-    T, D = len(P), P.shape[-1]
-    grid = P.reshape((T,) + (n,) * (H + 1) + (D,))
-    gaps: dict[tuple[int, int], np.ndarray] = {}
-    for a in range(n):
-        for b in range(a + 1, n):
-            gap = np.zeros(T)
-            for j in range(H + 1):
-                d = np.linalg.norm(np.take(grid, a, axis=1 + j) - np.take(grid, b, axis=1 + j), axis=-1)
-                gap = np.maximum(gap, d.reshape(T, -1).mean(axis=1))
-            gaps[a, b] = gap
+    gaps = _pair_gaps(errors_or_preds, n, H)
     scale = max(float(np.median(g)) for g in gaps.values())
     same = np.eye(n, dtype=bool)
     for (a, b), gap in gaps.items():
@@ -167,17 +187,18 @@ def _valid(phi: Phi, skip_first: bool) -> np.ndarray:
 
 
 def infer_actions(phi: Phi, dynamics: DiscreteDynamics, skip_first: bool = True,
-                  allowed: np.ndarray | None = None) -> InferredActions:
+                  allowed: np.ndarray | None = None, prior: np.ndarray | None = None) -> InferredActions:
     """Discrete actions for one trajectory of T+1 phis -> InferredActions with T entries.
 
     skip_first: mark t = 0 invalid (phi[0]'s backward-difference velocity is unobserved); pass False for
     state trajectories whose first velocity is measured. allowed: [n] bool, the actions that may be inferred
     (the others were merged, see `indistinguishable`); default all. A dynamics model with an action history
     (`history` > 0) is decoded as a sequence (`decode`); without one, this is the per-step argmin.
+    prior: [n] a cost added for each action taken (phi units), for the sequence decoder's ties (see infer_all).
     """
     valid = _valid(phi, skip_first)
     H = _history(dynamics)
-    if H == 0 and allowed is None:
+    if H == 0 and allowed is None and prior is None:
         err = action_errors(phi.values, dynamics)
         order = np.argsort(err, axis=1, kind="stable")
         rows = np.arange(len(err))
@@ -188,6 +209,9 @@ def infer_actions(phi: Phi, dynamics: DiscreteDynamics, skip_first: bool = True,
     costs = window_errors(phi.values, dynamics)
     if H > 0:  # a step without evidence must not steer its neighbours' actions through the shared window
         costs = np.where(valid[:, None], costs, 0.0)
+    if prior is not None:
+        n = int(dynamics.n_actions)
+        costs = costs + np.asarray(prior, np.float64)[np.arange(costs.shape[1]) % n][None, :]
     actions, conf = decode(costs, int(dynamics.n_actions), H, allowed)
     return InferredActions(actions=actions, confidence=conf, valid=valid, source=phi.source)
 
@@ -212,7 +236,14 @@ def infer_all(phis: list[Phi], dynamics: DiscreteDynamics, cfg: InferenceConfig 
         allowed = np.ones(n, bool)
         for g in groups:
             allowed[list(g[1:])] = False
-    return [infer_actions(phi, dynamics, skip_first, allowed) for phi in phis], groups
+    inferred = [infer_actions(phi, dynamics, skip_first, allowed) for phi in phis]
+    if H == 0 or cfg.prior_weight <= 0 or not preds:
+        return inferred, groups
+    # sequence decoding: a second pass with the first pass's action rates as a small prior (ties at walls)
+    acts = np.concatenate([inf.actions[inf.valid] for inf in inferred])
+    rates = (np.bincount(acts, minlength=n) + 1.0) / (len(acts) + n)
+    prior = cfg.prior_weight * effect_scale(preds, n, H) * -np.log(rates)
+    return [infer_actions(phi, dynamics, skip_first, allowed, prior) for phi in phis], groups
 
 
 def merged_line(groups: list[tuple[int, ...]], names: list[str] | None = None) -> str:
