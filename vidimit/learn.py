@@ -382,7 +382,7 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
     if phi_cfg != cfg.phi:  # config.json holds the resolved config (e.g. the anchor chosen on these videos)
         cfg = dataclasses.replace(cfg, phi=phi_cfg)
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
-    experts = at_env_steps(experts, cfg)
+    experts = at_env_steps(experts, cfg, announce=progress)
     names = tuple(experts[0].phi.names)
     if any(tuple(e.phi.names) != names for e in experts):
         raise InputError("the videos gave phi with different components; use one detector for all of them")
@@ -394,10 +394,12 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
     return experts, cfg
 
 
-def at_env_steps(experts: Sequence[ExpertVideo], cfg: LearnConfig) -> list[ExpertVideo]:
+def at_env_steps(experts: Sequence[ExpertVideo], cfg: LearnConfig, announce: bool = True) -> list[ExpertVideo]:
     """The videos at one frame per env step: the frame stride given (--frame-stride) or found from the videos and the
     env's own frames (vidimit.stride; one line on stderr says what was chosen). Tracks and frames are subsampled
-    once here, so every later step (phi, predictor, inference, policy) pairs one frame with one env step."""
+    once here, so every later step (phi, predictor, inference, policy) pairs one frame with one env step.
+    announce=False (--quiet) keeps the line only where the stride changes what learn does (not 1, or given), so a
+    quiet run that fails still says one line: its error."""
     from vidimit.explorer import make_env, render_rgb
     from vidimit.frames import preprocess
     from vidimit.phi import phi_from_track
@@ -419,7 +421,8 @@ def at_env_steps(experts: Sequence[ExpertVideo], cfg: LearnConfig) -> list[Exper
         finally:
             env.close()
         est = estimate_stride([e.frames80 for e in experts], np.stack(frames))
-    sys.stderr.write(f"vidimit learn: {est.line()}\n")
+    if announce or est.stride != 1 or est.given:
+        sys.stderr.write(f"vidimit learn: {est.line()}\n")
     if est.stride == 1:
         return list(experts)
     out = []
