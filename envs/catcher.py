@@ -21,6 +21,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from vidimit.envs._window import FrameWindow
+
 # --- the game's constants --------------------------------------------------------------------------
 SCREEN_W = 160
 SCREEN_H = 210
@@ -105,7 +107,7 @@ def paddle_sprite() -> np.ndarray:
 # --- the env -----------------------------------------------------------------------------------------
 
 
-class CatcherEnv(gym.Env):
+class CatcherEnv(FrameWindow, gym.Env):
     """Catch the small objects that fall from the sky with a paddle that slides along the bottom.
 
     ## Action space
@@ -148,6 +150,7 @@ class CatcherEnv(gym.Env):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": FPS}
+    window_caption: ClassVar[str] = "vidimit Catcher"
 
     def __init__(self, render_mode: str | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -241,34 +244,3 @@ class CatcherEnv(gym.Env):
         frame[PADDLE_Y:PADDLE_Y + PADDLE_H, self._x:self._x + PADDLE_W] = PADDLE_COLOR
         return frame
 
-    def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; use render_mode='rgb_array' or 'human'")
-            return None
-        if self.render_mode == "rgb_array":
-            return self._frame
-        import pygame
-
-        import vidimit  # noqa: F401  (headless defaults unless the user set SDL_VIDEODRIVER)
-
-        if self._window is None:
-            pygame.init()
-            pygame.display.init()
-            pygame.display.set_caption("vidimit Catcher")
-            self._window = pygame.display.set_mode((SCREEN_W, SCREEN_H))
-            self._clock = pygame.time.Clock()
-        pygame.event.pump()
-        surf = pygame.image.frombuffer(self._frame.tobytes(), (SCREEN_W, SCREEN_H), "RGB")
-        self._window.blit(surf, (0, 0))
-        pygame.display.flip()
-        self._clock.tick(self.metadata["render_fps"])
-        return None
-
-    def close(self) -> None:
-        if self._window is not None:
-            import pygame
-
-            pygame.display.quit()
-            pygame.quit()
-            self._window = None
-            self._clock = None

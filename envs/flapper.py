@@ -23,6 +23,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from vidimit.envs._window import FrameWindow
+
 # --- the classic game's constants ------------------------------------------------------------
 SCREEN_W = 288
 SCREEN_H = 512
@@ -324,7 +326,7 @@ def bird_sprites(theme: FlapperTheme | dict[str, Any] | str | None = None) -> li
 # --- the env ---------------------------------------------------------------------------------------
 
 
-class FlapperEnv(gym.Env):
+class FlapperEnv(FrameWindow, gym.Env):
     """Fly a bird through gaps between pipes, as in the classic Flappy Bird.
 
     ## Action space
@@ -371,6 +373,7 @@ class FlapperEnv(gym.Env):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": FPS}
+    window_caption: ClassVar[str] = "vidimit Flapper"
 
     def __init__(self, render_mode: str | None = None, theme: FlapperTheme | dict[str, Any] | str | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -531,34 +534,3 @@ class FlapperEnv(gym.Env):
         roi[...] = (roi * inv + rgb + 128) >> 8  # uint16: at most 255 * 256 + 129, no overflow
         return frame
 
-    def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; use render_mode='rgb_array' or 'human'")
-            return None
-        if self.render_mode == "rgb_array":
-            return self._frame
-        import pygame
-
-        import vidimit  # noqa: F401  (headless defaults unless the user set SDL_VIDEODRIVER)
-
-        if self._window is None:
-            pygame.init()
-            pygame.display.init()
-            pygame.display.set_caption("vidimit Flapper")
-            self._window = pygame.display.set_mode((SCREEN_W, SCREEN_H))
-            self._clock = pygame.time.Clock()
-        pygame.event.pump()
-        surf = pygame.image.frombuffer(self._frame.tobytes(), (SCREEN_W, SCREEN_H), "RGB")
-        self._window.blit(surf, (0, 0))
-        pygame.display.flip()
-        self._clock.tick(self.metadata["render_fps"])
-        return None
-
-    def close(self) -> None:
-        if self._window is not None:
-            import pygame
-
-            pygame.display.quit()
-            pygame.quit()
-            self._window = None
-            self._clock = None
