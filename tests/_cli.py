@@ -12,6 +12,13 @@ from collections.abc import Callable, Sequence
 ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy", "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
 
 
+def one_line_exit_2(r: subprocess.CompletedProcess) -> None:
+    """Bad input as the project promises it: exit code 2 and one line on stderr, no traceback."""
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
 def interrupt_cli(args: Sequence[str], ready: Callable[[], bool], timeout: float = 240,
                   poll: float = 0.2, env: dict[str, str] | None = None) -> tuple[int, str]:
     """Start `vidimit ARGS`, wait until `ready()` says the moment has come, send SIGINT; -> (exit code, stderr).

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _cli import ENV, interrupt_cli
+from _cli import ENV, interrupt_cli, one_line_exit_2
 
 VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
 
@@ -118,23 +118,17 @@ def test_compare_adds_the_model_free_baselines(run):
         assert 1 <= a["mean_length"] <= 80
 
 
-def _one_line_exit_2(r: subprocess.CompletedProcess) -> None:
-    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
-
-
 def test_bad_input_is_one_line_and_loses_nothing(run, rec, tmp_path):
     run_dir, r = run
     assert r.returncode == 0
     before = {p: p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()}
-    _one_line_exit_2(cli("learn", str(rec), "--out", str(run_dir), "--quiet"))  # existing run, no --resume
+    one_line_exit_2(cli("learn", str(rec), "--out", str(run_dir), "--quiet"))  # existing run, no --resume
     assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()} == before
-    _one_line_exit_2(cli("learn", str(rec), "--env", "Pendulum-v1", "--out", str(tmp_path / "a"), "--quiet"))
-    _one_line_exit_2(cli("learn", str(rec), "--env-kwargs", "nonsense", "--out", str(tmp_path / "b"), "--quiet"))
-    _one_line_exit_2(cli("learn", str(rec), "--env-kwargs", "no_such_arg=1", "--out", str(tmp_path / "c"),
+    one_line_exit_2(cli("learn", str(rec), "--env", "Pendulum-v1", "--out", str(tmp_path / "a"), "--quiet"))
+    one_line_exit_2(cli("learn", str(rec), "--env-kwargs", "nonsense", "--out", str(tmp_path / "b"), "--quiet"))
+    one_line_exit_2(cli("learn", str(rec), "--env-kwargs", "no_such_arg=1", "--out", str(tmp_path / "c"),
                          "--quiet"))
-    _one_line_exit_2(cli("learn", str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "d"), "--quiet"))
+    one_line_exit_2(cli("learn", str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "d"), "--quiet"))
     # a detector that finds nothing in the videos (a sprite no frame shows)
     import cv2
 
@@ -145,12 +139,12 @@ def test_bad_input_is_one_line_and_loses_nothing(run, rec, tmp_path):
     cv2.imwrite(str(tmp_path / "odd.png"), sprite)
     r2 = cli("learn", str(rec), "--detector", f"template:{tmp_path / 'odd.png'}", "--out", str(tmp_path / "e"),
              "--quiet", "--rerun", "off")
-    _one_line_exit_2(r2)
+    one_line_exit_2(r2)
     assert "found" in r2.stderr
     for d in "abcde":
         assert not (tmp_path / d).exists()
     # --resume of something that is not a run, or of a run whose checkpoint is corrupt
-    _one_line_exit_2(cli("learn", "--resume", str(tmp_path / "nowhere")))
+    one_line_exit_2(cli("learn", "--resume", str(tmp_path / "nowhere")))
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "config.json").write_text((run_dir / "config.json").read_text())
@@ -158,7 +152,7 @@ def test_bad_input_is_one_line_and_loses_nothing(run, rec, tmp_path):
     for p in (run_dir / "tracks").glob("*.npz"):
         (broken / "tracks" / p.name).write_bytes(p.read_bytes())
     (broken / "predictor.pt").write_bytes(b"garbage")
-    _one_line_exit_2(cli("learn", "--resume", str(broken), "--quiet", "--rerun", "off"))
+    one_line_exit_2(cli("learn", "--resume", str(broken), "--quiet", "--rerun", "off"))
     assert (broken / "predictor.pt").read_bytes() == b"garbage"
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _cli import ENV, interrupt_cli
+from _cli import ENV, interrupt_cli, one_line_exit_2
 
 VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
 TESTS = Path(__file__).resolve().parent
@@ -22,12 +22,6 @@ NAN_ENV = {**ENV, "PYTHONPATH": os.pathsep.join([str(TESTS), ENV.get("PYTHONPATH
 
 def cli(*args: str, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([*VIDIMIT, *args], capture_output=True, text=True, timeout=timeout, env=env or ENV)
-
-
-def _one_line_exit_2(r: subprocess.CompletedProcess) -> None:
-    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
 
 
 @pytest.fixture(scope="module")
@@ -137,5 +131,5 @@ def test_resume_of_a_run_made_before_refine_finishes_without_it(run, tmp_path):
 
 @pytest.mark.parametrize("value", ["-1", "abc", "1.5"])
 def test_bad_refine_steps_is_one_line(value, rec, tmp_path):
-    _one_line_exit_2(cli("learn", str(rec), "--refine-steps", value, "--out", str(tmp_path / "x"), "--quiet"))
+    one_line_exit_2(cli("learn", str(rec), "--refine-steps", value, "--out", str(tmp_path / "x"), "--quiet"))
     assert not (tmp_path / "x").exists()
