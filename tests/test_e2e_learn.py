@@ -154,6 +154,11 @@ def test_bad_input_is_one_line_and_loses_nothing(run, rec, tmp_path):
     (broken / "predictor.pt").write_bytes(b"garbage")
     one_line_exit_2(cli("learn", "--resume", str(broken), "--quiet", "--rerun", "off"))
     assert (broken / "predictor.pt").read_bytes() == b"garbage"
+    # a setting beside --resume: the line names the flag the user gave (not the --set it becomes)
+    r3 = cli("learn", "--resume", str(run_dir), "--frame-stride", "2", "--quiet")
+    one_line_exit_2(r3)
+    assert "drop --frame-stride" in r3.stderr and "--set" not in r3.stderr
+    assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()} == before
 
 
 def test_resume_of_a_finished_run_only_rebuilds_the_summary(run):

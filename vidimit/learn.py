@@ -741,7 +741,7 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
                   force_new: bool = False, env: str | None = None, env_kwargs: Sequence[str] | None = None,
                   detector: str | None = None, seed: int | None = None, steps: int | None = None,
                   refine_steps: int | None = None, device: str | None = None, preset_name: str | None = None,
-                  settings: Sequence[str] | None = None,
+                  settings: Sequence[str] | None = None, frame_stride: int | None = None,
                   dynamics: str | None = None, truth: str | None = None, progress: bool = True,
                   open_viewer: Callable[[Path, str], Any] | None = None) -> dict[str, Any]:
     """`vidimit learn`: check everything, make (or reopen) the run folder, learn; returns the summary.
@@ -751,7 +751,8 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
     an old one; a new run that fails on its input leaves no folder. env_kwargs / settings are K=V words
     (`--env-kwargs`, `--set`: STAGE__FIELD reaches into a stage's config). open_viewer(run_dir, name): the
     viewer (side channel) for the run, or None for none. Ctrl-C leaves the last completed cycle and says how to
-    go on. refine_steps: refine's env-step budget (None: the preset's; 0: off).
+    go on. refine_steps: refine's env-step budget (None: the preset's; 0: off). frame_stride: video frames per
+    env step (None: the preset's; 0: found from the videos).
     """
     if truth is not None and not Path(truth).is_dir():
         raise InputError(f"--truth {truth}: no such folder (give a recordings folder or its truth/)")
@@ -771,7 +772,8 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
         clash = [f for f, v in (("VIDEO", inputs), ("--env", env), ("--env-kwargs", env_kwargs),
                                 ("--detector", detector), ("--out", out), ("--seed", seed), ("--steps", steps),
                                 ("--preset", preset_name), ("--set", settings),
-                                ("--refine-steps", refine_steps is not None)) if v]
+                                ("--refine-steps", refine_steps is not None),
+                                ("--frame-stride", frame_stride is not None)) if v]
         if clash:
             raise InputError(f"--resume continues the run with its own settings (RUN/config.json); drop "
                              f"{', '.join(clash)}")
@@ -805,7 +807,8 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
             if steps < 1:
                 raise InputError(f"--steps must be >= 1, got {steps}")
             overrides["budget_steps"] = steps
-        cfg = apply_settings(preset(preset_name or "default", **overrides), settings)
+        stride = [f"frame_stride={frame_stride}"] if frame_stride is not None else []
+        cfg = apply_settings(preset(preset_name or "default", **overrides), [*(settings or []), *stride])
         if refine_steps is not None:
             if refine_steps < 0:
                 raise InputError(f"--refine-steps must be >= 0 (0 turns refine off), got {refine_steps}")

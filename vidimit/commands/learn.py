@@ -62,8 +62,7 @@ def run(args: argparse.Namespace) -> int:
                   env_kwargs=args.env_kwargs, detector=args.detector, seed=args.seed, steps=args.steps,
                   refine_steps=args.refine_steps,
                   device=args.device, preset_name=args.preset, dynamics=args.dynamics,
-                  settings=[*(args.set or []), *([f"frame_stride={args.frame_stride}"] if args.frame_stride is not None
-                                                 else [])] or None,
+                  settings=args.set, frame_stride=args.frame_stride,
                   truth=args.truth, progress=not args.quiet,
                   open_viewer=lambda run_dir, name: make_viewer_from_args(args, run_dir, name=name))
     return 0
