@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH)
-	$(BIN)/python -m pip install -q -e '.[dev,mujoco]'
+	$(BIN)/python -m pip install -q -e '.[dev,mujoco,ray]'  # ray: the --ray tests (a default install has none)
 	touch $(STAMP)
 
 test: $(STAMP)

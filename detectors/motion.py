@@ -149,8 +149,10 @@ def track_warnings(track: Track, name: str | None = None, still_px: float = 1.0,
     never moves: every found position lies within `still_px` of the others (in x and y) over >= `min_frames`
       found frames. An agent that never moves gives no evidence to learn from, and a detector locked onto
       scenery that looks like the sprite gives exactly this.
-    jumps: a step between consecutive found frames longer than max(8 px, 6 x the 90th percentile of all steps):
-      the agent does not teleport, a detector switching between it and a look-alike does.
+    jumps: a step between two detections at most 3 frames apart longer than max(8 px, 6 x the 90th percentile of
+      the steps between consecutive frames): the agent does not teleport, a detector switching between it and a
+      look-alike does. Up to 3 frames apart: a detector that starts each video afresh may lose the agent for a frame
+      or two where it jumps, then find it again far away.
     """
     src = name or track.source or "track"
     f = track.found
@@ -168,11 +170,14 @@ def track_warnings(track: Track, name: str | None = None, still_px: float = 1.0,
     if both.sum() >= min_frames:
         step = np.linalg.norm(np.diff(track.pos_px.astype(np.float64), axis=0), axis=1)[both]
         limit = max(8.0, 6.0 * float(np.percentile(step, 90)))
-        big = step > limit
+        idx = np.flatnonzero(f)
+        near = np.diff(idx) <= 3  # detections at most 3 frames apart (2 missed between them)
+        hop = np.linalg.norm(np.diff(p, axis=0), axis=1)[near]
+        big = hop > limit
         if big.any():
-            t = int(np.flatnonzero(both)[np.argmax(step)]) + 1
+            t = int(idx[1:][near][np.argmax(hop)])
             out.append(f"warning: {Path(src).name}: the detected agent jumps {int(big.sum())} time(s) further than "
-                       f"{limit:.0f} px between consecutive frames (largest {step.max():.0f} px, at frame {t}): the "
+                       f"{limit:.0f} px between nearby frames (largest {hop.max():.0f} px, at frame {t}): the "
                        f"detector may switch between the agent and a look-alike; look at `vidimit detect {src} "
                        f"--out t.npz --preview preview.mp4` and check --detector")
     return out

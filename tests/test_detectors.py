@@ -1,6 +1,7 @@
 """Detectors on short videos recorded with the project's own env (truth from info), a re-coloured textured variant,
 a classic-FlapPyBird-style synthetic game (pygame-rotated sprite blitted by its corner), bad specs, and the CLI."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -456,7 +457,8 @@ def test_tracks_that_never_move_or_jump_get_one_warning_line(tmp_path):
         frozen = [ln for ln in lines if "frozen.mp4" in ln]
         joined = [ln for ln in lines if "joined.mp4" in ln]
         assert len(frozen) == 1 and "never moves" in frozen[0] and "--preview" in frozen[0], lines
-        assert len(joined) == 1 and "jumps" in joined[0] and "at frame 60" in joined[0], lines
+        # at the join (frame 60), or where a detector that lost the agent there finds it again, a frame or two on
+        assert len(joined) == 1 and "jumps" in joined[0] and re.search(r"at frame 6[012]\b", joined[0]), lines
 
 
 def test_learn_with_a_detector_that_finds_nothing_is_one_error_line(tmp_path):

@@ -199,7 +199,7 @@ def env_from_meta(meta: Mapping[str, Any], env_id: str | None, env_kwargs: Mappi
 
 def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None,
              episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
-             viewer: Any = None, progress: bool = True) -> EvalResult:
+             viewer: Any = None, progress: bool = True, engine: Any = None) -> EvalResult:
     """Play `episodes` episodes, each in a fresh env seeded `seed + i`; the policy acts greedily.
 
     env_id / env_kwargs default to the checkpoint's meta (or the run's config.json), then to the flapper.
@@ -213,29 +213,127 @@ def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping
     else:
         actor, n_actions = StatePolicyActor(policy), None
     return rollouts(actor, n_actions, env_id, env_kwargs, episodes=episodes, seed=seed,
-                    max_steps=max_steps, video_path=video_path, viewer=viewer, progress=progress)
+                    max_steps=max_steps, video_path=video_path, viewer=viewer, progress=progress, engine=engine)
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One evaluation episode, self-contained so it plays the same in this process, a worker process or a Ray
+    task (vidimit.parallel): a fresh env seeded `seed` (the episode's own; seed + i of the run), the actor reset."""
+
+    index: int
+    seed: int
+    actor: Any
+    env_id: str
+    env_kwargs: dict[str, Any]
+    max_steps: int | None
+    need_discrete: bool
+    n: int  # the env's action count (0: a continuous action space)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode's outcome; score None where the env reports none. action_counts: [n] int64."""
+
+    ret: float
+    length: int
+    truncated: bool
+    score: float | None
+    action_counts: np.ndarray
+
+
+def play_episode(job: EpisodeJob, writer: Any = None, viewer: Any = None) -> EpisodeResult:
+    """Play one episode (the per-episode function `rollouts` maps); writer / viewer: this process only."""
+    import torch
+
+    from vidimit.explorer import make_env, render_rgb
+    from vidimit.frames import FrameStacker
+
+    # One sample per forward pass: torch's thread pool only adds overhead, and on a busy machine its spinning
+    # threads cost 30 ms a step instead of under 1 ms (measured with 2 threads under load).
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    discrete = job.n > 0
+    counts = np.zeros(job.n, np.int64)
+    actor, i = job.actor, job.index
+    env = make_env(job.env_id, job.env_kwargs, require_discrete=job.need_discrete)
+    try:
+        limit = job.max_steps
+        if limit is None:
+            spec_limit = getattr(env.spec, "max_episode_steps", None) if env.spec else None
+            limit = spec_limit or DEFAULT_MAX_STEPS
+        obs, info = env.reset(seed=job.seed)
+        actor.reset()
+        frame = render_rgb(env, job.env_id)
+        stacker = FrameStacker()
+        stack = stacker.reset(frame)
+        if writer is not None:
+            writer.open(env, frame)
+        ret, steps, truncated = 0.0, 0, False
+        while True:
+            if writer is not None:
+                writer.write(frame)
+            if viewer is not None:
+                viewer.eval_frame(i, steps, frame)
+            action = actor.act(stack, obs, info)
+            if discrete:
+                action = int(action)
+                counts[action] += 1
+            if viewer is not None:
+                viewer.eval_action(i, steps, action)
+            obs, reward, term, trunc, info = env.step(action)
+            ret += float(reward)
+            steps += 1
+            frame = render_rgb(env, job.env_id)  # frame t+1, what action t led to
+            stack = stacker.push(frame)
+            if term or trunc or steps >= limit:
+                truncated = bool(trunc or (steps >= limit and not term))
+                break
+        if writer is not None:
+            writer.write(frame)  # the final frame, so the video shows how the episode ended
+    finally:
+        env.close()
+        torch.set_num_threads(prev_threads)
+    score = float(info["score"]) if isinstance(info, dict) and "score" in info else None
+    return EpisodeResult(ret=ret, length=steps, truncated=truncated, score=score, action_counts=counts)
+
+
+class _LazyVideo:
+    """The --video writer, opened on the first episode's first frame (its size and the env's fps)."""
+
+    def __init__(self, path: str):
+        self.path, self.writer = path, None
+
+    def open(self, env: Any, frame: np.ndarray) -> None:
+        if self.writer is None:
+            from vidimit.video import VideoWriter
+
+            fps = float(env.metadata.get("render_fps") or 30)
+            self.writer = VideoWriter(self.path, fps, (frame.shape[1], frame.shape[0]))
+
+    def write(self, frame: np.ndarray) -> None:
+        self.writer.write(frame)  # type: ignore[union-attr]
 
 
 def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mapping[str, Any] | None = None,
              episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
-             viewer: Any = None, progress: bool = True, desc: str = "evaluate") -> EvalResult:
+             viewer: Any = None, progress: bool = True, desc: str = "evaluate", engine: Any = None) -> EvalResult:
     """Play `episodes` episodes with `actor`, episode i in a fresh env seeded `seed + i` (see `evaluate`).
 
     `n_actions`: what the actor was made for (InputError if the env's action space differs); None = any.
+    engine: spread the episodes over worker processes or Ray (vidimit.parallel; the actor must pickle); each
+    episode's result is the same on every engine. A video or a viewer that logs frames plays in this process.
     """
     from tqdm import tqdm
 
-    from vidimit.explorer import make_env, render_rgb
-    from vidimit.frames import FrameStacker
-    from vidimit.viewer import NullViewer
+    from vidimit.explorer import make_env
+    from vidimit.parallel import Engine, pmap
 
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
     if max_steps is not None and max_steps < 1:
         raise InputError(f"--max-steps must be >= 1, got {max_steps}")
     env_kwargs = dict(env_kwargs or {})
-    viewer = viewer if viewer is not None else NullViewer()
-
     need_discrete = n_actions is not None
     probe = make_env(env_id, env_kwargs, require_discrete=need_discrete)  # fail on a bad id / kwargs / space first
     discrete = hasattr(probe.action_space, "n")  # a Box (continuous) space: no per-action counts
@@ -243,80 +341,44 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     probe.close()
     if n_actions is not None and n != n_actions:
         raise InputError(f"env {env_id!r} has {n} actions, the policy was trained for {n_actions}")
-    returns, lengths, scores, truncs = [], [], [], []
-    has_score = True
-    counts = np.zeros(n, np.int64)
-    writer = None
+    jobs = [EpisodeJob(index=i, seed=seed + i, actor=actor, env_id=env_id, env_kwargs=env_kwargs,
+                       max_steps=max_steps, need_discrete=need_discrete, n=n) for i in range(episodes)]
+    engine = engine or Engine()
+    side = video_path is not None or (viewer is not None and getattr(viewer, "enabled", False))
     t0 = time.perf_counter()
-    bar = tqdm(range(episodes), desc=desc, unit="ep", disable=not progress, leave=False)
-    # One sample per forward pass: torch's thread pool only adds overhead, and on a busy machine its spinning
-    # threads cost 30 ms a step instead of under 1 ms (measured with 2 threads under load).
-    import torch
-
-    prev_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        for i in bar:
-            env = make_env(env_id, env_kwargs, require_discrete=need_discrete)
-            try:
-                limit = max_steps
-                if limit is None:
-                    spec_limit = getattr(env.spec, "max_episode_steps", None) if env.spec else None
-                    limit = spec_limit or DEFAULT_MAX_STEPS
-                obs, info = env.reset(seed=seed + i)
-                actor.reset()
-                frame = render_rgb(env, env_id)
-                stacker = FrameStacker()
-                stack = stacker.reset(frame)
-                if video_path is not None and writer is None:
-                    from vidimit.video import VideoWriter
-
-                    fps = float(env.metadata.get("render_fps") or 30)
-                    writer = VideoWriter(video_path, fps, (frame.shape[1], frame.shape[0]))
-                ret, steps, truncated = 0.0, 0, False
-                while True:
-                    if writer is not None:
-                        writer.write(frame)
-                    viewer.eval_frame(i, steps, frame)
-                    action = actor.act(stack, obs, info)
-                    if discrete:
-                        action = int(action)
-                        counts[action] += 1
-                    viewer.eval_action(i, steps, action)
-                    obs, reward, term, trunc, info = env.step(action)
-                    ret += float(reward)
-                    steps += 1
-                    frame = render_rgb(env, env_id)  # frame t+1, what action t led to
-                    stack = stacker.push(frame)
-                    if term or trunc or steps >= limit:
-                        truncated = bool(trunc or (steps >= limit and not term))
-                        break
-                if writer is not None:
-                    writer.write(frame)  # the final frame, so the video shows how the episode ended
-            finally:
-                env.close()
-            returns.append(ret)
-            lengths.append(steps)
-            truncs.append(truncated)
-            if isinstance(info, dict) and "score" in info:
-                scores.append(float(info["score"]))
-            else:
-                has_score = False
-            viewer.eval_return(i, ret)
-            bar.set_postfix(ret=f"{ret:.1f}", len=steps)
-        if writer is not None:
-            writer.close()
-    except BaseException:
-        if writer is not None:
-            writer.abort()
-        raise
-    finally:
-        bar.close()
-        torch.set_num_threads(prev_threads)
+    if side or (engine.ray is None and engine.workers == 1):
+        # in this process: the frames go to one writer / viewer, in episode order
+        writer = _LazyVideo(video_path) if video_path is not None else None
+        results = []
+        bar = tqdm(jobs, desc=desc, unit="ep", disable=not progress, leave=False)
+        try:
+            for job in bar:
+                r = play_episode(job, writer, viewer)
+                results.append(r)
+                if viewer is not None:
+                    viewer.eval_return(job.index, r.ret)
+                bar.set_postfix(ret=f"{r.ret:.1f}", len=r.length)
+            if writer is not None and writer.writer is not None:
+                writer.writer.close()
+        except BaseException:
+            if writer is not None and writer.writer is not None:
+                writer.writer.abort()
+            raise
+        finally:
+            bar.close()
+    else:
+        results = pmap(play_episode, jobs, engine, desc=desc, unit="ep", progress=progress)
+        if viewer is not None:
+            for job, r in zip(jobs, results, strict=True):
+                viewer.eval_return(job.index, r.ret)
+    has_score = all(r.score is not None for r in results)
     return EvalResult(
-        env_id=env_id, env_kwargs=env_kwargs, seed=int(seed), returns=np.asarray(returns, np.float64),
-        lengths=np.asarray(lengths, np.int64), scores=np.asarray(scores, np.float64) if has_score else None,
-        action_counts=counts, truncated=np.asarray(truncs, bool), seconds=time.perf_counter() - t0,
+        env_id=env_id, env_kwargs=env_kwargs, seed=int(seed), returns=np.asarray([r.ret for r in results], np.float64),
+        lengths=np.asarray([r.length for r in results], np.int64),
+        scores=np.asarray([r.score for r in results], np.float64) if has_score else None,
+        action_counts=np.sum([r.action_counts for r in results], axis=0).astype(np.int64) if n
+        else np.zeros(0, np.int64),
+        truncated=np.asarray([r.truncated for r in results], bool), seconds=time.perf_counter() - t0,
     )
 
 
@@ -345,16 +407,24 @@ def format_result(res: EvalResult, title: str = "") -> str:
 def evaluate_command(policy_path: str | os.PathLike[str], *, env: str | None = None,
                      env_kwargs: list[str] | None = None, episodes: int = 20, seed: int = 1000,
                      max_steps: int | None = None, video: str | None = None, as_json: bool = False,
-                     progress: bool = True, open_viewer: Any = None) -> dict[str, Any]:
+                     progress: bool = True, open_viewer: Any = None, workers: int | None = None,
+                     ray: str | None = None) -> dict[str, Any]:
     """`vidimit evaluate RUN|POLICY`: play it and print the table (or one JSON object); returns the result dict.
 
     env / env_kwargs (K=V words) override the env the policy learned in. open_viewer(folder, name): the viewer
     the play is logged to (RUN/eval.rrd), or None for none; a bad checkpoint fails before it writes anything.
+    workers / ray: how the episodes are spread (vidimit.parallel.make_engine; workers None: the machine's cores);
+    a video or the viewer's frames are played in this process (one line says so when that ignores --workers).
     """
     import sys
 
+    from vidimit.parallel import make_engine
     from vidimit.runs import parse_kv
 
+    engine = make_engine(workers, ray)
+    if (video or open_viewer is not None) and (engine.ray or engine.workers > 1):
+        sys.stderr.write("vidimit evaluate: --video / --rerun play every episode in this process (their frames go "
+                         "to one file), so --workers / --ray do not apply\n")
     kwargs = dict(parse_kv(env_kwargs)) if env_kwargs is not None else None
     src = Path(policy_path)
     if not src.exists():
@@ -364,7 +434,7 @@ def evaluate_command(policy_path: str | os.PathLike[str], *, env: str | None = N
     viewer = open_viewer(src if src.is_dir() else src.parent, "eval") if open_viewer is not None else None
     try:
         res = evaluate(policy, env_id=env_id, env_kwargs=kwargs, episodes=episodes, seed=seed, max_steps=max_steps,
-                       video_path=video, viewer=viewer, progress=progress)
+                       video_path=video, viewer=viewer, progress=progress, engine=engine)
     finally:
         if viewer is not None:
             viewer.close()

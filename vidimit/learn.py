@@ -212,13 +212,15 @@ class _Log:
 
 def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *, resume: bool = False,
           viewer: Any = None, progress: bool = True, out: Any = None,
-          truth_dir: str | Path | None = None) -> dict[str, Any]:
+          truth_dir: str | Path | None = None, engine: Any = None) -> dict[str, Any]:
     """Run Algorithm 1 on expert `videos` and fill `run_dir`; returns the summary (also RUN/summary.json).
 
     resume: go on from RUN/state.json (cfg must be the run's own, see `config_from_dict`).
     out: where the summary table is printed (default sys.stdout; progress bars go to stderr).
     truth_dir: diagnosis only (`learn --truth DIR`): after learning has finished, DIR/<stem>.npz's true actions
         are logged beside the inferred ones and their agreement goes into the summary. Nothing learned reads it.
+    engine: how the videos are detected (vidimit.parallel.Engine: worker processes or Ray; None: in this process);
+        no result depends on it.
 
     The loop reads top to bottom; each step is a function of this module with the same name.
     """
@@ -244,7 +246,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     env, n_actions, env_frame = open_env(cfg)
 
     # 1. Expert videos -> tracks -> phi (+ the 80x80 frames). cfg comes back with phi's anchor resolved.
-    experts, cfg = read_experts(videos, cfg, run, env_frame, viewer, log, progress)
+    experts, cfg = read_experts(videos, cfg, run, env_frame, viewer, log, progress, engine)
     names = tuple(experts[0].phi.names)
 
     # 2. The next-phi predictor (once).
@@ -351,8 +353,10 @@ def open_env(cfg: LearnConfig) -> tuple[Any, int, np.ndarray]:
 
 
 def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_frame: np.ndarray, viewer: Any,
-                 log: LogFn, progress: bool) -> tuple[list[ExpertVideo], LearnConfig]:
+                 log: LogFn, progress: bool, engine: Any = None) -> tuple[list[ExpertVideo], LearnConfig]:
     """Detect the agent in every video (or reload RUN/tracks/), at the env's scale: (experts, cfg with phi resolved).
+    The 80x80 frames go to the run's frame store (RUN/frames/, vidimit.store) and are read back memory-mapped;
+    engine spreads the videos over worker processes or Ray (vidimit.parallel).
 
     Videos of the env's shape at another resolution are rescaled to the env's size (one line says so); another
     shape gets a one-line warning. When phi's resolved config differs from cfg's, config.json is rewritten.
@@ -378,7 +382,7 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
                              "search over scale, so a sprite drawn at another scale in the env will not be found\n")
     detector = make_detector(cfg.detector, cfg.env_id, cfg.env_kwargs, cfg.seed)  # `auto` plays the env here
     experts, phi_cfg = load_experts(paths, detector, cfg.phi, run / "tracks", progress, viewer, infos,
-                                    resize_to=resize_to)
+                                    resize_to=resize_to, frames_dir=run, engine=engine)
     if phi_cfg != cfg.phi:  # config.json holds the resolved config (e.g. the anchor chosen on these videos)
         cfg = dataclasses.replace(cfg, phi=phi_cfg)
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
@@ -743,7 +747,8 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
                   refine_steps: int | None = None, device: str | None = None, preset_name: str | None = None,
                   settings: Sequence[str] | None = None, frame_stride: int | None = None,
                   dynamics: str | None = None, truth: str | None = None, progress: bool = True,
-                  open_viewer: Callable[[Path, str], Any] | None = None) -> dict[str, Any]:
+                  open_viewer: Callable[[Path, str], Any] | None = None, workers: int | None = None,
+                  ray: str | None = None) -> dict[str, Any]:
     """`vidimit learn`: check everything, make (or reopen) the run folder, learn; returns the summary.
 
     Videos go to `learn`; state demos (every input a .npz, or --resume of a demos run) to
@@ -753,7 +758,12 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
     viewer (side channel) for the run, or None for none. Ctrl-C leaves the last completed cycle and says how to
     go on. refine_steps: refine's env-step budget (None: the preset's; 0: off). frame_stride: video frames per
     env step (None: the preset's; 0: found from the videos).
+    workers / ray: how the videos are detected (vidimit.parallel.make_engine; None: the machine's cores); checked
+    before anything is written.
     """
+    from vidimit.parallel import make_engine
+
+    engine = make_engine(workers, ray)  # --workers / --ray first: Ray is connected here, before any folder is made
     if truth is not None and not Path(truth).is_dir():
         raise InputError(f"--truth {truth}: no such folder (give a recordings folder or its truth/)")
     if _wants_state_demos(inputs, resume):
@@ -820,7 +830,8 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
 
     viewer = open_viewer(run_dir, viewer_name) if open_viewer is not None else NullViewer()
     try:
-        return learn(videos, cfg, run_dir, resume=bool(resume), viewer=viewer, progress=progress, truth_dir=truth)
+        return learn(videos, cfg, run_dir, resume=bool(resume), viewer=viewer, progress=progress, truth_dir=truth,
+                     engine=engine)
     except KeyboardInterrupt:
         sys.stderr.write(f"\nvidimit learn: go on with `vidimit learn --resume {run_dir}`\n")
         raise

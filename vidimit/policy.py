@@ -129,10 +129,9 @@ def _net_classes() -> dict[str, type]:
         def set_input_stats(self, frames_u8: np.ndarray, per_pixel: bool = True) -> None:
             """Per pixel, the mean image removes the static backdrop (sky, clouds, skyline): what is left is
             what moves (the bird, the pipes), with the same contrast whatever is behind it."""
-            x = np.asarray(frames_u8, np.float64) / 255.0
-            mean = x.mean(axis=0) if per_pixel else np.full(x.shape[1:], x.mean())
+            mean, std = frame_stats(frames_u8, per_pixel)
             self.in_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
-            self.in_std.fill_(max(float((x - mean).std()), 1e-3))
+            self.in_std.fill_(max(std, 1e-3))
 
         def forward(self, stacks: torch.Tensor) -> torch.Tensor:
             """uint8 stacks, or float stacks already divided by 255 (augmented batches)."""
@@ -258,6 +257,51 @@ def calibrate_bias(logits: np.ndarray, target_rates: np.ndarray, iters: int = 20
     return b.astype(np.float32)
 
 
+def frame_stats(frames_u8: Any, per_pixel: bool = True, chunk: int = 2048) -> tuple[np.ndarray, float]:
+    """(mean image [80, 80] float64, std of the frames about it) of [N, 80, 80] uint8 frames in /255 units, read a
+    chunk at a time: a float64 copy of every frame would be 8x the frames (1.7 GB of them at 100 videos). The mean
+    adds the frames one after another as numpy's mean over axis 0 does, so it is the same number."""
+    n = len(frames_u8)
+    acc = np.zeros((FRAME_SIZE, FRAME_SIZE), np.float64)
+    for i in range(0, n, chunk):
+        for f in np.asarray(frames_u8[i:i + chunk], np.float64) / 255.0:
+            acc += f
+    mean = acc / n if per_pixel else np.full(acc.shape, acc.sum() / (n * acc.size))
+    s1 = s2 = 0.0
+    for i in range(0, n, chunk):
+        d = np.asarray(frames_u8[i:i + chunk], np.float64) / 255.0 - mean
+        s1, s2 = s1 + float(d.sum()), s2 + float(np.square(d).sum())
+    m = n * acc.size
+    return mean, float(np.sqrt(max(s2 / m - (s1 / m) ** 2, 0.0)))
+
+
+class _Concat:
+    """Several videos' [T_i, 80, 80] frame arrays end to end, indexed like their np.concatenate without making it:
+    the arrays may be memory maps of the run's frame store (vidimit.store), and a concatenated copy would hold
+    every video in RAM. Integer-array and slice indexing, as _Samples uses."""
+
+    def __init__(self, parts: Sequence[np.ndarray]):
+        self.parts = list(parts)
+        self.starts = np.cumsum([0] + [len(p) for p in self.parts])
+        self.shape = (int(self.starts[-1]), FRAME_SIZE, FRAME_SIZE)
+        self.dtype = np.dtype(np.uint8)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx: Any) -> np.ndarray:
+        if isinstance(idx, slice):
+            idx = np.arange(len(self))[idx]
+        idx = np.asarray(idx, np.int64)
+        flat = idx.reshape(-1)
+        out = np.empty((flat.size, FRAME_SIZE, FRAME_SIZE), np.uint8)
+        part = np.searchsorted(self.starts, flat, side="right") - 1
+        for k in np.unique(part):
+            m = part == k
+            out[m] = self.parts[k][flat[m] - self.starts[k]]
+        return out.reshape((*idx.shape, FRAME_SIZE, FRAME_SIZE))
+
+
 class _Samples:
     """All training samples as indices into one concatenated frame array (no [N, 4, 80, 80] copy)."""
 
@@ -289,7 +333,7 @@ class _Samples:
             labels.append(a[t].astype(np.int64))
             video.append(np.full(len(t), i, np.int64))
             offset += T
-        self.frames = np.concatenate(frames) if offset else np.zeros((0, FRAME_SIZE, FRAME_SIZE), np.uint8)
+        self.frames = _Concat(frames)  # no copy: frames may be memory maps (vidimit.store)
         self.stack_idx = np.concatenate(stack_idx)
         self.labels = np.concatenate(labels)
         self.video = np.concatenate(video)

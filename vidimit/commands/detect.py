@@ -37,6 +37,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resize", default=None, metavar="WxH|env",
                    help="rescale every frame to W x H (or to the env's render size: 'env') before detection, for "
                         "videos recorded at another resolution; positions are then in those pixels")
+    from vidimit.parallel import add_parallel_args
+
+    add_parallel_args(p, "videos are detected")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -48,12 +51,15 @@ def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from vidimit.detectors import detect_video, make_detector, save_track
+    from vidimit.detectors import make_detector, save_track
     from vidimit.errors import InputError
-    from vidimit.video import VideoWriter, list_videos, open_video, probe_dataset
+    from vidimit.expert_data import VideoJob, detect_one
+    from vidimit.parallel import make_engine, pmap
+    from vidimit.video import list_videos, probe_dataset
 
+    engine = make_engine(args.workers, args.ray)
     paths = list_videos(args.inputs)
-    infos = probe_dataset(paths, allow_partial=args.allow_partial)
+    probe_dataset(paths, allow_partial=args.allow_partial)  # every video checked before any is detected
     resize = _parse_resize(args.resize, args.env)
     from vidimit.runs import parse_kv
 
@@ -86,33 +92,27 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--preview {pv}: give a video file name (.mp4, .avi, .webm, .mkv)")
 
     staging = Path(tempfile.mkdtemp(prefix="vidimit-detect-"))
-    results = []
+    in_process = engine.ray is None and (engine.workers == 1 or len(paths) == 1)
+    # Every video starts from the detector as built (detect_one), so the tracks do not depend on the engine.
+    jobs = [VideoJob(index=i, path=path, detector=detector, resize_to=resize, allow_partial=args.allow_partial,
+                     preview_path=staging / f"{i}{previews[i].suffix}" if previews else None,
+                     progress=not args.quiet and in_process) for i, path in enumerate(paths)]
     try:
-        for i, (path, info) in enumerate(zip(paths, infos, strict=True)):
-            reader = open_video(path, allow_partial=args.allow_partial, resize_to=resize)
-            writer = None
-            if previews:
-                size = resize or (info.width, info.height)
-                writer = VideoWriter(staging / f"{i}{previews[i].suffix}", info.fps, size)
-            t0 = time.perf_counter()
-            try:
-                track = detect_video(reader, detector, progress=not args.quiet, preview=writer)
-            except BaseException:
-                if writer is not None:
-                    writer.abort()
-                raise
-            seconds = time.perf_counter() - t0
-            if writer is not None:
-                writer.close()
+        t_wall = time.perf_counter()
+        done = pmap(detect_one, jobs, engine, desc="videos", unit="video", progress=not args.quiet)
+        wall = time.perf_counter() - t_wall
+        results = []
+        for res in done:
+            track = res.track
             if not track.found.any():
-                raise InputError(f"{path}: detector {detector.name!r} found the agent in none of its {len(track)} "
-                                 f"frames; pass another --detector (e.g. template:SPRITE.png)")
-            results.append((path, reader, track, seconds))
+                raise InputError(f"{res.path}: detector {detector.name!r} found the agent in none of its "
+                                 f"{len(track)} frames; pass another --detector (e.g. template:SPRITE.png)")
+            results.append((res.path, res, track, res.seconds))
         # all inputs were good: now write
-        for (_, reader, track, _), target in zip(results, targets, strict=True):
-            w, h = resize or (reader.info.width, reader.info.height)
-            save_track(target, track, fps=reader.info.fps, width=w, height=h,
-                       n_frames_announced=reader.info.n_frames_announced, truncated=reader.truncated)
+        for (_, res, track, _), target in zip(results, targets, strict=True):
+            w, h = resize or (res.info.width, res.info.height)
+            save_track(target, track, fps=res.info.fps, width=w, height=h,
+                       n_frames_announced=res.info.n_frames_announced, truncated=res.truncated)
         for i, target in enumerate(previews):
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(str(staging / f"{i}{target.suffix}"), str(target))
@@ -127,12 +127,14 @@ def run(args: argparse.Namespace) -> int:
     width = max(len(p.name) for p, *_ in results)
     print(f"{'video':<{width}}  frames  found    fps  (decode + detect, {detector.name})")
     total_f = total_s = total_found = 0
-    for path, reader, track, seconds in results:
-        note = "  (truncated: partial)" if reader.truncated else ""
+    for path, res, track, seconds in results:
+        note = "  (truncated: partial)" if res.truncated else ""
         print(f"{path.name:<{width}}  {len(track):6d}  {track.found_fraction:6.1%}  {len(track) / seconds:5.0f}{note}")
         total_f, total_s, total_found = total_f + len(track), total_s + seconds, total_found + int(track.found.sum())
     if len(results) > 1:
         print(f"{'all':<{width}}  {total_f:6d}  {total_found / total_f:6.1%}  {total_f / total_s:5.0f}")
+    if len(results) > 1:  # the per-video rates are each in its own process; this one is what the user waited for
+        print(f"wall {wall:.1f} s: {total_f / wall:.0f} frames/s ({engine.describe()})")
     if args.save_templates:
         from vidimit.detectors.auto import save_templates
 

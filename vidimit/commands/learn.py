@@ -47,6 +47,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--truth", default=None, metavar="DIR",
                    help="diagnosis only: log the true actions of DIR/<stem>.npz beside the inferred ones "
                         "after learning (learning never reads them)")
+    from vidimit.parallel import add_parallel_args
+
+    add_parallel_args(p, "videos are detected")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     from vidimit.viewer import add_rerun_args
 
@@ -63,6 +66,6 @@ def run(args: argparse.Namespace) -> int:
                   refine_steps=args.refine_steps,
                   device=args.device, preset_name=args.preset, dynamics=args.dynamics,
                   settings=args.set, frame_stride=args.frame_stride,
-                  truth=args.truth, progress=not args.quiet,
+                  truth=args.truth, progress=not args.quiet, workers=args.workers, ray=args.ray,
                   open_viewer=lambda run_dir, name: make_viewer_from_args(args, run_dir, name=name))
     return 0

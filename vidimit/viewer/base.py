@@ -102,6 +102,15 @@ class Viewer:
     def video_frame(self, video_idx: int, frame: int, frame_rgb: np.ndarray) -> None:
         """The expert's frame `frame` of video `video_idx`."""
 
+    def video_frames_wanted(self) -> tuple[int, int] | None:
+        """(k, JPEG quality): a video decoded in another process (learn --workers) sends every k-th frame, encoded
+        there, to `video_frame_jpeg`; None (the default): the viewer wants no expert frames. Call it after every
+        `video_start`, which sets k."""
+        return None
+
+    def video_frame_jpeg(self, video_idx: int, frame: int, jpeg: bytes) -> None:
+        """`video_frame` for a frame already JPEG-encoded (by a worker process), at the quality asked for."""
+
     def video_phi(self, video_idx: int, frame: int, pos_px: Any, label: str = "agent") -> None:
         """The detection in that frame: (x, y) px, or None / NaN where the detector missed (drawn as a gap)."""
 

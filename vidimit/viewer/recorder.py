@@ -280,6 +280,19 @@ class RerunViewer(Viewer):
             return
         self._image(VIDEO_FRAME, frame_rgb, self._frame_times(video_idx, frame))
 
+    def video_frames_wanted(self) -> tuple[int, int] | None:
+        return max(1, int(self._video_every)), int(self.cfg.jpeg_quality)
+
+    def video_frame_jpeg(self, video_idx: int, frame: int, jpeg: bytes) -> None:
+        if not self._admit(VIDEO_FRAME, video_idx, frame, self._video_every):
+            return
+        self._set(self._frame_times(video_idx, frame))
+        self._log(VIDEO_FRAME, self._rr.EncodedImage(contents=bytes(jpeg), media_type="image/jpeg"))
+        stream = self._streams[VIDEO_FRAME]
+        stream.encoded_bytes += len(jpeg)
+        stream.encoded_n += 1
+        self._ratio = self._file_ratio(len(jpeg))
+
     def video_phi(self, video_idx: int, frame: int, pos_px: Any, label: str = "agent") -> None:
         rr = self._rr
         self._set(self._frame_times(video_idx, frame))

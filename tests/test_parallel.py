@@ -1,0 +1,182 @@
+"""vidimit.parallel (--workers N): per-video detection and per-episode evaluation over worker processes give the
+results of one worker, in input order, on both built-in games; bad --workers / --ray is one line, exit 2, nothing
+written. The videos come from the project's own env and scripted expert (`vidimit record`)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from _cli import ENV, one_line_exit_2
+
+import vidimit  # noqa: F401  (headless SDL before pygame)
+from vidimit.detectors import make_detector
+from vidimit.errors import InputError
+from vidimit.evaluate import evaluate
+from vidimit.expert_data import VideoJob, detect_one, load_experts
+from vidimit.parallel import Engine, default_workers, make_engine, pmap
+from vidimit.phi import PhiConfig
+from vidimit.policy import CnnPolicy, PolicyConfig, TrainedPolicy, save_policy
+
+VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
+GAMES = {"flapper": "vidimit/Flapper-v0", "catcher": "vidimit/Catcher-v0"}
+
+
+def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([*VIDIMIT, *map(str, args)], capture_output=True, text=True, timeout=timeout, env=ENV)
+
+
+@pytest.fixture(scope="module", params=sorted(GAMES))
+def rec(request, tmp_path_factory) -> tuple[str, Path]:
+    """3 short expert videos of each game, of different lengths (so a result out of order shows)."""
+    game = request.param
+    out = tmp_path_factory.mktemp(f"rec-{game}") / game
+    r = cli("record", "--env", GAMES[game], "--episodes", "3", "--seed", "5", "--max-steps", "150",
+            "--out", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    return GAMES[game], out
+
+
+def _track_arrays(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_detect_cli_with_two_workers_writes_the_tracks_of_one(rec, tmp_path):
+    env_id, videos = rec
+    outs = {}
+    for n in (1, 2):
+        out = tmp_path / f"w{n}"
+        r = cli("detect", videos, "--env", env_id, "--out", out, "--workers", n, "--quiet")
+        assert r.returncode == 0, r.stderr
+        assert ("2 worker processes" in r.stdout) == (n == 2), r.stdout
+        outs[n] = {p.name: _track_arrays(p) for p in sorted(out.glob("*.npz"))}
+    assert sorted(outs[1]) == sorted(p.stem + ".npz" for p in videos.glob("*.mp4")) == sorted(outs[2])
+    for name, a in outs[1].items():
+        b = outs[2][name]
+        assert sorted(a) == sorted(b)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name}:{k}")
+        truth = np.load(videos / "truth" / name)["pos_px"]
+        n = min(len(truth), len(a["pos_px"]))
+        assert np.mean(np.linalg.norm(a["pos_px"][:n] - truth[:n], axis=1) <= 2) > 0.95  # a real detection
+
+
+def test_learn_detection_stage_is_the_same_on_two_workers_and_in_input_order(rec, tmp_path):
+    env_id, videos = rec
+    paths = sorted(videos.glob("*.mp4"))
+    det = make_detector(None, env_id)
+    got = {}
+    for n in (1, 2):
+        run = tmp_path / f"run{n}"
+        experts, phi_cfg = load_experts(paths, det, PhiConfig(), run / "tracks", progress=False, frames_dir=run,
+                                        engine=Engine(workers=n))
+        got[n] = (experts, phi_cfg)
+        assert [e.stem for e in experts] == [p.stem for p in paths]
+        for e in experts:
+            assert Path(e.track.source).name == e.path.name  # each track is its own video's
+            assert isinstance(e.frames80, np.memmap) and Path(e.frames80.filename).parent == run / "frames"
+            assert len(e.frames80) == len(e.track) and e.frames80.dtype == np.uint8
+    (e1, c1), (e2, c2) = got[1], got[2]
+    assert c1 == c2
+    for a, b in zip(e1, e2, strict=True):
+        np.testing.assert_array_equal(a.track.pos_px, b.track.pos_px)
+        np.testing.assert_array_equal(a.phi.values, b.phi.values)
+        np.testing.assert_array_equal(np.asarray(a.frames80), np.asarray(b.frames80))
+
+
+def test_every_video_starts_from_the_detector_as_built(rec):
+    """The tracks do not depend on which videos came before (so not on how they are spread over workers)."""
+    env_id, videos = rec
+    paths = sorted(videos.glob("*.mp4"))
+    det = make_detector(None, env_id)
+    forward = pmap(detect_one, [VideoJob(i, p, det) for i, p in enumerate(paths)])
+    backward = pmap(detect_one, [VideoJob(i, p, det) for i, p in reversed(list(enumerate(paths)))])[::-1]
+    for a, b in zip(forward, backward, strict=True):
+        assert a.index == b.index
+        np.testing.assert_array_equal(a.track.pos_px, b.track.pos_px)
+
+
+def _random_policy(n_actions: int, seed: int, env_id: str | None = None) -> TrainedPolicy:
+    """An untrained CNN whose greedy action depends on the frames: its bias puts the median frame of a random
+    episode of `env_id` on the decision boundary, so it takes more than one action and episodes differ."""
+    from vidimit.explorer import make_env, render_rgb
+    from vidimit.frames import FrameStacker
+
+    torch.manual_seed(seed)
+    cfg = PolicyConfig(channels=(4, 8, 8), hidden=16)
+    pol = TrainedPolicy(CnnPolicy(n_actions, cfg.channels, cfg.hidden), np.zeros(n_actions, np.float32), cfg)
+    env_id = env_id or ("vidimit/Flapper-v0" if n_actions == 2 else "vidimit/Catcher-v0")
+    env = make_env(env_id, {})
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    st = FrameStacker()
+    stacks = [st.reset(render_rgb(env, env_id))]
+    for _ in range(60):
+        _, _, term, trunc, _ = env.step(int(rng.integers(n_actions)))
+        stacks.append(st.push(render_rgb(env, env_id)))
+        if term or trunc:
+            break
+    env.close()
+    logits = pol.logits(np.stack(stacks))
+    return TrainedPolicy(pol.model, (-np.median(logits, axis=0)).astype(np.float32), cfg)
+
+
+@pytest.mark.parametrize("env_id,n_actions", [("vidimit/Flapper-v0", 2), ("vidimit/Catcher-v0", 3)])
+def test_evaluate_with_two_workers_plays_the_episodes_of_one(env_id, n_actions):
+    pol = _random_policy(n_actions, seed=3)
+    one = evaluate(pol, env_id, {}, episodes=4, seed=50, max_steps=120, progress=False, engine=Engine(1))
+    two = evaluate(pol, env_id, {}, episodes=4, seed=50, max_steps=120, progress=False, engine=Engine(2))
+    for k in ("returns", "lengths", "truncated", "action_counts"):
+        np.testing.assert_array_equal(getattr(one, k), getattr(two, k), err_msg=k)
+    assert (one.action_counts > 0).sum() >= 2  # the policy really acts on what it sees
+    # episode i is seed 50 + i whatever the engine: each matches a one-episode run at that seed
+    for i in range(4):
+        alone = evaluate(pol, env_id, {}, episodes=1, seed=50 + i, max_steps=120, progress=False)
+        assert alone.returns[0] == two.returns[i] and alone.lengths[0] == two.lengths[i]
+
+
+def test_evaluate_cli_workers_same_json(tmp_path):
+    import json
+
+    ck = tmp_path / "policy.pt"
+    save_policy(ck, _random_policy(2, seed=4), meta={"env_id": "vidimit/Flapper-v0", "env_kwargs": {}})
+    res = {}
+    for n in (1, 2):
+        r = cli("evaluate", ck, "--episodes", "3", "--max-steps", "80", "--json", "--quiet", "--workers", n)
+        assert r.returncode == 0, r.stderr
+        res[n] = json.loads(r.stdout)
+    for k in ("returns", "lengths", "action_rates", "truncated"):
+        assert res[1][k] == res[2][k], k
+
+
+def test_make_engine_checks_workers():
+    assert make_engine(None).workers == default_workers() >= 1
+    assert make_engine(3).workers == 3
+    for bad in (0, -2, True, 1.5):
+        with pytest.raises(InputError, match="--workers"):
+            make_engine(bad)
+
+
+def test_pmap_keeps_input_order_and_raises_the_first_failure():
+    assert pmap(abs, [-3, 1, -2, 5], Engine(2), progress=False) == [3, 1, 2, 5]
+    with pytest.raises(InputError, match="no such file"):
+        pmap(detect_one, [VideoJob(0, Path("/nonexistent/a.mp4"), None), VideoJob(1, Path("/nonexistent/b.mp4"),
+                                                                                     None)], Engine(2))
+
+
+@pytest.mark.parametrize("n", ["0", "-1"])
+def test_bad_workers_is_one_line_and_writes_nothing(rec, tmp_path, n):
+    env_id, videos = rec
+    out = tmp_path / "tracks"
+    one_line_exit_2(cli("detect", videos, "--env", env_id, "--out", out, "--workers", n, "--quiet"))
+    run = tmp_path / "run"
+    one_line_exit_2(cli("learn", videos, "--env", env_id, "--out", run, "--workers", n, "--quiet", "--preset", "tiny"))
+    ck = tmp_path / "policy.pt"
+    save_policy(ck, _random_policy(2, seed=1), meta={"env_id": "vidimit/Flapper-v0", "env_kwargs": {}})
+    one_line_exit_2(cli("evaluate", ck, "--episodes", "2", "--workers", n, "--rerun", "save"))
+    assert not out.exists() and not run.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["policy.pt"]

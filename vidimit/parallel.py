@@ -1,0 +1,246 @@
+"""One plain function over many inputs (videos, episodes): in this process, over worker processes, or as Ray tasks.
+
+Parallelism wraps a stage's per-video or per-episode function from the outside (DESIGN.md, "Round 2"): the stage
+stays a plain function that a test calls in-process, and `pmap(fn, items, engine)` returns `[fn(x) for x in items]`,
+in input order, whatever the engine. That holds only if each call depends on its own item alone (its seed is in
+it): nothing passes from one item to the next, so the number of workers cannot change a result.
+
+- `workers=1`: in this process, one item after the other.
+- `workers=N`: N worker processes, started with 'spawn' (a forked torch process can deadlock on its thread pool's
+  inherited locks), each with torch and OpenMP on one thread, ignoring Ctrl-C (the parent stops them).
+- `ray="auto"`: the same function as Ray tasks on a local Ray instance started here (the optional extra
+  `vidimit[ray]`); `ray=ADDRESS`: on a running cluster (`ray start --head` prints its address), whose workers
+  must have vidimit installed. An already initialised Ray (`ray.init(...)` by the caller) is used as it is.
+  Ray does the scheduling; there is no queue or RPC of ours.
+
+`make_engine` checks everything (the worker count, that Ray is installed, that the address answers) before the
+command writes anything, so bad input is one InputError.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from vidimit.errors import InputError
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+RAY_EXTRA = "pip install 'vidimit[ray]'"
+_RAY_STARTED_HERE = False  # whether this process started the Ray instance it uses (then it shuts it down at exit)
+
+
+def default_workers() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one, else os.cpu_count())."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
+class Engine:
+    """How `pmap` runs: `workers` processes (1: in this process), or Ray tasks when `ray` is set ("auto" or an
+    address). Not part of any result: the same items give the same results on every engine."""
+
+    workers: int = 1
+    ray: str | None = None
+
+    def describe(self) -> str:
+        if self.ray:
+            return "Ray (local instance)" if self.ray == "auto" else f"Ray at {self.ray}"
+        return "in process" if self.workers == 1 else f"{self.workers} worker processes"
+
+
+def make_engine(workers: int | None = None, ray: str | None = None) -> Engine:
+    """Check --workers / --ray and return the engine (InputError before anything is written).
+
+    workers None: the machine's cores. ray: None, "auto" (start a local Ray instance) or ADDRESS (host:port or
+    ray://host:port of a running cluster); Ray is connected here, so an address that does not answer fails now.
+    """
+    if workers is None:
+        workers = default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InputError(f"--workers must be a whole number >= 1 (worker processes; default: this machine's "
+                         f"{default_workers()} cores), got {workers!r}")
+    if ray is not None:
+        ray = str(ray).strip()
+        if not ray:
+            raise InputError("--ray needs 'auto' (start a local Ray instance) or a cluster ADDRESS (host:port)")
+        _connect_ray(ray)
+    return Engine(workers=int(workers), ray=ray)
+
+
+def add_parallel_args(p: Any, what: str) -> None:
+    """--workers N and --ray auto|ADDRESS on an argparse parser; `what` says what they spread ("videos are
+    detected")."""
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help=f"worker processes the {what} in (default: this machine's cores, {default_workers()}); the "
+                        "results do not depend on it")
+    p.add_argument("--ray", default=None, metavar="auto|ADDRESS",
+                   help=f"run the {what.split()[0]} as Ray tasks instead: auto starts a local Ray instance, ADDRESS "
+                        "(host:port) joins a running cluster; needs the optional extra: " + RAY_EXTRA)
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise InputError(f"--ray needs Ray, an optional extra that is not installed: {RAY_EXTRA}") from None
+    return ray
+
+
+def _host_port(address: str) -> tuple[str, int]:
+    """host:port of a Ray address (host:port, ray://host:port; Ray's client port 10001 when none is given)."""
+    rest = address.split("://", 1)[1] if "://" in address else address
+    rest = rest.split("/", 1)[0]
+    host, sep, port = rest.rpartition(":")
+    if not sep:
+        host, port = rest, "10001" if address.startswith("ray://") else "6379"
+    try:
+        return host.strip("[]") or "127.0.0.1", int(port)
+    except ValueError:
+        raise InputError(f"--ray {address!r}: expected auto or HOST:PORT (e.g. 10.0.0.5:6379)") from None
+
+
+def _connect_ray(address: str, timeout_s: float = 5.0) -> None:
+    """ray.init once per process: a new local instance for "auto", else the cluster at `address`."""
+    global _RAY_STARTED_HERE
+
+    ray = _import_ray()
+    if ray.is_initialized():
+        return
+    if address != "auto":
+        host, port = _host_port(address)
+        try:  # a quick answer for an address where nothing listens (ray.init would retry for a long time)
+            with socket.create_connection((host, port), timeout=timeout_s):
+                pass
+        except OSError as e:
+            raise InputError(f"--ray {address}: no Ray cluster answers there ({e.strerror or e}); start one with "
+                             "`ray start --head`, or use --ray auto for a local one") from None
+    import logging
+
+    try:
+        if address == "auto":
+            ray.init(include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+            _RAY_STARTED_HERE = True
+            import atexit
+
+            atexit.register(ray.shutdown)
+        else:
+            ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+    except Exception as e:  # a version mismatch, a refused handshake: one line, not Ray's traceback
+        raise InputError(f"--ray {address}: could not start or join Ray ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
+
+
+def _init_worker() -> None:
+    """In each worker process: one thread for torch / OpenMP (N processes on N cores), Ctrl-C left to the parent."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ[var] = "1"  # read by torch / numba when they are first imported (not here: seconds per worker)
+    import sys
+
+    if "torch" in sys.modules:  # pragma: no cover - a spawned worker has not imported it yet
+        sys.modules["torch"].set_num_threads(1)
+
+
+def pmap(fn: Callable[[T], R], items: Sequence[T], engine: Engine | None = None, *, desc: str = "",
+         unit: str = "item", progress: bool = True) -> list[R]:
+    """`[fn(x) for x in items]` on `engine`, in input order, with a progress bar over the items as they finish.
+
+    fn must be a module-level function (worker processes and Ray import it by name) and its items picklable.
+    The first item that raises stops the rest (pending ones are cancelled) and its exception is raised here.
+    """
+    engine = engine or Engine()
+    items = list(items)
+    if not items:
+        return []
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(items), desc=desc or getattr(fn, "__name__", "tasks"), unit=unit, leave=False,
+               disable=not progress or len(items) < 2)
+    try:
+        if engine.ray:
+            return _pmap_ray(fn, items, engine.ray, bar)
+        if engine.workers == 1 or len(items) == 1:
+            out = []
+            for x in items:
+                out.append(fn(x))
+                bar.update(1)
+            return out
+        return _pmap_processes(fn, items, min(engine.workers, len(items)), bar)
+    finally:
+        bar.close()
+
+
+def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any) -> list[R]:
+    import multiprocessing
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_init_worker)
+    futures = [ex.submit(fn, x) for x in items]
+    ok = False
+    try:
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            bar.update(len(done))
+            for f in done:
+                if f.exception() is not None:
+                    # the first failure in input order among those finished, so a bad video is named as one
+                    # worker would name it
+                    first = min((g for g in done if g.exception() is not None), key=futures.index)
+                    raise first.exception()  # type: ignore[misc]
+        ok = True
+        return [f.result() for f in futures]
+    finally:
+        if ok:
+            ex.shutdown(wait=True)
+        else:  # an error or Ctrl-C: do not wait for the other items
+            procs = list(getattr(ex, "_processes", {}).values())
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join(timeout=10)
+
+
+def _pmap_ray(fn: Callable[[T], R], items: list[T], address: str, bar: Any) -> list[R]:
+    _connect_ray(address)
+    import ray
+
+    task = ray.remote(num_cpus=1)(_ray_call)
+    fn_ref = ray.put(fn)
+    refs = [task.remote(fn_ref, x) for x in items]
+    try:
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            ray.get(done)
+            bar.update(len(done))
+        return ray.get(refs)
+    except BaseException as e:
+        for r in refs:
+            ray.cancel(r, force=True)
+        cause = getattr(e, "cause", None)  # a RayTaskError: raise the task's own exception (one line for InputError)
+        if isinstance(e, ray.exceptions.RayTaskError) and isinstance(cause, BaseException):
+            raise cause from None
+        raise
+
+
+def _ray_call(fn: Callable[[T], R], x: T) -> R:
+    """A Ray task: fn(x) on one torch thread (Ray sets OMP_NUM_THREADS=1 for a 1-CPU task; torch is told too)."""
+    import sys
+
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    return fn(x)
