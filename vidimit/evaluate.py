@@ -315,6 +315,16 @@ class _LazyVideo:
         self.writer.write(frame)  # type: ignore[union-attr]
 
 
+def _picklable(obj: Any) -> bool:
+    import pickle
+
+    try:
+        pickle.dumps(obj)
+    except Exception:
+        return False
+    return True
+
+
 def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mapping[str, Any] | None = None,
              episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
              viewer: Any = None, progress: bool = True, desc: str = "evaluate", engine: Any = None) -> EvalResult:
@@ -345,6 +355,8 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
                        max_steps=max_steps, need_discrete=need_discrete, n=n) for i in range(episodes)]
     engine = engine or Engine()
     side = video_path is not None or (viewer is not None and getattr(viewer, "enabled", False))
+    if not side and (engine.ray or engine.workers > 1) and not _picklable(actor):
+        side = True  # an actor that cannot travel to another process (a state policy's local class) plays here
     t0 = time.perf_counter()
     if side or (engine.ray is None and engine.workers == 1):
         # in this process: the frames go to one writer / viewer, in episode order
