@@ -180,3 +180,34 @@ def test_bad_workers_is_one_line_and_writes_nothing(rec, tmp_path, n):
     save_policy(ck, _random_policy(2, seed=1), meta={"env_id": "vidimit/Flapper-v0", "env_kwargs": {}})
     one_line_exit_2(cli("evaluate", ck, "--episodes", "2", "--workers", n, "--rerun", "save"))
     assert not out.exists() and not run.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["policy.pt"]
+
+
+def test_the_frame_store_is_reused_by_resume_and_never_half_written(rec, tmp_path):
+    """A second pass over a run folder (what --resume does) reloads the track and maps the stored frames without
+    decoding the video; a write that stops half-way (Ctrl-C) leaves no file under the store's name."""
+    from vidimit.store import FrameWriter, frames_path, open_frames
+
+    env_id, videos = rec
+    path = sorted(videos.glob("*.mp4"))[0]
+    run = tmp_path / "run"
+    job = VideoJob(0, path, make_detector(None, env_id), track_path=run / "tracks" / "a.npz",
+                   frames_path=frames_path(run, "a"))
+    first = detect_one(job)
+    stored = job.frames_path.stat()
+    again = detect_one(job)
+    assert first.detected and not again.detected
+    assert job.frames_path.stat().st_mtime_ns == stored.st_mtime_ns and job.frames_path.stat().st_ino == stored.st_ino
+    np.testing.assert_array_equal(first.track.pos_px, again.track.pos_px)
+    f80 = open_frames(job.frames_path, len(first.track))
+    from vidimit.frames import preprocess
+    from vidimit.video import open_video
+
+    for t, frame in enumerate(open_video(path)):  # the stored frames are the one preprocessing of the video's
+        if t in (0, 7, len(f80) - 1):
+            np.testing.assert_array_equal(f80[t], preprocess(frame))
+    w = FrameWriter(run / "frames" / "b.u8")
+    w.write(np.asarray(f80[0]))
+    w.abort()
+    assert sorted(p.name for p in (run / "frames").iterdir()) == [job.frames_path.name]
+    with pytest.raises(InputError, match="holds"):
+        open_frames(job.frames_path, len(first.track) + 1)

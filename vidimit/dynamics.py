@@ -170,8 +170,10 @@ def _make_net(in_dim: int, out_dim: int, cfg: DynamicsConfig):
 def train_dynamics(transitions: Transitions, cfg: DynamicsConfig, seed: int, model: Dynamics | None = None, *,
                    names: Sequence[str] | None = None, n_actions: int | None = None,
                    sample_p: np.ndarray | None = None,
-                   log: Callable[[str, int, float], None] | None = None, step0: int = 0) -> Dynamics:
-    """Fit f on `transitions` by MSE on the standardised delta.
+                   log: Callable[[str, int, float], None] | None = None, step0: int = 0,
+                   device: str = "cpu") -> Dynamics:
+    """Fit f on `transitions` by MSE on the standardised delta, on `device` (f comes back on the CPU, where
+    inference and the explorer's wrapper call it).
 
     model: warm start (its normalisation is kept, so the weights stay meaningful across the learn cycles).
     names: the phi names (default: model's, else x0..); n_actions: discrete action count (default: max+1).
@@ -235,10 +237,13 @@ def train_dynamics(transitions: Transitions, cfg: DynamicsConfig, seed: int, mod
     x_phi = (phi_t - torch.as_tensor(s["phi_mean"])) / torch.as_tensor(s["phi_std"])
     a_in = model._action_input(torch.as_tensor(acts))
     x_all = torch.cat([x_phi, a_in, model._history_input(prev, N)] if H else [x_phi, a_in], dim=1)
+    dev = torch.device(device)
+    net.to(dev)
+    x_all, target = x_all.to(dev), target.to(dev)
     net.train()
     log_every = max(cfg.steps // 50, 1)
     for step in range(cfg.steps):
-        idx = torch.from_numpy(rng.choice(fit_idx, size=min(cfg.batch, len(fit_idx)), replace=True, p=p))
+        idx = torch.from_numpy(rng.choice(fit_idx, size=min(cfg.batch, len(fit_idx)), replace=True, p=p)).to(dev)
         loss = torch.mean((net(x_all[idx]) - target[idx]) ** 2)
         opt.zero_grad()
         loss.backward()
@@ -246,7 +251,7 @@ def train_dynamics(transitions: Transitions, cfg: DynamicsConfig, seed: int, mod
         sched.step()
         if log is not None and (step % log_every == 0 or step == cfg.steps - 1):
             log("dynamics/loss", step0 + step, loss.item())
-    net.eval()
+    net.to("cpu").eval()
     if n_val:
         pred = model.predict(tr.phi[val_idx], acts[val_idx], None if prev is None else prev[val_idx])
         err = pred - tr.next_phi[val_idx]
@@ -304,7 +309,7 @@ def choose_history(val_std_rmse: dict[int, float], tol: float) -> int:
 
 def select_history(transitions: Transitions, cfg: DynamicsConfig, seed: int, *, names: Sequence[str] | None = None,
                    n_actions: int | None = None, sample_p: np.ndarray | None = None,
-                   log: Callable[[str, int, float], None] | None = None, step0: int = 0
+                   log: Callable[[str, int, float], None] | None = None, step0: int = 0, device: str = "cpu"
                    ) -> tuple[Dynamics, HistoryChoice]:
     """Fit f with H = 0..cfg.max_history previous actions and keep the smallest H that no longer H beats by more than
     a factor 1 + `cfg.history_tol` on its held-out transitions (`choose_history`). H = 0 is fitted on all the
@@ -317,7 +322,7 @@ def select_history(transitions: Transitions, cfg: DynamicsConfig, seed: int, *, 
         Hmax = min(cfg.max_history, transitions.prev_actions.shape[1])
     train_log = None if log is None else (lambda m, st, v: log(m, st, v) if m == "dynamics/loss" else None)
     models = {0: train_dynamics(transitions, H0, seed, names=names, n_actions=n_actions, sample_p=sample_p,
-                                log=train_log, step0=step0)}  # its loss curve is the cycle's (as without history)
+                                log=train_log, step0=step0, device=device)}  # its loss curve: the cycle's
     import torch
 
     rng_state = torch.random.get_rng_state()  # the candidates leave torch's global RNG as the H = 0 fit alone would
@@ -326,7 +331,7 @@ def select_history(transitions: Transitions, cfg: DynamicsConfig, seed: int, *, 
         if len(tr) < 20:
             break
         models[h] = train_dynamics(tr, replace(cfg, history=h), seed, names=names, n_actions=n_actions, sample_p=p,
-                                   step0=step0)
+                                   step0=step0, device=device)
     torch.random.set_rng_state(rng_state)
     errs = {h: m.val_std_rmse for h, m in models.items()}
     chosen_h = choose_history(errs, cfg.history_tol) if all(np.isfinite(list(errs.values()))) else 0

@@ -199,7 +199,7 @@ def env_from_meta(meta: Mapping[str, Any], env_id: str | None, env_kwargs: Mappi
 
 def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None,
              episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
-             viewer: Any = None, progress: bool = True, engine: Any = None) -> EvalResult:
+             viewer: Any = None, progress: bool = True, engine: Any = None, device: str = "cpu") -> EvalResult:
     """Play `episodes` episodes, each in a fresh env seeded `seed + i`; the policy acts greedily.
 
     env_id / env_kwargs default to the checkpoint's meta (or the run's config.json), then to the flapper.
@@ -213,7 +213,8 @@ def evaluate(policy_or_path: Any, env_id: str | None = None, env_kwargs: Mapping
     else:
         actor, n_actions = StatePolicyActor(policy), None
     return rollouts(actor, n_actions, env_id, env_kwargs, episodes=episodes, seed=seed,
-                    max_steps=max_steps, video_path=video_path, viewer=viewer, progress=progress, engine=engine)
+                    max_steps=max_steps, video_path=video_path, viewer=viewer, progress=progress, engine=engine,
+                    device=device)
 
 
 @dataclass(frozen=True)
@@ -229,6 +230,7 @@ class EpisodeJob:
     max_steps: int | None
     need_discrete: bool
     n: int  # the env's action count (0: a continuous action space)
+    device: str = "cpu"  # where a frame-stack policy's net runs (evaluate --device)
 
 
 @dataclass(frozen=True)
@@ -256,6 +258,8 @@ def play_episode(job: EpisodeJob, writer: Any = None, viewer: Any = None) -> Epi
     discrete = job.n > 0
     counts = np.zeros(job.n, np.int64)
     actor, i = job.actor, job.index
+    if job.device != "cpu" and hasattr(getattr(actor, "policy", None), "to"):
+        actor.policy.to(job.device)
     env = make_env(job.env_id, job.env_kwargs, require_discrete=job.need_discrete)
     try:
         limit = job.max_steps
@@ -327,7 +331,8 @@ def _picklable(obj: Any) -> bool:
 
 def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mapping[str, Any] | None = None,
              episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
-             viewer: Any = None, progress: bool = True, desc: str = "evaluate", engine: Any = None) -> EvalResult:
+             viewer: Any = None, progress: bool = True, desc: str = "evaluate", engine: Any = None,
+             device: str = "cpu") -> EvalResult:
     """Play `episodes` episodes with `actor`, episode i in a fresh env seeded `seed + i` (see `evaluate`).
 
     `n_actions`: what the actor was made for (InputError if the env's action space differs); None = any.
@@ -352,7 +357,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     if n_actions is not None and n != n_actions:
         raise InputError(f"env {env_id!r} has {n} actions, the policy was trained for {n_actions}")
     jobs = [EpisodeJob(index=i, seed=seed + i, actor=actor, env_id=env_id, env_kwargs=env_kwargs,
-                       max_steps=max_steps, need_discrete=need_discrete, n=n) for i in range(episodes)]
+                       max_steps=max_steps, need_discrete=need_discrete, n=n, device=device) for i in range(episodes)]
     engine = engine or Engine()
     side = video_path is not None or (viewer is not None and getattr(viewer, "enabled", False))
     if not side and (engine.ray or engine.workers > 1) and not _picklable(actor):
@@ -420,7 +425,7 @@ def evaluate_command(policy_path: str | os.PathLike[str], *, env: str | None = N
                      env_kwargs: list[str] | None = None, episodes: int = 20, seed: int = 1000,
                      max_steps: int | None = None, video: str | None = None, as_json: bool = False,
                      progress: bool = True, open_viewer: Any = None, workers: int | None = None,
-                     ray: str | None = None) -> dict[str, Any]:
+                     ray: str | None = None, device: str = "cpu") -> dict[str, Any]:
     """`vidimit evaluate RUN|POLICY`: play it and print the table (or one JSON object); returns the result dict.
 
     env / env_kwargs (K=V words) override the env the policy learned in. open_viewer(folder, name): the viewer
@@ -434,6 +439,13 @@ def evaluate_command(policy_path: str | os.PathLike[str], *, env: str | None = N
     from vidimit.runs import parse_kv
 
     engine = make_engine(workers, ray)
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"--device {device!r}: choose cpu or cuda")
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise InputError("--device cuda: no CUDA device is available here; use --device cpu")
     if (video or open_viewer is not None) and (engine.ray or engine.workers > 1):
         sys.stderr.write("vidimit evaluate: --video / --rerun play every episode in this process (their frames go "
                          "to one file), so --workers / --ray do not apply\n")
@@ -446,7 +458,7 @@ def evaluate_command(policy_path: str | os.PathLike[str], *, env: str | None = N
     viewer = open_viewer(src if src.is_dir() else src.parent, "eval") if open_viewer is not None else None
     try:
         res = evaluate(policy, env_id=env_id, env_kwargs=kwargs, episodes=episodes, seed=seed, max_steps=max_steps,
-                       video_path=video, viewer=viewer, progress=progress, engine=engine)
+                       video_path=video, viewer=viewer, progress=progress, engine=engine, device=device)
     finally:
         if viewer is not None:
             viewer.close()

@@ -331,6 +331,9 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     metrics.close()
     plot_metrics(run)
     summary["wall_seconds"] = wall_before + time.perf_counter() - t_start
+    summary["device"] = cfg.device
+    if cfg.device == "cuda":  # the evidence that the models really trained on the GPU (bench/bench_gpu.py)
+        summary["cuda_max_memory_mb"] = torch.cuda.max_memory_allocated() / 2**20
     atomic_write_json(run / "summary.json", summary)
     write_state(run, **{**st, "wall_seconds": summary["wall_seconds"]})
     env.close()
@@ -454,7 +457,7 @@ def fit_predictor(experts: Sequence[ExpertVideo], cfg: LearnConfig, run: Path, n
     t0 = time.perf_counter()
     predictor = train_predictor([e.phi.values for e in experts], [e.frames80 for e in experts], cfg.predictor,
                                 cfg.seed, names=names, valid=[~e.phi.filled for e in experts], log=log,
-                                progress=progress)
+                                progress=progress, device=cfg.device)
     save_predictor(run / "predictor.pt", predictor)
     log("predictor/seconds", 0, time.perf_counter() - t0)
     for i, e in enumerate(experts):
@@ -511,12 +514,12 @@ def fit_dynamics(buffer: Any, dynamics: Any, cfg: LearnConfig, cycle: int, names
     step0 = (cycle - 1) * cfg.dynamics.steps
     if dynamics is None:
         dynamics, choice = select_history(tr, cfg.dynamics, cfg.seed + cycle, names=names, n_actions=n_actions,
-                                          sample_p=p, log=log, step0=step0)
+                                          sample_p=p, log=log, step0=step0, device=cfg.device)
         sys.stderr.write(f"vidimit learn: {choice.line()}\n")
         return dynamics
     tr, p = with_known_history(tr, dynamics.history, p)
     return train_dynamics(tr, cfg.dynamics, cfg.seed + cycle, model=dynamics, names=names, n_actions=n_actions,
-                          sample_p=p, log=log, step0=step0)
+                          sample_p=p, log=log, step0=step0, device=cfg.device)
 
 
 def infer_expert_actions(experts: Sequence[ExpertVideo], dynamics: Any, cfg: LearnConfig,
@@ -598,7 +601,8 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
 
     t0 = time.perf_counter()
     res = refine_policy(clone, env, [e.frames80 for e in experts], [d["actions"].astype(np.int64) for d in data],
-                        valid, cfg.refine, cfg.seed, signals=signals, log=log, on_best=on_best, progress=progress)
+                        valid, cfg.refine, cfg.seed, signals=signals, log=log, on_best=on_best, progress=progress,
+                        device=cfg.device)
     out = {"refine_env_steps": int(res.env_steps), "refine_best_round": int(res.best_round),
            "refine_rounds": max(0, len(res.rounds) - 1), "refine_seconds": time.perf_counter() - t0,
            "refine_method": cfg.refine.method, "refine_candidates": res.rounds}

@@ -184,13 +184,19 @@ class TrainedPolicy:
 
         self._bias_t = torch.from_numpy(self.bias.copy())
 
+    def to(self, device: str) -> TrainedPolicy:
+        """Act on `device` ("cpu" or "cuda"; evaluate --device): the net and its bias move, frames follow them."""
+        self.model.to(device)
+        self._bias_t = self._bias_t.to(device)
+        return self
+
     def logits(self, stacks_u8: np.ndarray) -> np.ndarray:
         """[B, 4, 80, 80] uint8 -> calibrated logits [B, n_actions] (float32)."""
         import torch
 
         with torch.no_grad():
-            x = torch.from_numpy(np.ascontiguousarray(stacks_u8))
-            return (self.model(x) + self._bias_t).numpy()
+            x = torch.from_numpy(np.ascontiguousarray(stacks_u8)).to(self._bias_t.device)
+            return (self.model(x) + self._bias_t).cpu().numpy()
 
     def probs(self, stacks_u8: np.ndarray) -> np.ndarray:
         """Softmax over the calibrated logits, [B, n_actions]."""
@@ -367,15 +373,18 @@ def _predict_logits(model: nn.Module, samples: _Samples, sel: np.ndarray, batch:
     import torch
 
     model.eval()
+    dev = next(model.parameters()).device
     with torch.no_grad():
-        out = [model(torch.from_numpy(samples.stacks(sel[i:i + batch]))).numpy() for i in range(0, len(sel), batch)]
+        out = [model(torch.from_numpy(samples.stacks(sel[i:i + batch])).to(dev)).cpu().numpy()
+               for i in range(0, len(sel), batch)]
     return np.concatenate(out) if out else np.zeros((0, model.n_actions), np.float32)
 
 
 def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_actions: int, cfg: PolicyConfig,
          seed: int, weights: np.ndarray, log: LogFn | None, n_steps: int | None = None,
-         init: nn.Module | None = None, step0: int = 0) -> tuple[nn.Module, int, float, int]:
+         init: nn.Module | None = None, step0: int = 0, device: str = "cpu") -> tuple[nn.Module, int, float, int]:
     """One training run. Returns (model at the best held-out evaluation, best step, best val bal. acc., steps).
+    It trains on `device` and returns the model on the CPU (where evaluation and refine's play use it).
 
     init: start from a copy of this net, its input standardisation included (fine-tuning), instead of fresh weights.
     step0: offset of the logged steps (so fine-tuning rounds follow one another in metrics.jsonl).
@@ -390,14 +399,16 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     else:
         model = _net_classes()["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout)
         model.set_input_stats(samples.frames[::3], per_pixel=cfg.pixel_mean)
+    dev = torch.device(device)
+    model.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
-    loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights), label_smoothing=cfg.label_smoothing)
+    loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).to(dev), label_smoothing=cfg.label_smoothing)
     bs = int(cfg.batch_size)
     steps_per_epoch = max(1, math.ceil(len(train_sel) / bs))
     total = n_steps if n_steps is not None else steps_per_epoch * int(cfg.epochs)
     eval_every = max(1, steps_per_epoch // max(1, int(cfg.evals_per_epoch)))
-    labels_t = torch.from_numpy(samples.labels)
+    labels_t = torch.from_numpy(samples.labels).to(dev)
     best_state, best_step, best_acc = None, 0, -1.0
     step = 0
     order = np.zeros(0, np.int64)
@@ -412,8 +423,8 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
         if cfg.cosine:
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total))
-        x = _augment(samples.stacks(sel), cfg, rng)
-        loss = loss_fn(model(x), labels_t[sel])
+        x = _augment(samples.stacks(sel), cfg, rng).to(dev)
+        loss = loss_fn(model(x), labels_t[torch.from_numpy(sel).to(dev)])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -437,7 +448,7 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
         model.load_state_dict(best_state)
     else:
         best_step = step
-    model.eval()
+    model.to("cpu").eval()
     return model, best_step, (best_acc if best_acc >= 0 else float("nan")), step
 
 
@@ -448,8 +459,8 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
     """Behaviour cloning on expert videos: frames80[i] [T+1, 80, 80] uint8, actions[i] [T] int64.
 
     Samples where `valid[i]` is False (a gap-filled phi, an unsure inferred action) are left out.
-    Same seed and thread count -> the same policy. `device` is accepted for the CLI's sake; training runs on
-    the CPU unless it is "cuda" and CUDA exists.
+    Same seed and thread count -> the same policy. device: where the net trains ("cuda" where CUDA exists, else
+    the CPU); the policy comes back on the CPU.
     init: fine-tune this policy's network (vidimit.refine) instead of training fresh weights; its input
     standardisation is kept, so what it learned about the frames still applies, and the decision bias is
     calibrated anew on the new training labels. log_prefix / step0: where the curves go in metrics.jsonl.
@@ -493,7 +504,9 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
         plog = None if log is None else (log if log_prefix == "policy" else _prefixed(log, log_prefix))
         for k, init_k in enumerate(inits):
             member, best_step, best_acc, n = _fit(samples, train_sel, val_sel, n_actions, cfg, seed + k, weights,
-                                                  plog if k == 0 else None, init=init_k, step0=step0)
+                                                  plog if k == 0 else None, init=init_k, step0=step0,
+                                                  device="cuda" if device == "cuda" and torch.cuda.is_available()
+                                                  else "cpu")
             members.append(member)
             accs.append(best_acc)
             steps += n

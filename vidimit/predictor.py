@@ -142,9 +142,10 @@ class Predictor:
 
         v = np.asarray(phi_values, np.float32)
         ctx = self._ctx_tensor(context)
+        dev = next(self.net.parameters()).device  # the training device while it trains, else the CPU
         with torch.no_grad():
-            d, _ = self.net(torch.from_numpy(self._norm(v))[None], None if ctx is None else ctx[None])
-        return v + d[0].numpy() * self.stats["delta_std"] + self.stats["delta_mean"]
+            d, _ = self.net(torch.from_numpy(self._norm(v))[None].to(dev), None if ctx is None else ctx[None].to(dev))
+        return v + d[0].cpu().numpy() * self.stats["delta_std"] + self.stats["delta_mean"]
 
     def reset(self) -> None:
         """Start a new episode: forget the LSTM state."""
@@ -177,8 +178,10 @@ def split_trajectories(n: int, val_fraction: float, seed: int) -> tuple[list[int
 
 def train_predictor(phis: Sequence[np.ndarray], contexts: Sequence[np.ndarray] | None, cfg: PredictorConfig,
                     seed: int, *, names: Sequence[str], valid: Sequence[np.ndarray] | None = None,
-                    log: Callable[[str, int, float], None] | None = None, progress: bool = False) -> Predictor:
-    """Fit the LSTM on expert trajectories.
+                    log: Callable[[str, int, float], None] | None = None, progress: bool = False,
+                    device: str = "cpu") -> Predictor:
+    """Fit the LSTM on expert trajectories (on `device`; the predictor comes back on the CPU, where the explorer's
+    reward calls it step by step).
 
     phis: per trajectory [T_i, D] float phi values (Phi.values); contexts: per trajectory [T_i, 80, 80] uint8
     frames (context "frame") or [T_i, S] states ("state"), None for "none"; valid: per trajectory [T_i] bool,
@@ -228,6 +231,8 @@ def train_predictor(phis: Sequence[np.ndarray], contexts: Sequence[np.ndarray] |
         stats["ctx_mean"], stats["ctx_std"] = all_ctx.mean(0), _std_floor(all_ctx.std(0))
     model = Predictor(_make_net(D, ctx_dim, cfg), names, stats, cfg, ctx_dim)
     net = model.net
+    dev = torch.device(device)
+    net.to(dev)
     err_idx = [i for i, n in enumerate(model.names) if cfg.error_dims is None or n in cfg.error_dims] or list(range(D))
 
     def val_errors() -> tuple[float, float]:
@@ -252,8 +257,8 @@ def train_predictor(phis: Sequence[np.ndarray], contexts: Sequence[np.ndarray] |
         pn = model._norm(p)
         tgt = np.zeros_like(pn)
         tgt[:-1] = ((p[1:] - p[:-1]) - stats["delta_mean"]) / stats["delta_std"]
-        prepared.append((torch.from_numpy(pn), model._ctx_tensor(c) if c is not None else None,
-                         torch.from_numpy(tgt.astype(np.float32)), torch.from_numpy(m)))
+        prepared.append((torch.from_numpy(pn).to(dev), model._ctx_tensor(c).to(dev) if c is not None else None,
+                         torch.from_numpy(tgt.astype(np.float32)).to(dev), torch.from_numpy(m).to(dev)))
     lengths = np.array([len(p) for p, _, _ in train_set])
     chunk = int(min(cfg.chunk, lengths.min()))
     burn = min(cfg.burn_in, chunk - 1)
@@ -290,7 +295,7 @@ def train_predictor(phis: Sequence[np.ndarray], contexts: Sequence[np.ndarray] |
                 best, best_state = val_err, copy.deepcopy(net.state_dict())
     if best_state is not None:
         net.load_state_dict(best_state)
-    net.eval()
+    net.to("cpu").eval()
     model.val_error_px, model.val_error_const_vel_px = best, val_cv
     if log is not None:
         log("predictor/val_error_const_vel_px", cfg.steps, val_cv)

@@ -296,8 +296,9 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                   expert_actions: Sequence[np.ndarray], expert_valid: Sequence[np.ndarray] | None,
                   cfg: RefineConfig = RefineConfig(), seed: int = 0, *, signals: Signals | None = None,
                   log: LogFn | None = None, on_best: Callable[[TrainedPolicy, dict[str, Any]], None] | None = None,
-                  progress: bool = True) -> RefineResult:
+                  progress: bool = True, device: str = "cpu") -> RefineResult:
     """Improve the cloned `policy` by playing `env` (module docstring); returns the best candidate.
+    device: where the fine-tuning trains (vidimit.policy.train_policy); play is on the CPU.
 
     env: a gymnasium env made with render_mode="rgb_array" (reset with refine's own seeds each episode).
     expert_frames / expert_actions / expert_valid: what the clone was trained on (train_policy's arguments).
@@ -406,7 +407,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 cand = best  # nothing to learn from this round's play
             else:
                 cand = train_policy(frames, actions, valid, n, ft_cfg, seed=int(seed) * 100 + r, log=log,
-                                    init=best, log_prefix="refine_policy", step0=(r - 1) * 100_000)
+                                    init=best, log_prefix="refine_policy", step0=(r - 1) * 100_000, device=device)
             train_s += time.perf_counter() - tt
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept})
             if sc.key() > best_score.key():

@@ -30,6 +30,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     from vidimit.parallel import add_parallel_args
 
     add_parallel_args(p, "episodes are played")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device the policy acts on")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -41,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     rerun_on = (args.rerun or "off") != "off"
     evaluate_command(args.policy, env=args.env, env_kwargs=args.env_kwargs, episodes=args.episodes, seed=args.seed,
                      max_steps=args.max_steps, video=args.video, as_json=args.json, progress=not args.quiet,
-                     workers=args.workers, ray=args.ray,
+                     workers=args.workers, ray=args.ray, device=args.device,
                      open_viewer=(lambda folder, name: make_viewer_from_args(args, folder, name=name)) if rerun_on
                      else None)
     return 0

@@ -31,7 +31,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--refine-steps", type=int, default=None, metavar="N",
                    help="env steps for refining the cloned policy by playing (vidimit.refine; default: the "
                         "preset's, 120000); 0 = off, policy.pt is then the clone")
-    p.add_argument("--device", default=None, choices=("cpu", "cuda"), help="torch device for the DQN and the policy")
+    p.add_argument("--device", default=None, choices=("cpu", "cuda"),
+                   help="torch device the predictor, the dynamics fit, the DQN explorer, the policy and refine's "
+                        "fine-tuning train on (each model comes back to the CPU for step-by-step use); never required")
     p.add_argument("--frame-stride", type=int, default=None, metavar="K",
                    help="video frames per env step (e.g. 2 for a video with every frame shown twice; default: "
                         "found from the videos, and one line says what was chosen)")
