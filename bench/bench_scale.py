@@ -18,7 +18,8 @@ Every figure comes from the real CLI (`vidimit record`, `vidimit detect`, `vidim
   detect/seconds, predictor/seconds, cycle/seconds summed, dynamics/seconds summed (fit f + infer), policy/seconds)
   and peak RSS: the largest sum over learn's process tree (its worker processes too), sampled from /proc every
   0.1 s, and getrusage's ru_maxrss of the largest single process. RSS counts the pages of the memory-mapped frame
-  store that are resident (file-backed, which the kernel can drop). Bar: <= 2.5 GB at 100 videos.
+  store that are resident (file-backed, which the kernel can drop); the anonymous part (RssAnon) is printed beside
+  it. Bar: <= 2.5 GB at 100 videos.
 - hour: one 108,000-frame video (108 of those recordings end to end: 1 h at 30 fps), `vidimit detect` on it:
   peak RSS (bar <= 1.5 GB) and frames/s.
 
@@ -48,9 +49,10 @@ LEARN_SETTINGS = ["--preset", "tiny", "--refine-steps", "0", "--set", "policy__e
                   "--rerun", "off", "--seed", "0"]
 
 
-def _tree_rss_bytes(pid: int) -> int:
-    """VmRSS summed over `pid` and all its descendants (from /proc)."""
-    total, todo, seen = 0, [pid], set()
+def _tree_rss_bytes(pid: int) -> tuple[int, int]:
+    """(VmRSS, RssAnon) summed over `pid` and all its descendants (from /proc). RssAnon leaves out file-backed
+    pages: the shared libraries and the memory-mapped frame store, which the kernel can drop and read again."""
+    total, anon, todo, seen = 0, 0, [pid], set()
     while todo:
         p = todo.pop()
         if p in seen:
@@ -60,13 +62,14 @@ def _tree_rss_bytes(pid: int) -> int:
             for line in Path(f"/proc/{p}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
                     total += int(line.split()[1]) * 1024
-                    break
+                elif line.startswith("RssAnon:"):
+                    anon += int(line.split()[1]) * 1024
             for task in Path(f"/proc/{p}/task").iterdir():
                 kids = (task / "children").read_text().split()
                 todo.extend(int(k) for k in kids)
         except (OSError, ValueError):
             continue
-    return total
+    return total, anon
 
 
 def run_measured(cmd: list[str], log: Path) -> dict:
@@ -75,11 +78,12 @@ def run_measured(cmd: list[str], log: Path) -> dict:
     t0 = time.perf_counter()
     with open(log, "w") as err:
         p = subprocess.Popen([str(c) for c in cmd], stdout=subprocess.PIPE, stderr=err, text=True, env=ENV)
-        peak = [0]
+        peak = [0, 0]
 
         def sample() -> None:
             while p.poll() is None:
-                peak[0] = max(peak[0], _tree_rss_bytes(p.pid))
+                rss, anon = _tree_rss_bytes(p.pid)
+                peak[0], peak[1] = max(peak[0], rss), max(peak[1], anon)
                 time.sleep(0.1)
 
         th = threading.Thread(target=sample, daemon=True)
@@ -89,7 +93,7 @@ def run_measured(cmd: list[str], log: Path) -> dict:
     wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise SystemExit(f"failed ({p.returncode}): {' '.join(map(str, cmd))}\n{log.read_text()[-3000:]}")
-    return {"wall_s": wall, "peak_tree_rss_mb": peak[0] / 2**20, "stdout": out,
+    return {"wall_s": wall, "peak_tree_rss_mb": peak[0] / 2**20, "peak_tree_anon_mb": peak[1] / 2**20, "stdout": out,
             "maxrss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
 
 
@@ -180,11 +184,12 @@ def part_learn(work: Path, sizes: list[int]) -> dict:
         summary = json.loads((run / "summary.json").read_text())
         stages = _stage_seconds(run)
         rows[str(n)] = {"wall_s": r["wall_s"], "peak_tree_rss_mb": r["peak_tree_rss_mb"],
+                        "peak_tree_anon_mb": r["peak_tree_anon_mb"],
                         "maxrss_largest_process_mb": r["maxrss_children_mb"], "stage_seconds": stages,
                         "frames_in_store_mb": sum(p.stat().st_size for p in (run / "frames").glob("*.u8")) / 2**20,
                         "env_steps": summary.get("env_steps"), "cycles": summary.get("cycles")}
-        print(f"  {n} videos: wall {r['wall_s']:.0f} s, peak RSS (process tree) {r['peak_tree_rss_mb']:.0f} MB, "
-              f"largest process {r['maxrss_children_mb']:.0f} MB; stages: "
+        print(f"  {n} videos: wall {r['wall_s']:.0f} s, peak RSS (process tree) {r['peak_tree_rss_mb']:.0f} MB "
+              f"(anonymous {r['peak_tree_anon_mb']:.0f} MB), largest process {r['maxrss_children_mb']:.0f} MB; stages: "
               + ", ".join(f"{k.split('/')[0]} {v:.1f} s" for k, v in sorted(stages.items())), flush=True)
     return {"settings": " ".join(LEARN_SETTINGS), "sizes": rows, "load_before": os.getloadavg()}
 
@@ -210,6 +215,7 @@ def part_hour(work: Path) -> dict:
     frames = re.search(r"^hour\.mp4\s+(\d+)\s+\S+\s+(\d+)", r["stdout"], re.M)
     res = {"frames": int(frames.group(1)) if frames else None, "wall_s": r["wall_s"],
            "frames_per_s": int(frames.group(2)) if frames else None, "peak_tree_rss_mb": r["peak_tree_rss_mb"],
+           "peak_tree_anon_mb": r["peak_tree_anon_mb"],
            "maxrss_mb": r["maxrss_children_mb"]}
     print(f"  1 h video: {res['frames']} frames, {res['frames_per_s']} frames/s, peak RSS {r['peak_tree_rss_mb']:.0f} "
           f"MB (ru_maxrss {r['maxrss_children_mb']:.0f} MB)", flush=True)
