@@ -29,7 +29,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -169,6 +169,9 @@ class TemplateDetector:
         self._succ: dict[tuple[int, int], dict[int, int]] = {}  # (previous frame, frame) -> {next frame: count}
         self._all_sprites = tuple(range(len(self.sprites)))
         self._cache_batch: dict[tuple[int, tuple[int, ...]], tuple[np.ndarray, np.ndarray, np.ndarray, list]] = {}
+        # the four template caches above, per rotation mode: pure functions of (sprite, angle, mode), so the copies
+        # `fresh_copy` makes share them (a video that starts afresh does not rebuild every template)
+        self._render_caches = {self._render: (self._cache, self._cache_half, self._cache_sparse, self._cache_batch)}
         # where the agent was in the first frame of the last video / episode: games start the agent at one pose,
         # so the next first frame tries the strict fast match there before a whole-frame search (kept by reset)
         self._start_pose: tuple[float, float, int] | None = None
@@ -179,6 +182,19 @@ class TemplateDetector:
         # search samples the frame at the same phase as unpadded
         self._pad = 2 * ((self._half_ext + 1) // 2)
         self.reset()
+
+    def fresh_copy(self) -> TemplateDetector:
+        """A copy of this detector with all of its state (the motion it learned, the start pose, the render votes)
+        its own, but the template caches shared: what `vidimit detect` and learn start each video from, so a
+        video's track depends on no other video and no video rebuilds the templates (they depend only on the
+        sprite, the angle and the rotation mode)."""
+        import copy
+
+        memo: dict[int, Any] = {id(self._render_caches): self._render_caches}
+        for group in self._render_caches.values():
+            memo[id(group)] = group
+            memo.update({id(d): d for d in group})
+        return copy.deepcopy(self, memo)
 
     def prime(self, frames_rgb: list[np.ndarray]) -> None:
         """Show the model of what changes the first frames of a video before detecting in them (detect_video
@@ -733,9 +749,9 @@ class TemplateDetector:
             return
         self._render_votes.append(theirs.rms / max(mine.rms, 1e-6))
         if len(self._render_votes) == self.cfg.render_votes and float(np.median(self._render_votes)) < 0.7:
-            self._render = other
-            for cache in (self._cache, self._cache_half, self._cache_sparse, self._cache_batch):
-                cache.clear()
+            self._render = other  # and the other mode's templates from now on
+            caches = self._render_caches.setdefault(other, ({}, {}, {}, {}))
+            self._cache, self._cache_half, self._cache_sparse, self._cache_batch = caches
 
     # -- the protocol ---------------------------------------------------------------------------------
     def detect(self, frame_rgb: np.ndarray) -> Detection:

@@ -211,3 +211,8 @@ def test_the_frame_store_is_reused_by_resume_and_never_half_written(rec, tmp_pat
     assert sorted(p.name for p in (run / "frames").iterdir()) == [job.frames_path.name]
     with pytest.raises(InputError, match="holds"):
         open_frames(job.frames_path, len(first.track) + 1)
+    # a worker killed by Ctrl-C mid-write leaves its temporary file: the next pass (the --resume) removes it
+    left = run / "frames" / f".{path.stem}.v2.u8.x1y2.u8"
+    left.write_bytes(b"\0" * 100)
+    experts, _ = load_experts([path], job.detector, PhiConfig(), run / "tracks", progress=False, frames_dir=run)
+    assert not left.exists() and len(experts[0].frames80) == len(first.track)

@@ -103,6 +103,29 @@ class _FrameSink:
         self.n += 1
 
 
+_PRISTINE_BY_ID: dict[int, tuple[Any, Any]] = {}  # id -> (the detector, kept alive; the equal one first seen)
+_PRISTINE_BY_PICKLE: dict[bytes, Any] = {}
+
+
+def fresh_detector(detector: Any) -> Any:
+    """A copy of `detector` as it was built, for one video. It shares the template caches of every copy made in
+    this process from an equal detector (`fresh_copy`, where the detector has one: they are pure functions of its
+    sprites), so each video starts afresh without rebuilding them; a worker process, which unpickles a new equal
+    detector with every job, finds the first one by its pickle."""
+    import copy
+    import hashlib
+    import pickle
+
+    entry = _PRISTINE_BY_ID.get(id(detector))
+    if entry is None or entry[0] is not detector:
+        digest = hashlib.sha1(pickle.dumps(detector)).digest()
+        entry = (detector, _PRISTINE_BY_PICKLE.setdefault(digest, detector))  # an equal one first seen, or itself
+        _PRISTINE_BY_ID[id(detector)] = entry
+    base = entry[1]
+    fresh = getattr(base, "fresh_copy", None)
+    return fresh() if fresh is not None else copy.deepcopy(base)
+
+
 def detect_one(job: VideoJob) -> VideoResult:
     """Detect the agent in one video (or reload its track) and store its 80x80 frames, in one decoding pass.
 
@@ -110,7 +133,6 @@ def detect_one(job: VideoJob) -> VideoResult:
     complete frame file and track are both reused without decoding; a track without frames decodes for the
     frames only. InputError names the video (a detector that finds nothing is the caller's to judge).
     """
-    import copy
     import time
 
     from vidimit.detectors import detect_video, load_track, save_track
@@ -136,7 +158,7 @@ def detect_one(job: VideoJob) -> VideoResult:
             preview = VideoWriter(job.preview_path, reader.info.fps, job.resize_to or reader.size_wh)
         sink = _FrameSink(writer, job.viewer_every, job.jpeg_quality)
         if track is None:
-            track = detect_video(reader, copy.deepcopy(job.detector), progress=job.progress, preview=preview,
+            track = detect_video(reader, fresh_detector(job.detector), progress=job.progress, preview=preview,
                                  on_frame=sink)
         else:
             for f in reader:
@@ -187,6 +209,8 @@ def load_experts(paths: Sequence[Path], detector: Any, phi_cfg: Any, tracks_dir:
     stems = _stems(paths)
     if frames_dir is None:
         frames_dir = _scratch_dir()
+    for tmp in (Path(frames_dir) / "frames").glob(".*"):  # a worker stopped by Ctrl-C leaves its temporary file
+        tmp.unlink(missing_ok=True)
     if viewer is not None:  # declare every video first, so the viewer spreads its frame budget evenly over them
         for i, (info, stem) in enumerate(zip(infos or probe_dataset(paths), stems, strict=True)):
             viewer.video_start(i, max(info.n_frames, info.n_frames_announced), name=stem)
