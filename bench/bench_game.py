@@ -7,9 +7,10 @@
 For each training seed: `vidimit learn VIDEOS --env ENV --seed S --rerun off` (the real CLI), then
 - detection: the run's tracks/ against truth/ pos_px: frames found, and found within 2 px (issue 11: >= 99%);
 - inference: the inferred actions against truth/ actions, overall and per true action (issue 11: >= 99%);
-- play: `vidimit.evaluate` of the run's policy, and of BC from the TRUE actions (vidimit.baselines, same network,
-  same training seed), and the scripted expert, all on the same `--episodes` seeds; the ratios vidimit / expert
-  (issue 11: >= 0.8) and vidimit / BC (>= 1.0) are taken inside one seed's run.
+- play: `vidimit.evaluate` of the run's policy (refined), of its clone before refine (`policy_bc.pt`; issue 10:
+  refined >= clone), of BC from the TRUE actions (vidimit.baselines, same network, same training seed), and of
+  the scripted expert, all on the same `--episodes` seeds; the ratios vidimit / expert (issue 11: >= 0.8) and
+  vidimit / BC (>= 1.0) are taken inside one seed's run.
 Prints one table row per seed and the means; --json writes everything.
 """
 
@@ -107,6 +108,12 @@ def main() -> int:
             res = evaluate(str(run), env_id, {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
             row["vidimit_return"] = res.mean_return
             row["vidimit_std"] = res.std_return
+            row["refine_best_round"] = s.get("refine_best_round")
+            if (run / "policy_bc.pt").is_file():  # the clone before refine, on the same episodes (issue 10)
+                res_c = evaluate(str(run / "policy_bc.pt"), env_id, {}, episodes=args.episodes, seed=args.eval_seed,
+                                 progress=False)
+                row["clone_return"] = res_c.mean_return
+                row["clone_std"] = res_c.std_return
         t1 = time.perf_counter()
         bc = bc_from_true_actions([videos], n_actions, seed=seed, frames80=frames80)
         res_bc = evaluate(bc, env_id, {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
@@ -121,10 +128,11 @@ def main() -> int:
 
     print(f"\n== bench_game: {env_id} from {videos}, {args.episodes} episodes from seed {args.eval_seed} ==")
     print(f"expert {expert.mean_return:.2f}")
-    print(f"{'seed':>4} {'found':>7} {'<=2px':>7} {'agree':>7} {'vidimit':>8} {'BC-true':>8} {'/expert':>8} "
-          f"{'/BC':>6} {'env steps':>9} {'learn s':>8}")
+    print(f"{'seed':>4} {'found':>7} {'<=2px':>7} {'agree':>7} {'clone':>8} {'vidimit':>8} {'BC-true':>8} "
+          f"{'/expert':>8} {'/BC':>6} {'env steps':>9} {'learn s':>8}")
     for r in rows:
         print(f"{r['seed']:>4} {100 * r['found']:>6.2f}% {100 * r['within_2px']:>6.2f}% {100 * r['agreement']:>6.2f}% "
+              f"{r.get('clone_return', float('nan')):>8.2f} "
               f"{r.get('vidimit_return', float('nan')):>8.2f} {r['bc_true_return']:>8.2f} "
               f"{r.get('vs_expert', float('nan')):>8.3f} {r.get('vs_bc_true', float('nan')):>6.3f} "
               f"{r.get('env_steps', 0):>9} {r['learn_seconds']:>8.0f}")
@@ -132,7 +140,8 @@ def main() -> int:
     if len(ok) > 1:
         print(f"mean over {len(ok)} seeds: vidimit {np.mean([r['vidimit_return'] for r in ok]):.2f}, BC-true "
               f"{np.mean([r['bc_true_return'] for r in ok]):.2f}, /expert {np.mean([r['vs_expert'] for r in ok]):.3f}"
-              f", /BC {np.mean([r['vs_bc_true'] for r in ok]):.3f}")
+              f", /BC {np.mean([r['vs_bc_true'] for r in ok]):.3f}, clone "
+              f"{np.mean([r.get('clone_return', np.nan) for r in ok]):.2f}")
     if args.json:
         from vidimit.runs import atomic_write_json
 

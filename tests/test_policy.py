@@ -207,3 +207,111 @@ def test_ensemble_averages_members_and_round_trips(tmp_path) -> None:
     save_policy(tmp_path / "ens.pt", pol, {})
     loaded, _ = load_policy(tmp_path / "ens.pt")
     np.testing.assert_allclose(loaded.logits(x), pol.logits(x), rtol=1e-6)
+
+
+def _env_and_mp4_frames80(env_id: str, tmp_path, steps: int = 80) -> tuple[np.ndarray, np.ndarray]:
+    """`steps` expert steps of a built-in game: the env's frames and the same frames through an mp4, at 80x80."""
+    import vidimit.envs  # noqa: F401  (registers the envs)
+    from vidimit.envs import make_env
+    from vidimit.envs.experts import get_expert
+    from vidimit.frames import preprocess
+    from vidimit.record import run_episode
+    from vidimit.video import VideoWriter, open_video
+
+    env = make_env(env_id)
+    frames: list[np.ndarray] = []
+    path = tmp_path / "ep.mp4"
+    writer = None
+
+    def keep(f: np.ndarray) -> None:
+        nonlocal writer
+        if writer is None:
+            writer = VideoWriter(path, 30, (f.shape[1], f.shape[0]))
+        frames.append(f.copy())
+        writer.write(f)
+
+    run_episode(env, get_expert(env_id, env), seed=5, max_steps=steps, on_frame=keep)
+    writer.close()
+    env.close()
+    video = open_video(path).read_all()
+    return np.stack([preprocess(f) for f in frames]), np.stack([preprocess(f) for f in video])
+
+
+@pytest.mark.parametrize("env_id, max_ratio", [("vidimit/Catcher-v0", 0.5), ("vidimit/Flapper-v0", 0.9)])
+def test_frame_mean_and_noise_floor_blind_the_input_to_the_codec(env_id, max_ratio, tmp_path) -> None:
+    """The policy is trained on mp4 frames and plays on the env's frames. mp4v shifts Catcher's flat dark sky by
+    ~1.8 grey levels and bands its gradient by +-1, which the mean-image standardisation turned into a shift of
+    every input pixel (the clone pressed nothing in the env; BENCHMARKS.md). With `frame_mean` and `noise_floor`
+    the standardised input of a video frame is closer to that of the env frame of the same state on both games
+    (Catcher: 0.25 -> 0.04 of the input's spread; Flapper, whose frames have a large spread, was close already: 0.051
+    -> 0.040), and a uniform brightness offset changes nothing at all."""
+    env80, vid80 = _env_and_mp4_frames80(env_id, tmp_path)
+    stacks_env = torch.from_numpy(stack_frames(env80))
+    stacks_vid = torch.from_numpy(stack_frames(vid80))
+
+    def gap(**kw: object) -> float:
+        net = CnnPolicy(2, (4, 8, 8), 16, **kw)
+        net.set_input_stats(vid80)  # as in training: the videos' statistics
+        with torch.no_grad():
+            e, v = net.standardise(stacks_env), net.standardise(stacks_vid)
+        return float((e - v).std() / e.std())
+
+    plain, robust = gap(frame_mean=False, noise_floor=0.0), gap()  # before, and the defaults
+    assert robust < max_ratio * plain
+    net = CnnPolicy(2, (4, 8, 8), 16, frame_mean=True, noise_floor=0.0)
+    net.set_input_stats(vid80)
+    with torch.no_grad():
+        brighter = torch.from_numpy(np.clip(stack_frames(vid80).astype(int) + 3, 0, 255).astype(np.uint8))
+        unclipped = torch.from_numpy(stack_frames(vid80) <= 252).all(dim=(1, 2, 3))  # no pixel saturated by +3
+        assert unclipped.any()
+        torch.testing.assert_close(net(brighter)[unclipped], net(stacks_vid)[unclipped], atol=1e-4, rtol=0)
+        plain_net = CnnPolicy(2, (4, 8, 8), 16, frame_mean=False, noise_floor=0.0)
+        plain_net.set_input_stats(vid80)
+        assert not torch.allclose(plain_net(brighter)[unclipped], plain_net(stacks_vid)[unclipped], atol=1e-4)
+
+
+def test_a_checkpoint_from_before_the_codec_settings_loads_as_it_was_trained(tmp_path) -> None:
+    """A policy saved before `frame_mean` / `noise_floor` / `history_drop` existed has none of them in its config:
+    it must load with the standardisation it was trained with (off), not today's defaults."""
+    torch.manual_seed(0)
+    cfg = PolicyConfig(channels=(4, 8, 8), hidden=16, frame_mean=False, noise_floor=0.0)
+    pol = TrainedPolicy(CnnPolicy(2, channels=(4, 8, 8), hidden=16, frame_mean=False, noise_floor=0.0), cfg=cfg)
+    path = tmp_path / "policy.pt"
+    save_policy(path, pol, {})
+    ckpt = torch.load(path, weights_only=True)
+    for k in ("frame_mean", "noise_floor", "history_drop"):
+        del ckpt["config"][k]
+    torch.save(ckpt, path)
+    loaded, _ = load_policy(path)
+    assert not loaded.cfg.frame_mean and loaded.cfg.noise_floor == 0.0 and not loaded.model.frame_mean
+    x = np.random.default_rng(0).integers(0, 255, size=(3, 4, 80, 80), dtype=np.uint8)
+    np.testing.assert_allclose(loaded.logits(x), pol.logits(x), rtol=1e-6)
+    assert PolicyConfig().frame_mean and PolicyConfig().noise_floor > 0  # what a new policy gets
+
+
+def test_augment_shifts_the_foreground_and_drops_history() -> None:
+    """With the net's mean image given, a shift moves what differs from it and leaves the static scene in place;
+    history_drop = 1 shows every stack's newest frame in all four places."""
+    from vidimit.policy import _augment
+
+    rng = np.random.default_rng(0)
+    bg = rng.integers(20, 60, size=(80, 80)).astype(np.uint8)
+    x = np.broadcast_to(bg, (8, 4, 80, 80)).copy()
+    x[:, :, 40, 40] = 250  # one bright foreground pixel
+    x[:, 0, 10, 10] = 200  # only in the oldest frame
+    cfg = PolicyConfig(shift_px=3, shift_y_px=0)
+    out = _augment(x, cfg, np.random.default_rng(1), background=bg / 255.0).numpy() * 255
+    moved = 0
+    for b in range(8):
+        col = int(np.argmax(out[b, 1, 40] - bg[40]))
+        # the pixel's difference from the mean image moved, onto the mean image at its new place
+        assert abs(col - 40) <= 3 and out[b, 1, 40, col] == pytest.approx(250 - int(bg[40, 40]) + int(bg[40, col]),
+                                                                          abs=1e-3)
+        moved += col != 40
+        rest = np.ones((80, 80), bool)
+        rest[40, col] = False
+        np.testing.assert_allclose(out[b, 1][rest], bg[rest], atol=1e-3)  # the scene did not move
+    assert moved > 0
+    dropped = _augment(x, PolicyConfig(history_drop=1.0), np.random.default_rng(1)).numpy()
+    np.testing.assert_array_equal(dropped, np.broadcast_to(dropped[:, -1:], dropped.shape))
+    assert dropped[:, 0, 10, 10].max() < 200 / 255  # the oldest frame's own pixel is gone

@@ -7,6 +7,14 @@ BC baseline in `vidimit.baselines`): both go through the same `train_policy`, so
 Why the training choices (each measured by PLAYING, 20 episodes; figures and seeds in BENCHMARKS.md):
 - The input is standardised (training mean/std, stored in the checkpoint): on raw x/255 the net did not
   learn at all on the low-contrast game frames.
+- ...and made blind to what a video codec does to a frame (`frame_mean`, `noise_floor`): the policy learns on
+  mp4 frames and plays on the env's own. mp4v darkens Catcher's flat dark sky by ~1.8 grey levels and bands its
+  gradient by +-1; after the mean image that was a shift of every input pixel by ~0.45 std, and the clone
+  pressed nothing in the env (0.45 of the expert's 31.65) although it agreed with the expert on 99.5% of the
+  video frames. Each frame's own mean level is subtracted (a uniform offset cancels exactly) and deviations from
+  the mean image under 3 grey levels are shrunk to 0 (the codec's banding; the sprites differ by 50-200):
+  the env-frame agreement rose from 78% to 99.5% and the return to 12.2, as a clone trained on the env's own
+  frames (12.6). Flapper, whose frames have a large spread, was barely touched by the codec.
 - Flaps are rare (~7% of steps): balanced class weights give the rare class its recall, but a balanced
   classifier over-predicts it (without the fix below it flapped 2.3x as often as the expert and returned
   18% of the expert's return instead of 99%, same data and seed). So after training the decision is
@@ -15,9 +23,14 @@ Why the training choices (each measured by PLAYING, 20 episodes; figures and see
 - 20 epochs with a cosine-decaying learning rate: BC from the true actions returned 103 / 91 / 99 (training
   seeds 0 / 1 / 2; expert 125) against 67 / 66 with 10 epochs at a constant rate.
 - The checkpoint is chosen by balanced accuracy on held-out videos (early stopping), although that accuracy
-  did not rank policies by play.
+  did not rank policies by play. (On Catcher it kept step 280 of 2,820, and the last model played better:
+  12.6 against 6.95 for a clone on the env's own frames; but on Flapper BC from the true actions without it
+  returned 92.45 against 100.92 on the same 20 episodes, so it stays on until measured on more seeds.)
 - Augmentation is available but off: random shifts of +-2 px (80x80) kept the net from learning anything
-  in 10 epochs, brightness jitter slowed it; weight averaging (EMA) did not help play.
+  in 10 epochs, brightness jitter slowed it; weight averaging (EMA) did not help play. On Catcher (clone on the
+  env's frames, 20 episodes) a +-4 px horizontal shift of the foreground gave 14.55, `history_drop` 0.3 / 0.6
+  / 0.9 (against copying the previous action from the stack's motion) 15.65 / 12.9 / 13.15, 40 epochs 13.3,
+  dropout 0.5 10.85, against 12.6 without: within the noise of 20 episodes (std ~8).
 """
 
 from __future__ import annotations
@@ -54,6 +67,8 @@ class PolicyConfig:
     hidden: int = 256  # fully connected layer after the convolutions
     dropout: float = 0.0  # before the output layer
     pixel_mean: bool = True  # standardise by the training frames' mean IMAGE (else their mean value)
+    frame_mean: bool = True  # also subtract each frame's own mean level: a global brightness offset cancels
+    noise_floor: float = 3.0  # grey levels: deviations from the mean image smaller than this are shrunk to 0
     epochs: int = 20  # passes over the training samples (20 with cosine decay played better than 10 flat)
     batch_size: int = 64
     lr: float = 1e-3  # Adam
@@ -63,6 +78,7 @@ class PolicyConfig:
     calibrate: bool = True  # bias the logits so predicted action frequencies match the labels' (training frames)
     shift_px: int = 0  # max random shift (80x80 px) of a stack, vertically and horizontally; 0 = off
     shift_y_px: int | None = None  # vertical max shift if different from shift_px
+    history_drop: float = 0.0  # probability that a training stack shows its newest frame in all 4 places
     brightness: float = 0.0  # random contrast factor in [1-b, 1+b] and offset in [-b, b] * 255; 0 = off
     val_fraction: float = 0.1  # fraction of videos held out for early stopping (at least one if >= 2 videos)
     evals_per_epoch: int = 2  # held-out evaluations per epoch; the best one (balanced accuracy) is kept
@@ -107,10 +123,12 @@ def _net_classes() -> dict[str, type]:
         """
 
         def __init__(self, n_actions: int, channels: Sequence[int] = (16, 32, 32), hidden: int = 256,
-                     dropout: float = 0.0):
+                     dropout: float = 0.0, frame_mean: bool = True, noise_floor: float = 3.0):
             super().__init__()
             c1, c2, c3 = (int(c) for c in channels)
             self.n_actions = int(n_actions)
+            self.frame_mean = bool(frame_mean)
+            self.noise_floor = float(noise_floor) / 255.0
             self.features = nn.Sequential(
                 nn.Conv2d(STACK, c1, 8, stride=4), nn.ReLU(),
                 nn.Conv2d(c1, c2, 4, stride=2), nn.ReLU(),
@@ -129,14 +147,25 @@ def _net_classes() -> dict[str, type]:
         def set_input_stats(self, frames_u8: np.ndarray, per_pixel: bool = True) -> None:
             """Per pixel, the mean image removes the static backdrop (sky, clouds, skyline): what is left is
             what moves (the bird, the pipes), with the same contrast whatever is behind it."""
-            mean, std = frame_stats(frames_u8, per_pixel)
+            mean, std = frame_stats(frames_u8, per_pixel, frame_mean=self.frame_mean,
+                                    noise_floor=self.noise_floor * 255.0)
             self.in_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
             self.in_std.fill_(max(std, 1e-3))
 
+        def standardise(self, stacks: torch.Tensor) -> torch.Tensor:
+            """What the convolutions see: uint8 stacks (or float ones already divided by 255) less the mean image,
+            less each frame's own mean level (`frame_mean`), small deviations shrunk (`noise_floor`), over the std."""
+            x = stacks.float() / 255.0 if stacks.dtype == torch.uint8 else stacks
+            r = x - self.in_mean
+            if self.frame_mean:
+                r = r - r.mean(dim=(2, 3), keepdim=True)
+            if self.noise_floor > 0:
+                r = torch.sign(r) * torch.relu(r.abs() - self.noise_floor)
+            return r / self.in_std
+
         def forward(self, stacks: torch.Tensor) -> torch.Tensor:
             """uint8 stacks, or float stacks already divided by 255 (augmented batches)."""
-            x = stacks.float() / 255.0 if stacks.dtype == torch.uint8 else stacks
-            return self.head(self.features((x - self.in_mean) / self.in_std))
+            return self.head(self.features(self.standardise(stacks)))
 
 
     class CnnEnsemble(nn.Module):
@@ -165,7 +194,7 @@ def __getattr__(name: str) -> Any:
 def build_model(n_actions: int, cfg: PolicyConfig) -> nn.Module:
     """The (untrained) network `cfg` describes: one CnnPolicy, or a CnnEnsemble of cfg.ensemble of them."""
     classes = _net_classes()
-    nets = [classes["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+    nets = [classes["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout, cfg.frame_mean, cfg.noise_floor)
             for _ in range(max(1, int(cfg.ensemble)))]
     return nets[0] if len(nets) == 1 else classes["CnnEnsemble"](nets)
 
@@ -263,10 +292,13 @@ def calibrate_bias(logits: np.ndarray, target_rates: np.ndarray, iters: int = 20
     return b.astype(np.float32)
 
 
-def frame_stats(frames_u8: Any, per_pixel: bool = True, chunk: int = 2048) -> tuple[np.ndarray, float]:
+def frame_stats(frames_u8: Any, per_pixel: bool = True, chunk: int = 2048, frame_mean: bool = False,
+                noise_floor: float = 0.0) -> tuple[np.ndarray, float]:
     """(mean image [80, 80] float64, std of the frames about it) of [N, 80, 80] uint8 frames in /255 units, read a
     chunk at a time: a float64 copy of every frame would be 8x the frames (1.7 GB of them at 100 videos). The mean
-    adds the frames one after another as numpy's mean over axis 0 does, so it is the same number."""
+    adds the frames one after another as numpy's mean over axis 0 does, so it is the same number.
+    frame_mean / noise_floor (grey levels): the std of what the net sees, each frame's own mean level removed and
+    small deviations shrunk, as `CnnPolicy.standardise` does."""
     n = len(frames_u8)
     acc = np.zeros((FRAME_SIZE, FRAME_SIZE), np.float64)
     for i in range(0, n, chunk):
@@ -276,6 +308,10 @@ def frame_stats(frames_u8: Any, per_pixel: bool = True, chunk: int = 2048) -> tu
     s1 = s2 = 0.0
     for i in range(0, n, chunk):
         d = np.asarray(frames_u8[i:i + chunk], np.float64) / 255.0 - mean
+        if frame_mean:
+            d = d - d.mean(axis=(1, 2), keepdims=True)
+        if noise_floor > 0:
+            d = np.sign(d) * np.maximum(np.abs(d) - noise_floor / 255.0, 0.0)
         s1, s2 = s1 + float(d.sum()), s2 + float(np.square(d).sum())
     m = n * acc.size
     return mean, float(np.sqrt(max(s2 / m - (s1 / m) ** 2, 0.0)))
@@ -349,19 +385,40 @@ class _Samples:
         return self.frames[self.stack_idx[sel]]
 
 
-def _augment(x: np.ndarray, cfg: PolicyConfig, rng: np.random.Generator) -> torch.Tensor:
-    """Random shift (the same for the 4 frames of a stack) and brightness jitter; uint8 [B,4,80,80] -> float."""
+def _augment(x: np.ndarray, cfg: PolicyConfig, rng: np.random.Generator,
+             background: np.ndarray | None = None) -> torch.Tensor:
+    """Random shift (the same for the 4 frames of a stack) and brightness jitter; uint8 [B,4,80,80] -> float /255.
+
+    background: the net's mean image [80, 80] (of x / 255). Given, the shift moves only what differs from it
+    (the agent, the obstacles: the mean image is subtracted, the rest shifted with zeros coming in, the mean image
+    added back), so the static scene stays where the net's standardisation expects it; a shifted backdrop would
+    leave edges of the mean image in every sample that no real frame has.
+    """
     import torch
 
     B = len(x)
+    if cfg.history_drop > 0:
+        drop = rng.random(B) < cfg.history_drop
+        if drop.any():
+            x = x.copy()
+            x[drop] = x[drop][:, -1:]
     sx = int(cfg.shift_px)
     sy = int(cfg.shift_px if cfg.shift_y_px is None else cfg.shift_y_px)
-    if sx > 0 or sy > 0:
-        padded = np.pad(x, ((0, 0), (0, 0), (sy, sy), (sx, sx)), mode="edge")
+    if (sx > 0 or sy > 0) and background is not None:
+        bg = np.asarray(background, np.float32)
+        r = x.astype(np.float32) / 255.0 - bg
+        padded = np.pad(r, ((0, 0), (0, 0), (sy, sy), (sx, sx)))
         dy = rng.integers(0, 2 * sy + 1, size=B)
         dx = rng.integers(0, 2 * sx + 1, size=B)
-        x = np.stack([padded[b, :, dy[b]:dy[b] + FRAME_SIZE, dx[b]:dx[b] + FRAME_SIZE] for b in range(B)])
-    out = torch.from_numpy(np.ascontiguousarray(x)).float() / 255.0
+        r = np.stack([padded[b, :, dy[b]:dy[b] + FRAME_SIZE, dx[b]:dx[b] + FRAME_SIZE] for b in range(B)])
+        out = torch.from_numpy(np.ascontiguousarray(r + bg))
+    else:
+        if sx > 0 or sy > 0:
+            padded = np.pad(x, ((0, 0), (0, 0), (sy, sy), (sx, sx)), mode="edge")
+            dy = rng.integers(0, 2 * sy + 1, size=B)
+            dx = rng.integers(0, 2 * sx + 1, size=B)
+            x = np.stack([padded[b, :, dy[b]:dy[b] + FRAME_SIZE, dx[b]:dx[b] + FRAME_SIZE] for b in range(B)])
+        out = torch.from_numpy(np.ascontiguousarray(x)).float() / 255.0
     if cfg.brightness > 0:
         scale = torch.from_numpy(rng.uniform(1 - cfg.brightness, 1 + cfg.brightness, (B, 1, 1, 1)).astype(np.float32))
         shift = torch.from_numpy(rng.uniform(-cfg.brightness, cfg.brightness, (B, 1, 1, 1)).astype(np.float32))
@@ -397,11 +454,12 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     if init is not None:
         model = copy.deepcopy(init)
     else:
-        model = _net_classes()["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout)
+        model = build_model(n_actions, dataclasses.replace(cfg, ensemble=1))
         model.set_input_stats(samples.frames[::3], per_pixel=cfg.pixel_mean)
     dev = torch.device(device)
     model.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    background = model.in_mean.detach().cpu().numpy().copy()
     ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
     loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).to(dev), label_smoothing=cfg.label_smoothing)
     bs = int(cfg.batch_size)
@@ -423,7 +481,7 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
         if cfg.cosine:
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total))
-        x = _augment(samples.stacks(sel), cfg, rng).to(dev)
+        x = _augment(samples.stacks(sel), cfg, rng, background).to(dev)
         loss = loss_fn(model(x), labels_t[torch.from_numpy(sel).to(dev)])
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -550,10 +608,14 @@ def _prefixed(log: LogFn, prefix: str) -> LogFn:
     return out
 
 
+# What a checkpoint made before a setting existed was trained with (not the setting's default today).
+_BEFORE_IT_EXISTED: dict[str, Any] = {"frame_mean": False, "noise_floor": 0.0, "history_drop": 0.0}
+
+
 def _config_from_dict(d: dict[str, Any]) -> PolicyConfig:
     names = {f.name for f in dataclasses.fields(PolicyConfig)}
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
-    return PolicyConfig(**kw)
+    return PolicyConfig(**{**_BEFORE_IT_EXISTED, **kw})
 
 
 def save_policy(path: str | Path, trained: TrainedPolicy, meta: dict[str, Any]) -> None:
