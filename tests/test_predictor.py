@@ -82,5 +82,9 @@ def test_frame_predictor_runs_and_is_deterministic():
     assert pa.shape == phis[0].shape and np.array_equal(pa, pb)
     a.reset()
     assert np.allclose(a.step(phis[0][0], frames[0][0]), pa[0], atol=1e-4)
+    # a long video goes through in chunks with the LSTM state carried: the same predictions as one pass
+    chunked = a.predict_sequence(phis[0], frames[0], chunk=37)
+    assert chunked.shape == pa.shape and np.allclose(chunked, pa, atol=1e-5)
+    assert np.array_equal(a.predict_sequence(phis[0], frames[0], chunk=len(phis[0])), pa)
     with pytest.raises(ValueError):
         a.step(phis[0][0], np.zeros((40, 40), np.uint8))

@@ -136,16 +136,27 @@ class Predictor:
     def _norm(self, phi: np.ndarray) -> np.ndarray:
         return ((np.asarray(phi, np.float32) - self.stats["phi_mean"]) / self.stats["phi_std"]).astype(np.float32)
 
-    def predict_sequence(self, phi_values: np.ndarray, context=None) -> np.ndarray:
-        """[T, D] phis (+ [T, ...] context) of one trajectory -> [T, D] predictions of phi[t+1], run from t = 0."""
+    def predict_sequence(self, phi_values: np.ndarray, context=None, chunk: int = 4096) -> np.ndarray:
+        """[T, D] phis (+ [T, ...] context) of one trajectory -> [T, D] predictions of phi[t+1], run from t = 0.
+
+        The trajectory goes through the net `chunk` steps at a time with the LSTM state carried over, so a 1 h
+        video (108,000 frames) needs the float frames and activations of one chunk, not ~4 GB of them; a
+        trajectory of at most `chunk` steps takes the one-pass path it always took (the same numbers)."""
         import torch
 
         v = np.asarray(phi_values, np.float32)
-        ctx = self._ctx_tensor(context)
+        vn = self._norm(v)
         dev = next(self.net.parameters()).device  # the training device while it trains, else the CPU
+        out, hc = [], None
         with torch.no_grad():
-            d, _ = self.net(torch.from_numpy(self._norm(v))[None].to(dev), None if ctx is None else ctx[None].to(dev))
-        return v + d[0].cpu().numpy() * self.stats["delta_std"] + self.stats["delta_mean"]
+            for a in range(0, len(v), max(1, int(chunk))):
+                b = a + max(1, int(chunk))
+                ctx = None if self.cfg.context == "none" else self._ctx_tensor(context[a:b])
+                d, hc = self.net(torch.from_numpy(vn[a:b])[None].to(dev), None if ctx is None else ctx[None].to(dev),
+                                 hc)
+                out.append(d[0].cpu().numpy())
+        d_all = np.concatenate(out) if out else np.zeros_like(v)
+        return v + d_all * self.stats["delta_std"] + self.stats["delta_mean"]
 
     def reset(self) -> None:
         """Start a new episode: forget the LSTM state."""
