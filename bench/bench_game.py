@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_game.py --videos recordings/catcher --env vidimit/Catcher-v0 --seeds 0,1,2
                                          [--episodes 20] [--eval-seed 1000] [--detector SPEC] [--steps N]
                                          [--preset default] [--json bench/results/game_catcher.json]
+                                         [--set policy__frame_mean=True policy__noise_floor=3]
 
 For each training seed: `vidimit learn VIDEOS --env ENV --seed S --rerun off` (the real CLI), then
 - detection: the run's tracks/ against truth/ pos_px: frames found, and found within 2 px (issue 11: >= 99%);
@@ -64,6 +65,8 @@ def main() -> int:
     ap.add_argument("--detector", default=None)
     ap.add_argument("--preset", default="default")
     ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--set", nargs="*", default=[], metavar="K=V",
+                    help="passed to learn --set; the policy__ ones also configure BC from the true actions")
     ap.add_argument("--out", default=str(ROOT / "runs"), help="run folders go to OUT/bench-game-<env>-s<seed>")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -85,6 +88,10 @@ def main() -> int:
     print(f"expert: {expert.mean_return:.2f} +- {expert.std_return:.2f} over {args.episodes} episodes "
           f"(seeds {args.eval_seed}..)", flush=True)
     frames80 = [load_frames80(v) for v in list_videos([str(videos)])]
+    from vidimit.policy import PolicyConfig
+    from vidimit.runs import parse_kv
+
+    bc_cfg = PolicyConfig(**{k[len("policy__"):]: v for k, v in parse_kv(args.set).items() if k.startswith("policy__")})
     name = env_id.split("/")[-1].split(":")[-1].split("-")[0].lower()
     rows = []
     for seed in [int(s) for s in args.seeds.split(",")]:
@@ -95,6 +102,8 @@ def main() -> int:
             cmd += ["--detector", args.detector]
         if args.steps:
             cmd += ["--steps", str(args.steps)]
+        if args.set:
+            cmd += ["--set", *args.set]
         print("$", " ".join(cmd[2:]), flush=True)
         t0 = time.perf_counter()
         r = subprocess.run(cmd)
@@ -115,7 +124,7 @@ def main() -> int:
                 row["clone_return"] = res_c.mean_return
                 row["clone_std"] = res_c.std_return
         t1 = time.perf_counter()
-        bc = bc_from_true_actions([videos], n_actions, seed=seed, frames80=frames80)
+        bc = bc_from_true_actions([videos], n_actions, cfg=bc_cfg, seed=seed, frames80=frames80)
         res_bc = evaluate(bc, env_id, {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
         row["bc_true_return"] = res_bc.mean_return
         row["bc_true_std"] = res_bc.std_return

@@ -256,7 +256,7 @@ def test_frame_mean_and_noise_floor_blind_the_input_to_the_codec(env_id, max_rat
             e, v = net.standardise(stacks_env), net.standardise(stacks_vid)
         return float((e - v).std() / e.std())
 
-    plain, robust = gap(frame_mean=False, noise_floor=0.0), gap()  # before, and the defaults
+    plain, robust = gap(), gap(frame_mean=True, noise_floor=3.0)  # the defaults, and blind to the codec
     assert robust < max_ratio * plain
     net = CnnPolicy(2, (4, 8, 8), 16, frame_mean=True, noise_floor=0.0)
     net.set_input_stats(vid80)
@@ -272,7 +272,7 @@ def test_frame_mean_and_noise_floor_blind_the_input_to_the_codec(env_id, max_rat
 
 def test_a_checkpoint_from_before_the_codec_settings_loads_as_it_was_trained(tmp_path) -> None:
     """A policy saved before `frame_mean` / `noise_floor` / `history_drop` existed has none of them in its config:
-    it must load with the standardisation it was trained with (off), not today's defaults."""
+    it must load with the standardisation it was trained with (off), whatever the defaults become."""
     torch.manual_seed(0)
     cfg = PolicyConfig(channels=(4, 8, 8), hidden=16, frame_mean=False, noise_floor=0.0)
     pol = TrainedPolicy(CnnPolicy(2, channels=(4, 8, 8), hidden=16, frame_mean=False, noise_floor=0.0), cfg=cfg)
@@ -286,7 +286,6 @@ def test_a_checkpoint_from_before_the_codec_settings_loads_as_it_was_trained(tmp
     assert not loaded.cfg.frame_mean and loaded.cfg.noise_floor == 0.0 and not loaded.model.frame_mean
     x = np.random.default_rng(0).integers(0, 255, size=(3, 4, 80, 80), dtype=np.uint8)
     np.testing.assert_allclose(loaded.logits(x), pol.logits(x), rtol=1e-6)
-    assert PolicyConfig().frame_mean and PolicyConfig().noise_floor > 0  # what a new policy gets
 
 
 def test_augment_shifts_the_foreground_and_drops_history() -> None:

@@ -7,14 +7,16 @@ BC baseline in `vidimit.baselines`): both go through the same `train_policy`, so
 Why the training choices (each measured by PLAYING, 20 episodes; figures and seeds in BENCHMARKS.md):
 - The input is standardised (training mean/std, stored in the checkpoint): on raw x/255 the net did not
   learn at all on the low-contrast game frames.
-- ...and made blind to what a video codec does to a frame (`frame_mean`, `noise_floor`): the policy learns on
+- ...and can be made blind to what a video codec does to a frame (`frame_mean`, `noise_floor`): it learns on
   mp4 frames and plays on the env's own. mp4v darkens Catcher's flat dark sky by ~1.8 grey levels and bands its
   gradient by +-1; after the mean image that was a shift of every input pixel by ~0.45 std, and the clone
   pressed nothing in the env (0.45 of the expert's 31.65) although it agreed with the expert on 99.5% of the
   video frames. Each frame's own mean level is subtracted (a uniform offset cancels exactly) and deviations from
   the mean image under 3 grey levels are shrunk to 0 (the codec's banding; the sprites differ by 50-200):
   the env-frame agreement rose from 78% to 99.5% and the return to 12.2, as a clone trained on the env's own
-  frames (12.6). Flapper, whose frames have a large spread, was barely touched by the codec.
+  frames (12.6). **Off by default**: on Flapper (whose frames have a large spread and whose codec gap was
+  small) `make demo`'s learn with both on returned 101.58 against 124.07 with them off, same main, same seed
+  (refine kept round 1 instead of round 3). `--set policy__frame_mean=True policy__noise_floor=3` turns them on.
 - Flaps are rare (~7% of steps): balanced class weights give the rare class its recall, but a balanced
   classifier over-predicts it (without the fix below it flapped 2.3x as often as the expert and returned
   18% of the expert's return instead of 99%, same data and seed). So after training the decision is
@@ -67,8 +69,8 @@ class PolicyConfig:
     hidden: int = 256  # fully connected layer after the convolutions
     dropout: float = 0.0  # before the output layer
     pixel_mean: bool = True  # standardise by the training frames' mean IMAGE (else their mean value)
-    frame_mean: bool = True  # also subtract each frame's own mean level: a global brightness offset cancels
-    noise_floor: float = 3.0  # grey levels: deviations from the mean image smaller than this are shrunk to 0
+    frame_mean: bool = False  # also subtract each frame's own mean level: a global brightness offset cancels
+    noise_floor: float = 0.0  # grey levels: deviations from the mean image smaller than this are shrunk to 0 (3)
     epochs: int = 20  # passes over the training samples (20 with cosine decay played better than 10 flat)
     batch_size: int = 64
     lr: float = 1e-3  # Adam
@@ -123,7 +125,7 @@ def _net_classes() -> dict[str, type]:
         """
 
         def __init__(self, n_actions: int, channels: Sequence[int] = (16, 32, 32), hidden: int = 256,
-                     dropout: float = 0.0, frame_mean: bool = True, noise_floor: float = 3.0):
+                     dropout: float = 0.0, frame_mean: bool = False, noise_floor: float = 0.0):
             super().__init__()
             c1, c2, c3 = (int(c) for c in channels)
             self.n_actions = int(n_actions)
