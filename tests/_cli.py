@@ -10,6 +10,20 @@ import time
 from collections.abc import Callable, Sequence
 
 ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy", "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
+VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
+
+
+def cli(*args: object, timeout: float = 300, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """`vidimit ARGS` to its end, its output captured (headless SDL unless `env` says otherwise)."""
+    return subprocess.run([*VIDIMIT, *map(str, args)], capture_output=True, text=True, timeout=timeout,
+                          env=env or ENV)
+
+
+def record(out: object, env_id: str, episodes: int, seed: int, max_steps: int) -> None:
+    """Expert videos (and their truth/) of a built-in game into `out`, as a user records them."""
+    r = cli("record", "--env", env_id, "--episodes", episodes, "--seed", seed, "--max-steps", max_steps,
+            "--out", out, "--quiet")
+    assert r.returncode == 0, r.stderr
 
 
 def one_line_exit_2(r: subprocess.CompletedProcess) -> None:
@@ -26,7 +40,7 @@ def interrupt_cli(args: Sequence[str], ready: Callable[[], bool], timeout: float
     SIGINT goes back to its default in the child: a suite started in the background of a non-interactive shell
     (`make test &`) runs with SIGINT ignored, which every child inherits, and the CLI would then not see Ctrl-C.
     """
-    p = subprocess.Popen([sys.executable, "-m", "vidimit.cli", *map(str, args)], stdout=subprocess.PIPE,
+    p = subprocess.Popen([*VIDIMIT, *map(str, args)], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=env or ENV,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + timeout

@@ -5,26 +5,17 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _cli import ENV, interrupt_cli, one_line_exit_2
-
-VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
-
-
-def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([*VIDIMIT, *args], capture_output=True, text=True, timeout=timeout, env=ENV)
+from _cli import cli, interrupt_cli, one_line_exit_2, record
 
 
 @pytest.fixture(scope="module")
 def rec(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("rec") / "flapper"
-    r = cli("record", "--env", "vidimit/Flapper-v0", "--episodes", "2", "--seed", "3", "--max-steps", "300",
-            "--out", str(out), "--quiet")
-    assert r.returncode == 0, r.stderr
+    record(out, "vidimit/Flapper-v0", episodes=2, seed=3, max_steps=300)
     assert len(list(out.glob("*.mp4"))) == 2 and len(list((out / "truth").glob("*.npz"))) == 2
     return out
 

@@ -8,28 +8,25 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _cli import ENV, interrupt_cli, one_line_exit_2
+from _cli import ENV, interrupt_cli, one_line_exit_2, record
+from _cli import cli as run_cli
 
-VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
 TESTS = Path(__file__).resolve().parent
 NAN_ENV = {**ENV, "PYTHONPATH": os.pathsep.join([str(TESTS), ENV.get("PYTHONPATH", "")])}
 
 
 def cli(*args: str, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([*VIDIMIT, *args], capture_output=True, text=True, timeout=timeout, env=env or ENV)
+    return run_cli(*args, timeout=timeout, env=env)
 
 
 @pytest.fixture(scope="module")
 def rec(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("rec") / "flapper"
-    r = cli("record", "--env", "vidimit/Flapper-v0", "--episodes", "2", "--seed", "3", "--max-steps", "300",
-            "--out", str(out), "--quiet")
-    assert r.returncode == 0, r.stderr
+    record(out, "vidimit/Flapper-v0", episodes=2, seed=3, max_steps=300)
     return out
 
 

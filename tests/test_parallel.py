@@ -5,13 +5,13 @@ written. The videos come from the project's own env and scripted expert (`vidimi
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from _cli import ENV, one_line_exit_2
+from _cli import cli as run_cli
+from _cli import one_line_exit_2, record
 
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.detectors import make_detector
@@ -22,12 +22,11 @@ from vidimit.parallel import Engine, default_workers, make_engine, pmap
 from vidimit.phi import PhiConfig
 from vidimit.policy import CnnPolicy, PolicyConfig, TrainedPolicy, save_policy
 
-VIDIMIT = [sys.executable, "-m", "vidimit.cli"]
 GAMES = {"flapper": "vidimit/Flapper-v0", "catcher": "vidimit/Catcher-v0"}
 
 
-def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([*VIDIMIT, *map(str, args)], capture_output=True, text=True, timeout=timeout, env=ENV)
+def cli(*args: object, timeout: float = 600) -> subprocess.CompletedProcess:
+    return run_cli(*args, timeout=timeout)
 
 
 @pytest.fixture(scope="module", params=sorted(GAMES))
@@ -35,9 +34,7 @@ def rec(request, tmp_path_factory) -> tuple[str, Path]:
     """3 short expert videos of each game, of different lengths (so a result out of order shows)."""
     game = request.param
     out = tmp_path_factory.mktemp(f"rec-{game}") / game
-    r = cli("record", "--env", GAMES[game], "--episodes", "3", "--seed", "5", "--max-steps", "150",
-            "--out", out, "--quiet")
-    assert r.returncode == 0, r.stderr
+    record(out, GAMES[game], episodes=3, seed=5, max_steps=150)
     return GAMES[game], out
 
 

@@ -3,10 +3,10 @@ bad settings. In-process on a tiny clone of the Flapper expert (the CLI path is 
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from nan_reward_env import NaNReward
 
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.baselines import ExpertActor
@@ -21,17 +21,6 @@ TINY_POLICY = PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2, evals_per_ep
 TINY = RefineConfig(env_steps=3_000, rounds=2, play_episodes=2, select_episodes=2, max_episode_steps=120,
                     epochs=1.0, explore=0.05, horizon=10)
 
-
-class NaNReward(gym.Wrapper):
-    """The env with its reward replaced by NaN and its info emptied: what refine must not notice."""
-
-    def step(self, action):
-        obs, _, term, trunc, _ = self.env.step(action)
-        return obs, float("nan"), term, trunc, {}
-
-    def reset(self, **kw):
-        obs, _ = self.env.reset(**kw)
-        return obs, {}
 
 
 def _expert_data(episodes: int = 2, steps: int = 150) -> tuple[list[np.ndarray], list[np.ndarray]]:
