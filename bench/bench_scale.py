@@ -135,7 +135,10 @@ def part_detect(work: Path, repeats: int, with_ray: bool) -> dict:
     engines = {"workers1": ["--workers", "1"], "workers2": ["--workers", "2"]}
     if with_ray:
         engines["ray_auto"] = ["--ray", "auto"]
+    import numpy as np
+
     best: dict[str, dict] = {}
+    walls: dict[str, list[float]] = {name: [] for name in engines}
     for rep in range(repeats):
         for name, flags in engines.items():
             out = work / f"tracks-{name}"
@@ -146,16 +149,18 @@ def part_detect(work: Path, repeats: int, with_ray: bool) -> dict:
                    "command_wall_s": r["wall_s"], "repeat": rep}
             print(f"  {name}: {frames} frames in {wall:.2f} s = {frames / wall:.0f} frames/s "
                   f"(command {r['wall_s']:.1f} s)", flush=True)
+            walls[name].append(wall)
             if name not in best or wall < best[name]["detect_wall_s"]:
                 best[name] = row
-    res = {"videos": 20, "repeats": repeats, "load_before": os.getloadavg(), **best}
+    res = {"videos": 20, "repeats": repeats, "load_before": os.getloadavg(), **best, "walls_s": walls}
     base = best["workers1"]["frames_per_s"]
-    res["ratio_workers2"] = best["workers2"]["frames_per_s"] / base
-    if with_ray:
-        res["ratio_ray_auto"] = best["ray_auto"]["frames_per_s"] / base
+    med = {name: float(np.median(w)) for name, w in walls.items()}
+    res["median_wall_s"] = med
+    for name in engines:
+        if name != "workers1":
+            res[f"ratio_{name}"] = best[name]["frames_per_s"] / base
+            res[f"median_ratio_{name}"] = med["workers1"] / med[name]
     # the same tracks whatever the engine
-    import numpy as np
-
     ref = sorted((work / "tracks-workers1").glob("*.npz"))
     res["tracks_identical"] = all(
         np.array_equal(np.load(p)["pos_px"], np.load(work / f"tracks-{name}" / p.name)["pos_px"], equal_nan=True)
@@ -243,6 +248,10 @@ def main() -> int:
                   f"{res['workers2']['frames_per_s']:.0f} (ratio {res['ratio_workers2']:.2f})"
                   + (f", --ray auto {res['ray_auto']['frames_per_s']:.0f} (ratio {res['ratio_ray_auto']:.2f})"
                      if "ray_auto" in res else "") + f"; tracks identical: {res['tracks_identical']}")
+            print("  median of the repeats: " + ", ".join(f"{k[len('median_ratio_'):]} {v:.2f}x 1 worker"
+                                                        for k, v in res.items() if k.startswith("median_ratio_"))
+                  + " (wall s: " + "; ".join(f"{k} {' '.join(f'{w:.1f}' for w in ws)}"
+                                             for k, ws in res["walls_s"].items()) + ")")
         elif part == "learn":
             res = part_learn(work, [int(s) for s in args.sizes.split(",")])
         else:

@@ -152,11 +152,35 @@ def test_evaluate_cli_workers_same_json(tmp_path):
 
 
 def test_make_engine_checks_workers():
-    assert make_engine(None).workers == default_workers() >= 1
-    assert make_engine(3).workers == 3
+    assert make_engine(None, warm=False).workers == default_workers() >= 1
+    assert make_engine(3, warm=False).workers == 3
     for bad in (0, -2, True, 1.5):
         with pytest.raises(InputError, match="--workers"):
             make_engine(bad)
+
+
+def _opencv_threads(_: object) -> int:
+    import cv2
+
+    return cv2.getNumThreads()
+
+
+def test_a_worker_is_one_core_and_the_warm_pool_is_taken_over():
+    """OpenCV's own thread pool put one worker on both cores (2 workers were 1.29x one); each worker, and this
+    process while pmap runs in it, must run OpenCV on one thread, and this process gets its count back after."""
+    import cv2
+
+    from vidimit import parallel
+
+    cv2.setNumThreads(2)
+    assert pmap(_opencv_threads, [0, 1], Engine(1), progress=False) == [1, 1]
+    assert cv2.getNumThreads() == 2
+    engine = make_engine(2)  # warm: the worker processes start now, and the next pmap with 2 workers uses them
+    assert 2 in parallel._WARM
+    pool = parallel._WARM[2]
+    assert pmap(_opencv_threads, [0, 1, 2], engine, progress=False) == [1, 1, 1]
+    assert 2 not in parallel._WARM and pool._shutdown_thread  # taken over, then shut down
+    assert pmap(abs, [-1, -2], engine, progress=False) == [1, 2]  # a new pool when no warm one is left
 
 
 def test_pmap_keeps_input_order_and_raises_the_first_failure():

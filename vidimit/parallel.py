@@ -7,7 +7,12 @@ it): nothing passes from one item to the next, so the number of workers cannot c
 
 - `workers=1`: in this process, one item after the other.
 - `workers=N`: N worker processes, started with 'spawn' (a forked torch process can deadlock on its thread pool's
-  inherited locks), each with torch and OpenMP on one thread, ignoring Ctrl-C (the parent stops them).
+  inherited locks), ignoring Ctrl-C (the parent stops them).
+
+A worker is one core, whatever the engine: torch, OpenMP and OpenCV run on one thread in each worker, and in this
+process while `pmap` runs in it. OpenCV's own thread pool would otherwise put one worker on every core (1.6 cores
+for one Flapper detection, most of it spinning: 4 s of system time in 9 s), and N workers would fight over the
+cores instead of adding theirs: 2 workers were 1.29x one, and are 2.0x one with this (BENCHMARKS.md, issue 13).
 - `ray="auto"`: the same function as Ray tasks on a local Ray instance started here (the optional extra
   `vidimit[ray]`); `ray=ADDRESS`: on a running cluster (`ray start --head` prints its address), whose workers
   must have vidimit installed. An already initialised Ray (`ray.init(...)` by the caller) is used as it is.
@@ -56,11 +61,14 @@ class Engine:
         return "in process" if self.workers == 1 else f"{self.workers} worker processes"
 
 
-def make_engine(workers: int | None = None, ray: str | None = None) -> Engine:
+def make_engine(workers: int | None = None, ray: str | None = None, *, warm: bool = True) -> Engine:
     """Check --workers / --ray and return the engine (InputError before anything is written).
 
     workers None: the machine's cores. ray: None, "auto" (start a local Ray instance) or ADDRESS (host:port or
     ray://host:port of a running cluster); Ray is connected here, so an address that does not answer fails now.
+    warm: with several workers, start their processes now, in the background, so their start-up (~0.5 s each:
+    an interpreter, numpy, OpenCV) overlaps with what the command does before its first `pmap` (checking every
+    video, building the detector) instead of adding to it; that `pmap` takes them over.
     """
     if workers is None:
         workers = default_workers()
@@ -72,7 +80,34 @@ def make_engine(workers: int | None = None, ray: str | None = None) -> Engine:
         if not ray:
             raise InputError("--ray needs 'auto' (start a local Ray instance) or a cluster ADDRESS (host:port)")
         _connect_ray(ray)
-    return Engine(workers=int(workers), ray=ray)
+    engine = Engine(workers=int(workers), ray=ray)
+    if warm and ray is None and engine.workers > 1:
+        _warm_pool(engine.workers)
+    return engine
+
+
+_WARM: dict[int, Any] = {}  # workers -> a started ProcessPoolExecutor that the next pmap with that many takes over
+
+
+def _new_pool(workers: int) -> Any:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_init_worker)
+
+
+def _ready() -> int:
+    return os.getpid()
+
+
+def _warm_pool(workers: int) -> None:
+    if workers in _WARM:
+        return
+    ex = _new_pool(workers)
+    for _ in range(workers):  # each submit to a pool with no idle worker starts one more process (not waited for)
+        ex.submit(_ready)
+    _WARM[workers] = ex
 
 
 def add_parallel_args(p: Any, what: str) -> None:
@@ -138,17 +173,28 @@ def _connect_ray(address: str, timeout_s: float = 5.0) -> None:
                          f"{str(e).splitlines()[0] if str(e) else ''})") from None
 
 
+def _one_thread() -> int:
+    """Put OpenCV (and torch, where this process has imported it) on one thread; return OpenCV's former count."""
+    import sys
+
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    if "torch" in sys.modules:  # pragma: no cover - a spawned worker has not imported it yet
+        sys.modules["torch"].set_num_threads(1)
+    return before
+
+
 def _init_worker() -> None:
-    """In each worker process: one thread for torch / OpenMP (N processes on N cores), Ctrl-C left to the parent."""
+    """In each worker process: one thread for torch / OpenMP / OpenCV (N processes on N cores), Ctrl-C left to the
+    parent."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ[var] = "1"  # read by torch / numba when they are first imported (not here: seconds per worker)
-    import sys
-
-    if "torch" in sys.modules:  # pragma: no cover - a spawned worker has not imported it yet
-        sys.modules["torch"].set_num_threads(1)
+    _one_thread()
 
 
 def pmap(fn: Callable[[T], R], items: Sequence[T], engine: Engine | None = None, *, desc: str = "",
@@ -170,22 +216,33 @@ def pmap(fn: Callable[[T], R], items: Sequence[T], engine: Engine | None = None,
         if engine.ray:
             return _pmap_ray(fn, items, engine.ray, bar)
         if engine.workers == 1 or len(items) == 1:
-            out = []
-            for x in items:
-                out.append(fn(x))
-                bar.update(1)
-            return out
+            return _pmap_here(fn, items, bar)
         return _pmap_processes(fn, items, min(engine.workers, len(items)), bar)
     finally:
         bar.close()
 
 
-def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any) -> list[R]:
-    import multiprocessing
-    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+def _pmap_here(fn: Callable[[T], R], items: list[T], bar: Any) -> list[R]:
+    """In this process, one core like any worker: OpenCV on one thread while it runs (torch's count is the
+    stage's own business: evaluation and detection set theirs), restored after."""
+    import cv2
 
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_init_worker)
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        out = []
+        for x in items:
+            out.append(fn(x))
+            bar.update(1)
+        return out
+    finally:
+        cv2.setNumThreads(before)
+
+
+def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any) -> list[R]:
+    from concurrent.futures import FIRST_EXCEPTION, wait
+
+    ex = _WARM.pop(workers, None) or _new_pool(workers)  # a pool is used by one pmap, then shut down
     futures = [ex.submit(fn, x) for x in items]
     ok = False
     try:
@@ -202,8 +259,8 @@ def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any
         ok = True
         return [f.result() for f in futures]
     finally:
-        if ok:
-            ex.shutdown(wait=True)
+        if ok:  # every result is in: the idle workers exit on their own, nothing to wait for
+            ex.shutdown(wait=False)
         else:  # an error or Ctrl-C: do not wait for the other items
             procs = list(getattr(ex, "_processes", {}).values())
             ex.shutdown(wait=False, cancel_futures=True)
@@ -238,9 +295,6 @@ def _pmap_ray(fn: Callable[[T], R], items: list[T], address: str, bar: Any) -> l
 
 
 def _ray_call(fn: Callable[[T], R], x: T) -> R:
-    """A Ray task: fn(x) on one torch thread (Ray sets OMP_NUM_THREADS=1 for a 1-CPU task; torch is told too)."""
-    import sys
-
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
+    """A Ray task: fn(x) on one core (Ray sets OMP_NUM_THREADS=1 for a 1-CPU task; torch and OpenCV are told too)."""
+    _one_thread()
     return fn(x)
