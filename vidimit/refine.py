@@ -50,8 +50,12 @@ LogFn = Callable[[str, int, float], None]
 
 @dataclass(frozen=True)
 class RefineConfig:
-    """Refine settings. The defaults fit the issue's budgets: <= 120,000 env steps and ~5 min on 2 CPU cores for
-    1000-step episodes; shorter episodes cost less.
+    """Refine settings. The defaults fit the issue's budgets: <= 170,000 env steps (with the explorer's 20,000-30,000,
+    under 200,000 in all) and ~5 min on 2 CPU cores for 1000-step episodes; shorter episodes cost less.
+
+    rounds 5, not 3: at training seeds 0 / 1 / 2 (Flapper, 50 episodes) 3 rounds kept rounds 3 / 3 / 2 and returned
+    118.54 / 116.85 / 109.20; with 5 the same first rounds (same seeds), and seed 2 kept its round 4: 114.49. Later
+    rounds that play worse on refine's own episodes are not kept, so more rounds only add candidates.
 
     env_steps: the whole env-step budget of refine (play + selection); 0 turns refine off.
     rounds: at most this many play-and-fine-tune rounds (fewer when the budget runs out).
@@ -66,8 +70,8 @@ class RefineConfig:
     """
 
     method: str = "self_imitation"
-    env_steps: int = 120_000
-    rounds: int = 3
+    env_steps: int = 170_000
+    rounds: int = 5
     play_episodes: int = 20
     select_episodes: int = 20
     signal_episodes: int = 5  # of the selection episodes, those that also measure the estimated reward
