@@ -12,6 +12,14 @@ RUN's inferred actions (--run), and reports, besides the return over --episodes 
 - on-policy agreement: in its own play, how often the policy chose what the scripted expert would have chosen in
   the state it was in (the expert reads the env's state; the policy never sees it).
 --frames env trains on those env frames instead (no codec at all: the policy's ceiling on this data).
+Diagnostics of why it plays worse than it agrees (Catcher's figures in BENCHMARKS.md):
+- --probe (Catcher only): states the expert's data hardly has, the paddle standing still with an object falling
+  d px to its side: how often the policy presses towards it, by |d| (the expert: always, beyond 3 px);
+- --oracle-rounds N: N rounds of DAgger labelled by the SCRIPTED expert (an upper bound: vidimit has no expert to
+  ask), to tell the states the clone never saw from what the network cannot learn;
+- --labels-run RUN: in the policy's own states, RUN's model-based DAgger label (refine method "dagger": f and the
+  predictor) against the scripted expert's action: would refine's DAgger teach the right thing?
+--policy CKPT plays a checkpoint instead of training one (e.g. RUN/policy_bc.pt, the clone of a learn).
 Any built-in game with a scripted expert works (--env, --videos); the figures in BENCHMARKS.md are Catcher's.
 """
 
@@ -83,6 +91,123 @@ def play(policy, env_id: str, episodes: int, seed: int) -> dict:
             "play_rates": (counts / counts.sum()).round(3).tolist(), "on_policy_agreement": float(np.mean(agree))}
 
 
+def probe(policy, env_id: str) -> dict:
+    """Catcher only: the policy's answer in states its expert's data hardly has: the paddle standing still (for the
+    whole stack), one object falling `d` px (centre to centre) to its side, at several heights. Returns, by |d|,
+    how often the policy pressed towards the object, and how often the expert would have."""
+    from vidimit.envs.experts import get_expert
+    from vidimit.explorer import make_env, render_rgb
+    from vidimit.frames import FrameStacker
+
+    env = make_env(env_id, {})
+    expert = get_expert(env_id, env)
+    bins = {"0-3": [], "4-8": [], "9-16": [], "17-32": [], "33+": []}
+    exp_bins = {k: [] for k in bins}
+    for px in (20, 50, 72, 100, 124):
+        for d in range(-40, 41, 2):
+            xo = px + 7 + d  # the object's centre (xo + 0.5) is d px from the paddle's (px + 7.5)
+            if not 0 <= xo <= 158:
+                continue
+            for y0 in (25, 55, 85, 115, 145):
+                obs, info = env.reset(seed=0, options={"paddle_x": px, "objects": [(xo, y0)]})
+                stacker = FrameStacker()
+                stack = stacker.reset(render_rgb(env, env_id))
+                for _ in range(3):
+                    obs, _, _, _, info = env.step(0)
+                    stack = stacker.push(render_rgb(env, env_id))
+                a = int(policy.act_batch(stack[None])[0])
+                e = int(expert.act(obs, info))
+                toward = 1 if d > 0 else 2
+                ad = abs(d)
+                k = "0-3" if ad <= 3 else "4-8" if ad <= 8 else "9-16" if ad <= 16 else "17-32" if ad <= 32 else "33+"
+                bins[k].append(a == 0 if ad <= 3 else a == toward)
+                exp_bins[k].append(e == 0 if ad <= 3 else e == toward)
+    env.close()
+    return {"probe_policy": {k: round(float(np.mean(v)), 3) for k, v in bins.items() if v},
+            "probe_expert": {k: round(float(np.mean(v)), 3) for k, v in exp_bins.items() if v}}
+
+
+def oracle_episodes(policy, env_id: str, episodes: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """An UPPER BOUND only (the product has no expert to ask): the policy plays; each state it visits is labelled
+    with the scripted expert's action there (DAgger, Ross et al. 2011). [T+1, 80, 80] frames, [T] labels."""
+    from vidimit.envs.experts import get_expert
+    from vidimit.explorer import make_env, render_rgb
+    from vidimit.frames import FrameStacker
+
+    frames, labels = [], []
+    for i in range(episodes):
+        env = make_env(env_id, {})
+        expert = get_expert(env_id, env)
+        obs, info = env.reset(seed=seed + i)
+        expert.reset()
+        stacker = FrameStacker()
+        stack = stacker.reset(render_rgb(env, env_id))
+        fr, lab = [stack[-1]], []
+        while True:
+            lab.append(int(expert.act(obs, info)))
+            obs, _, term, trunc, info = env.step(int(policy.act_batch(stack[None])[0]))
+            stack = stacker.push(render_rgb(env, env_id))
+            fr.append(stack[-1])
+            if term or trunc:
+                break
+        env.close()
+        frames.append(np.stack(fr))
+        labels.append(np.asarray(lab, np.int64))
+    return frames, labels
+
+
+def model_labels(policy, run: Path, env_id: str, episodes: int, seed: int) -> dict:
+    """What refine's model-based DAgger would teach: the policy plays greedily; in each state it visits, RUN's model
+    label (argmin_a |f(phi_t, a, actions before) - the predictor's next phi|, `vidimit.refine.Signals.label`) is set
+    beside the scripted expert's action. Returns how often they agree, overall, where the policy's own action was
+    wrong, and where the label is confident (margin >= RefineConfig().dagger_min_margin)."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "bench"))
+    from refine_proto import run_inputs
+
+    from vidimit.envs.experts import get_expert
+    from vidimit.explorer import make_env, render_rgb
+    from vidimit.frames import FrameStacker
+    from vidimit.refine import RefineConfig
+
+    _, _, _, _, sig = run_inputs(run)
+    min_margin = RefineConfig().dagger_min_margin
+    lab, exp, act, conf = [], [], [], []
+    for i in range(episodes):
+        env = make_env(env_id, {})
+        expert = get_expert(env_id, env)
+        obs, info = env.reset(seed=seed + i)
+        expert.reset()
+        stacker = FrameStacker()
+        frame = render_rgb(env, env_id)
+        stack = stacker.reset(frame)
+        sig.reset(frame, stack[-1])
+        taken: list[int] = []
+        while True:
+            a = int(policy.act_batch(stack[None])[0])
+            label, margin = sig.label(taken[::-1])
+            lab.append(label)
+            conf.append(margin >= min_margin)
+            exp.append(int(expert.act(obs, info)))
+            act.append(a)
+            taken.append(a)
+            obs, _, term, trunc, info = env.step(a)
+            frame = render_rgb(env, env_id)
+            stack = stacker.push(frame)
+            sig.step(frame, stack[-1])
+            if term or trunc:
+                break
+        env.close()
+    lab, exp, act, conf = (np.asarray(x) for x in (lab, exp, act, conf))
+    wrong = act != exp
+    return {"label_steps": len(lab), "label_vs_expert": round(float(np.mean(lab == exp)), 4),
+            "label_vs_expert_where_policy_wrong": round(float(np.mean(lab[wrong] == exp[wrong])), 4),
+            "label_confident_fraction": round(float(np.mean(conf)), 4),
+            "label_vs_expert_confident": round(float(np.mean(lab[conf] == exp[conf])), 4),
+            "policy_vs_expert": round(float(np.mean(~wrong)), 4)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--videos", default=str(ROOT / "recordings" / "catcher"))
@@ -92,6 +217,14 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], metavar="K=V")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--probe", action="store_true", help="Catcher: also the still-paddle probe (see probe)")
+    ap.add_argument("--oracle-rounds", type=int, default=0,
+                    help="then this many DAgger rounds labelled by the scripted expert (an upper bound, not vidimit)")
+    ap.add_argument("--oracle-episodes", type=int, default=10, help="episodes per oracle round (seeds 5000 up)")
+    ap.add_argument("--policy", default=None, help="play this checkpoint instead of training one (e.g. a run's clone)")
+    ap.add_argument("--labels-run", default=None,
+                    help="also score RUN's model-based DAgger labels against the expert in the policy's own states")
+    ap.add_argument("--save", default=None, help="save the trained policy here (a checkpoint)")
     ap.add_argument("--json", default=None, help="append the result as one line to this file")
     a = ap.parse_args()
     import torch
@@ -120,15 +253,41 @@ def main() -> None:
     cfg = PolicyConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in parse_kv(a.set).items()})
     n = int(make_env(env_id).action_space.n)
     t0 = time.perf_counter()
-    pol = train_policy(video80 if a.frames == "video" else env80, labels, valid, n, cfg, a.seed)
+    if a.policy:
+        from vidimit.policy import load_policy
+
+        pol = load_policy(a.policy)[0]
+    else:
+        pol = train_policy(video80 if a.frames == "video" else env80, labels, valid, n, cfg, a.seed)
     train_s = time.perf_counter() - t0
+    rounds = []
+    if a.oracle_rounds:
+        tr_frames = list(video80 if a.frames == "video" else env80)
+        tr_labels = list(labels)
+        tr_valid = None if valid is None else list(valid)
+        for r in range(a.oracle_rounds):
+            rounds.append({"round": r, **play(pol, env_id, a.episodes, 1000)})
+            print(json.dumps(rounds[-1]), flush=True)
+            f, lab = oracle_episodes(pol, env_id, a.oracle_episodes, 5000 + r * a.oracle_episodes)
+            tr_frames += f
+            tr_labels += lab
+            if tr_valid is not None:
+                tr_valid += [np.ones(len(x), bool) for x in lab]
+            pol = train_policy(tr_frames, tr_labels, tr_valid, n, cfg, a.seed)
     av, rv = agreement(pol, video80, truth)
     ae, re_ = agreement(pol, env80, truth)
-    out = {"env": env_id, "labels": a.run or "truth", "frames": a.frames, "set": a.set, "seed": a.seed,
-           "train_seconds": round(train_s, 1), "best_step": pol.stats.best_step, "steps": pol.stats.steps,
+    out = {"env": env_id, "policy": a.policy, "labels": a.run or "truth", "frames": a.frames, "set": a.set,
+           "seed": a.seed, "train_seconds": round(train_s, 1),
+           "best_step": pol.stats.best_step if pol.stats else None, "steps": pol.stats.steps if pol.stats else None,
            "agreement_video_frames": round(av, 4), "recall_video_frames": np.round(rv, 3).tolist(),
            "agreement_env_frames": round(ae, 4), "recall_env_frames": np.round(re_, 3).tolist(),
-           **play(pol, env_id, a.episodes, 1000)}
+           **({"oracle_rounds": rounds} if rounds else {}),
+           **(model_labels(pol, Path(a.labels_run), env_id, 5, 1000) if a.labels_run else {}),
+           **(probe(pol, env_id) if a.probe else {}), **play(pol, env_id, a.episodes, 1000)}
+    if a.save:
+        from vidimit.policy import save_policy
+
+        save_policy(a.save, pol, {"env_id": env_id, "env_kwargs": {}})
     print(json.dumps(out), flush=True)
     if a.json:
         with open(a.json, "a") as f:
