@@ -80,10 +80,7 @@ class PolicyConfig:
     calibrate: bool = True  # bias the logits so predicted action frequencies match the labels' (training frames)
     shift_px: int = 0  # max random shift (80x80 px) of a stack, vertically and horizontally; 0 = off
     shift_y_px: int | None = None  # vertical max shift if different from shift_px
-    change_balance: float = 0.0  # 0 = off; b > 0: weight (n_p / (K_p n_pa)) ** b by (previous label p, label a), see
-    # pair_weights: the steps where the expert's action changes count as much as those where it repeats
     history_drop: float = 0.0  # probability that a training stack shows its newest frame in all 4 places
-    history_drop_until: float = 1.0  # fraction of the training steps history_drop applies to (then whole stacks)
     brightness: float = 0.0  # random contrast factor in [1-b, 1+b] and offset in [-b, b] * 255; 0 = off
     val_fraction: float = 0.1  # fraction of videos held out for early stopping (at least one if >= 2 videos)
     evals_per_epoch: int = 2  # held-out evaluations per epoch; the best one (balanced accuracy) is kept
@@ -92,11 +89,6 @@ class PolicyConfig:
     cosine: bool = True  # cosine decay of the learning rate to 0 over the run
     ensemble: int = 1  # train this many nets (seeds seed, seed+1, ...) and average their logits
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
-    future: int = 0  # K > 0: a second head learns the expert's next K actions (an auxiliary loss; play uses action t)
-    future_weight: float = 1.0  # its loss relative to the action's
-    coords: bool = False  # two more input channels, the pixel's x and y in [-1, 1] (CoordConv, Liu et al. 2018)
-    keypoints_only: bool = False  # with keypoints: the head sees only the keypoints, not the flattened map
-    keypoints: int = 0  # K > 0: also K spatial-softmax keypoints (x, y) of the first layer's map into the head; 0 = off
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
 
 
@@ -133,37 +125,23 @@ def _net_classes() -> dict[str, type]:
         """
 
         def __init__(self, n_actions: int, channels: Sequence[int] = (16, 32, 32), hidden: int = 256,
-                     dropout: float = 0.0, frame_mean: bool = False, noise_floor: float = 0.0,
-                     keypoints: int = 0, future: int = 0, coords: bool = False, keypoints_only: bool = False):
+                     dropout: float = 0.0, frame_mean: bool = False, noise_floor: float = 0.0):
             super().__init__()
-            self.coords = bool(coords)
-            self.keypoints_only = bool(keypoints_only) and int(keypoints) > 0
             c1, c2, c3 = (int(c) for c in channels)
             self.n_actions = int(n_actions)
             self.frame_mean = bool(frame_mean)
             self.noise_floor = float(noise_floor) / 255.0
             self.features = nn.Sequential(
-                nn.Conv2d(STACK + 2 * self.coords, c1, 8, stride=4), nn.ReLU(),
+                nn.Conv2d(STACK, c1, 8, stride=4), nn.ReLU(),
                 nn.Conv2d(c1, c2, 4, stride=2), nn.ReLU(),
                 nn.Conv2d(c2, c3, 3, stride=1), nn.ReLU(),
                 nn.Flatten(),
             )
-            self.keypoints = int(keypoints)
-            if self.keypoints > 0:
-                # where (not what): a 3x3 conv on the first layer's 19x19 map, each of its K channels read out as the
-                # softmax-weighted mean (x, y) of the map in [-1, 1] (Levine et al. 2016), so the head gets positions
-                # as numbers and a difference of two is one linear unit (a relation the flattened map hides)
-                self.kp_conv = nn.Conv2d(c1, self.keypoints, 3, padding=1)
-                self.kp_log_temp = nn.Parameter(torch.zeros(()))
             with torch.no_grad():
-                n_flat = self.features(torch.zeros(1, STACK + 2 * self.coords, FRAME_SIZE, FRAME_SIZE)).shape[1]
-            n_flat = 2 * self.keypoints if self.keypoints_only else n_flat + 2 * self.keypoints
+                n_flat = self.features(torch.zeros(1, STACK, FRAME_SIZE, FRAME_SIZE)).shape[1]
             self.head = nn.Sequential(
                 nn.Linear(n_flat, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, self.n_actions)
             )
-            self.future = int(future)
-            if self.future > 0:  # from the same hidden layer: what the next actions need, the decision can read
-                self.future_head = nn.Linear(hidden, self.future * self.n_actions)
             # of x / 255 over the training frames: the mean image [80, 80] (or its scalar mean) and the std
             self.register_buffer("in_mean", torch.full((FRAME_SIZE, FRAME_SIZE), 0.5))
             self.register_buffer("in_std", torch.tensor(0.25))
@@ -189,36 +167,7 @@ def _net_classes() -> dict[str, type]:
 
         def forward(self, stacks: torch.Tensor) -> torch.Tensor:
             """uint8 stacks, or float stacks already divided by 255 (augmented batches)."""
-            return self.forward_all(stacks)[0]
-
-        def forward_all(self, stacks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-            """(logits [B, n_actions], the future head's logits [B, future, n_actions] or None)."""
-            x = self.standardise(stacks)
-            if self.coords:
-                B, _, H, W = x.shape
-                ys = torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype).view(1, 1, H, 1).expand(B, 1, H, W)
-                xs = torch.linspace(-1.0, 1.0, W, device=x.device, dtype=x.dtype).view(1, 1, 1, W).expand(B, 1, H, W)
-                x = torch.cat([x, xs, ys], dim=1)
-            if self.keypoints <= 0:
-                feat = self.features(x)
-            elif self.keypoints_only:
-                feat = self._keypoints(self.features[:2](x))
-            else:
-                h1 = self.features[:2](x)
-                feat = torch.cat([self.features[2:](h1), self._keypoints(h1)], dim=1)
-            if self.future <= 0:
-                return self.head(feat), None
-            h = self.head[:3](feat)
-            return self.head[3](h), self.future_head(h).reshape(len(h), self.future, self.n_actions)
-
-        def _keypoints(self, h: torch.Tensor) -> torch.Tensor:
-            """[B, C, H, W] -> [B, 2K]: per keypoint channel, the expected x and y under a spatial softmax."""
-            m = self.kp_conv(h)
-            B, K, H, W = m.shape
-            p = torch.softmax(m.reshape(B, K, H * W) / self.kp_log_temp.exp(), dim=2).reshape(B, K, H, W)
-            xs = torch.linspace(-1.0, 1.0, W, device=m.device, dtype=m.dtype)
-            ys = torch.linspace(-1.0, 1.0, H, device=m.device, dtype=m.dtype)
-            return torch.cat([(p.sum(dim=2) * xs).sum(dim=2), (p.sum(dim=3) * ys).sum(dim=2)], dim=1)
+            return self.head(self.features(self.standardise(stacks)))
 
 
     class CnnEnsemble(nn.Module):
@@ -247,8 +196,7 @@ def __getattr__(name: str) -> Any:
 def build_model(n_actions: int, cfg: PolicyConfig) -> nn.Module:
     """The (untrained) network `cfg` describes: one CnnPolicy, or a CnnEnsemble of cfg.ensemble of them."""
     classes = _net_classes()
-    nets = [classes["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout, cfg.frame_mean, cfg.noise_floor,
-                                 cfg.keypoints, cfg.future, cfg.coords, cfg.keypoints_only)
+    nets = [classes["CnnPolicy"](n_actions, cfg.channels, cfg.hidden, cfg.dropout, cfg.frame_mean, cfg.noise_floor)
             for _ in range(max(1, int(cfg.ensemble)))]
     return nets[0] if len(nets) == 1 else classes["CnnEnsemble"](nets)
 
@@ -309,27 +257,6 @@ def class_weights(labels: np.ndarray, n_actions: int, power: float = 1.0) -> np.
     present = counts > 0
     w = np.zeros(n_actions, np.float64)
     w[present] = (counts.sum() / (present.sum() * counts[present])) ** power
-    return w.astype(np.float32)
-
-
-def pair_weights(labels: np.ndarray, prev: np.ndarray, power: float = 1.0) -> np.ndarray:
-    """Per-sample weights (n_p / (K_p n_pa)) ** power, for the pair (previous step's label p, label a); [N] float32.
-
-    Why: an expert's action mostly repeats the previous one, and the frame stack shows the previous action (the
-    agent's motion), so a clone can fit the labels by copying it ("copycat", causal confusion: Wen et al. 2020) and
-    never learn what starts or ends a move; in play it then stands still where the expert would move. Balancing
-    the labels within each previous label (as `class_weights` does over all) gives the few steps where the action
-    changes the weight of the many where it repeats. Each previous-label group keeps its number of samples as total
-    weight (before the power), so the classes' overall balance is left to `class_weights`.
-    """
-    labels = np.asarray(labels, np.int64)
-    prev = np.asarray(prev, np.int64)
-    w = np.ones(len(labels), np.float64)
-    for p in np.unique(prev):
-        g = prev == p
-        counts = np.bincount(labels[g])
-        present = counts > 0
-        w[g] = (g.sum() / (present.sum() * counts[labels[g]])) ** power
     return w.astype(np.float32)
 
 
@@ -423,12 +350,12 @@ class _Samples:
     """All training samples as indices into one concatenated frame array (no [N, 4, 80, 80] copy)."""
 
     def __init__(self, frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
-                 valid: Sequence[np.ndarray] | None, n_actions: int, future: int = 0):
+                 valid: Sequence[np.ndarray] | None, n_actions: int):
         if len(frames80) != len(actions) or len(frames80) == 0:
             raise ValueError(f"need one action array per frame array, got {len(frames80)} and {len(actions)}")
         if valid is not None and len(valid) != len(actions):
             raise ValueError(f"need one valid mask per action array, got {len(valid)} and {len(actions)}")
-        frames, stack_idx, labels, video, prev, fut = [], [], [], [], [], []
+        frames, stack_idx, labels, video = [], [], [], []
         offset = 0
         for i, (f, a) in enumerate(zip(frames80, actions, strict=True)):
             f = np.asarray(f)
@@ -448,19 +375,11 @@ class _Samples:
             frames.append(f[:T])
             stack_idx.append(idx)
             labels.append(a[t].astype(np.int64))
-            prev.append(np.where(t > 0, a[np.maximum(t - 1, 0)], n_actions).astype(np.int64))  # n_actions: none
-            if future > 0:  # the labels of steps t+1..t+future; -100 (ignored) past the end or where not valid
-                j = t[:, None] + np.arange(1, future + 1)[None, :]
-                ok = j < T
-                jj = np.minimum(j, T - 1)
-                fut.append(np.where(ok & keep[jj], a[jj], -100).astype(np.int64))
             video.append(np.full(len(t), i, np.int64))
             offset += T
         self.frames = _Concat(frames)  # no copy: frames may be memory maps (vidimit.store)
         self.stack_idx = np.concatenate(stack_idx)
         self.labels = np.concatenate(labels)
-        self.future = np.concatenate(fut) if future > 0 else None  # [N, future] or None
-        self.prev_labels = np.concatenate(prev)  # the label of the step before each sample (n_actions at a start)
         self.video = np.concatenate(video)
         self.n_videos = len(frames80)
 
@@ -522,14 +441,12 @@ def _predict_logits(model: nn.Module, samples: _Samples, sel: np.ndarray, batch:
 
 def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_actions: int, cfg: PolicyConfig,
          seed: int, weights: np.ndarray, log: LogFn | None, n_steps: int | None = None,
-         init: nn.Module | None = None, step0: int = 0, device: str = "cpu",
-         sample_weights: np.ndarray | None = None) -> tuple[nn.Module, int, float, int]:
+         init: nn.Module | None = None, step0: int = 0, device: str = "cpu") -> tuple[nn.Module, int, float, int]:
     """One training run. Returns (model at the best held-out evaluation, best step, best val bal. acc., steps).
     It trains on `device` and returns the model on the CPU (where evaluation and refine's play use it).
 
     init: start from a copy of this net, its input standardisation included (fine-tuning), instead of fresh weights.
     step0: offset of the logged steps (so fine-tuning rounds follow one another in metrics.jsonl).
-    sample_weights: [n samples] weights that multiply the class weights in the loss (`pair_weights`), or None.
     """
     import torch
     from torch import nn
@@ -546,20 +463,12 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     background = model.in_mean.detach().cpu().numpy().copy()
     ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
-    loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).to(dev), label_smoothing=cfg.label_smoothing,
-                                  reduction="mean" if sample_weights is None else "none")
-    cw_t = torch.from_numpy(weights).to(dev)
-    sw_t = None if sample_weights is None else torch.from_numpy(np.asarray(sample_weights, np.float32)).to(dev)
+    loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).to(dev), label_smoothing=cfg.label_smoothing)
     bs = int(cfg.batch_size)
     steps_per_epoch = max(1, math.ceil(len(train_sel) / bs))
     total = n_steps if n_steps is not None else steps_per_epoch * int(cfg.epochs)
     eval_every = max(1, steps_per_epoch // max(1, int(cfg.evals_per_epoch)))
     labels_t = torch.from_numpy(samples.labels).to(dev)
-    no_drop = dataclasses.replace(cfg, history_drop=0.0)
-    future_t = None
-    if samples.future is not None and getattr(model, "future", 0) > 0:
-        future_t = torch.from_numpy(samples.future).to(dev)
-        fut_loss = nn.CrossEntropyLoss(weight=cw_t, ignore_index=-100)
     best_state, best_step, best_acc = None, 0, -1.0
     step = 0
     order = np.zeros(0, np.int64)
@@ -574,15 +483,8 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
         if cfg.cosine:
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total))
-        acfg = cfg if step < cfg.history_drop_until * total else no_drop
-        x = _augment(samples.stacks(sel), acfg, rng, background).to(dev)
-        sel_t = torch.from_numpy(sel).to(dev)
-        out, fut_out = model.forward_all(x) if future_t is not None else (model(x), None)
-        loss = loss_fn(out, labels_t[sel_t])
-        if sw_t is not None:  # the weighted mean, as CrossEntropyLoss takes it with class weights alone
-            loss = (loss * sw_t[sel_t]).sum() / (cw_t[labels_t[sel_t]] * sw_t[sel_t]).sum()
-        if fut_out is not None:
-            loss = loss + cfg.future_weight * fut_loss(fut_out.reshape(-1, n_actions), future_t[sel_t].reshape(-1))
+        x = _augment(samples.stacks(sel), cfg, rng, background).to(dev)
+        loss = loss_fn(model(x), labels_t[torch.from_numpy(sel).to(dev)])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -633,7 +535,7 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, min(int(cfg.threads), prev_threads)))
     try:
-        samples = _Samples(frames80, actions, valid, n_actions, future=int(cfg.future))
+        samples = _Samples(frames80, actions, valid, n_actions)
         if len(samples.labels) == 0:
             raise ValueError("no valid training samples")
         rng = np.random.default_rng(seed)
@@ -651,11 +553,6 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
         train_sel = np.nonzero(~is_val)[0]
         val_sel = np.nonzero(is_val)[0]
         weights = class_weights(samples.labels[train_sel], n_actions, cfg.class_balance)
-        sample_w = None
-        if cfg.change_balance > 0:
-            sample_w = np.ones(len(samples.labels), np.float32)
-            sample_w[train_sel] = pair_weights(samples.labels[train_sel], samples.prev_labels[train_sel],
-                                               cfg.change_balance)
         members, accs = [], []
         steps = 0
         inits: list[nn.Module | None] = [None] * max(1, int(cfg.ensemble))
@@ -669,7 +566,7 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
             member, best_step, best_acc, n = _fit(samples, train_sel, val_sel, n_actions, cfg, seed + k, weights,
                                                   plog if k == 0 else None, init=init_k, step0=step0,
                                                   device="cuda" if device == "cuda" and torch.cuda.is_available()
-                                                  else "cpu", sample_weights=sample_w)
+                                                  else "cpu")
             members.append(member)
             accs.append(best_acc)
             steps += n
@@ -714,9 +611,7 @@ def _prefixed(log: LogFn, prefix: str) -> LogFn:
 
 
 # What a checkpoint made before a setting existed was trained with (not the setting's default today).
-_BEFORE_IT_EXISTED: dict[str, Any] = {"frame_mean": False, "noise_floor": 0.0, "history_drop": 0.0, "keypoints": 0,
-                                       "change_balance": 0.0, "history_drop_until": 1.0, "future": 0,
-                                       "coords": False, "keypoints_only": False}
+_BEFORE_IT_EXISTED: dict[str, Any] = {"frame_mean": False, "noise_floor": 0.0, "history_drop": 0.0}
 
 
 def _config_from_dict(d: dict[str, Any]) -> PolicyConfig:
