@@ -14,7 +14,7 @@ from vidimit.errors import InputError
 from vidimit.explorer import make_env
 from vidimit.frames import FrameStacker
 from vidimit.policy import PolicyConfig, train_policy
-from vidimit.refine import Episode, RefineConfig, play_episode, refine_policy, selection_seeds
+from vidimit.refine import Episode, RefineConfig, Signals, play_episode, refine_policy, selection_seeds
 
 FLAPPER = "vidimit/Flapper-v0"
 TINY_POLICY = PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2, evals_per_epoch=1)
@@ -137,3 +137,32 @@ def test_dagger_needs_the_model(clone):
     with pytest.raises(ValueError, match="dynamics"):
         refine_policy(policy, make_env(FLAPPER), frames, actions, None,
                       RefineConfig(**{**TINY.__dict__, "method": "dagger"}), progress=False)
+
+
+class _LaggedF:
+    """A known f with one step of input lag, as Catcher's: x' = x + 3 dx(a_t) + 3 dx(a_{t-1}); -1 = no previous."""
+
+    n_actions, history = 3, 1
+    dx = np.array([0.0, 1.0, -1.0], np.float32)
+
+    def predict_all(self, phi: np.ndarray, prev_actions: np.ndarray | None = None) -> np.ndarray:
+        assert prev_actions is not None and prev_actions.shape == (len(phi), 1)
+        p = prev_actions[:, 0]
+        pending = np.where(p >= 0, 3 * self.dx[np.maximum(p, 0)], 0.0)
+        return np.stack([phi + (3 * self.dx[a] + pending)[:, None] for a in range(3)], axis=1)
+
+
+@pytest.mark.parametrize(("prev", "pred_dx", "want"), [
+    ((), 3.0, 1), ((), -3.0, 2), ((), 0.0, 0),  # the episode's first step: nothing pending
+    ((1,), 3.0, 0), ((1,), 6.0, 1), ((2,), -3.0, 0), ((2, 1), -6.0, 2),  # a_{t-1} first; only it counts (H = 1)
+    ((1,), 0.0, 2),  # the press's second half would carry it past: the reverse press cancels it
+])
+def test_dagger_labels_through_lag_with_the_actions_taken_before(prev, pred_dx, want):
+    """Model-based DAgger on a game with input lag (refine method "dagger", f with history 1): the label of a state
+    is the action after which f, given the actions the policy took before, lands on the predictor's next phi."""
+    sig = Signals(detector=None, online_phi=None, predictor=None, phi_names=("x",), dynamics=_LaggedF())
+    sig.phi = np.array([10.0], np.float32)
+    sig.pred_next = np.array([10.0 + pred_dx], np.float32)
+    sig.filled = False
+    label, margin = sig.label(prev)
+    assert label == want and margin >= 2.9

@@ -15,7 +15,8 @@ Methods (`RefineConfig.method`; figures with seeds in BENCHMARKS.md):
   lead to a crash is evidence for it; a stretch that ended in one is left out.
 - "dagger", model-based DAgger: the policy plays; each state it visits is labelled with the action the model
   says the expert would take there, argmin_a |f(phi_t, a) - predictor's next phi| (the inference of
-  vidimit.inference, with the predictor's expert-like next phi in place of an observed one); labels whose
+  vidimit.inference, with the predictor's expert-like next phi in place of an observed one; an f with an action
+  history (input lag) is given the actions the policy took before, as in play they are known); labels whose
   margin is under `dagger_min_margin` are left out; the data are aggregated and the policy fine-tuned on them.
 
 Selection: every candidate (the clone first, then one per round) plays the same `select_episodes` greedy
@@ -134,12 +135,18 @@ class Signals:
         self.filled = bool(getattr(self.online_phi, "last_filled", not found)) or first
         return found
 
-    def label(self) -> tuple[int, float]:
+    def label(self, prev_actions: Sequence[int] = ()) -> tuple[int, float]:
         """(the action f says leads from phi_t closest to the predictor's expert-like phi_{t+1}, its margin);
-        margin -1 where phi_t is gap-filled (no label)."""
+        margin -1 where phi_t is gap-filled (no label). prev_actions: the actions taken before, a_{t-1} first; an f
+        with an action history (input lag) reads the last `history` of them (-1 = before the episode's start)."""
         if self.dynamics is None:
             raise ValueError("Signals.label needs the dynamics f")
-        pred = self.dynamics.predict_all(self.phi[None])[0]  # [n_actions, D]
+        H = int(getattr(self.dynamics, "history", 0))
+        prev = None
+        if H:
+            p = [int(a) for a in list(prev_actions)[:H]]
+            prev = np.asarray([p + [-1] * (H - len(p))], np.int64)
+        pred = self.dynamics.predict_all(self.phi[None], prev)[0]  # [n_actions, D]
         err = np.linalg.norm(pred - self.pred_next[None, :], axis=1)
         order = np.argsort(err, kind="stable")
         margin = float(err[order[1]] - err[order[0]]) if len(err) > 1 else float("inf")
@@ -209,7 +216,7 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
         if explore > 0 and rng is not None and rng.random() < explore:
             a = int((a + rng.integers(1, n)) % n)  # a random OTHER action
         if dagger and signals is not None:
-            lab, m = signals.label()
+            lab, m = signals.label(actions[::-1])
             labels.append(lab)
             margins.append(m)
         _, _reward, term, trunc, _info = env.step(a)  # the env's reward and info are never used
@@ -317,9 +324,6 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     t0 = time.perf_counter()
     if cfg.method == "dagger" and (signals is None or signals.dynamics is None):
         raise ValueError("refine method 'dagger' needs signals with the dynamics f")
-    if cfg.method == "dagger" and int(getattr(signals.dynamics, "history", 0)) > 0:
-        raise InputError("refine method 'dagger' labels with f(phi, a); this run's f also takes previous actions "
-                         "(dynamics history > 0): use refine__method=self_imitation")
     n = int(policy.n_actions)
     env_n = getattr(getattr(env, "action_space", None), "n", None)
     if env_n is not None and int(env_n) != n:
