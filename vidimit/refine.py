@@ -287,6 +287,7 @@ class RefineResult:
     train_seconds: float
     play_seconds: float
     episode_limit: int = 0  # the cap on one episode that refine used
+    candidates: list[TrainedPolicy] = field(default_factory=list)  # every scored candidate, rounds' order
 
     @property
     def improved(self) -> bool:
@@ -362,6 +363,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit)
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
+        cands = [policy]
         row["best"] = True
         if on_best is not None:
             on_best(best, row)
@@ -418,6 +420,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                                     init=best, log_prefix="refine_policy", step0=(r - 1) * 100_000, device=device)
             train_s += time.perf_counter() - tt
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept})
+            cands.append(cand)
             if sc.key() > best_score.key():
                 best, best_score, best_round = cand, sc, r
                 row["best"] = True
@@ -428,5 +431,5 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     finally:
         bar.close()
         torch.set_num_threads(prev_threads)
-    return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit)
+    return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit, cands)
 
