@@ -3,7 +3,13 @@
 import numpy as np
 from _flappy_physics import TrueDynamics, expert_policy, phi_of, rollout
 
-from vidimit.inference import agreement, balanced_agreement, changed_fraction, infer_actions
+from vidimit.inference import (
+    agreement,
+    balanced_agreement,
+    changed_fraction,
+    confidence_drift_warning,
+    infer_actions,
+)
 from vidimit.types import Phi
 
 
@@ -63,3 +69,21 @@ def test_changed_fraction():
     assert changed_fraction(a, a) == 0.0
     assert changed_fraction(a, [np.array([0, 1, 0, 1]), np.array([1, 1])]) == 1 / 6
     assert changed_fraction([], a) == 1.0
+
+
+# (cycle, fraction of the expert's steps inferred with a margin under 1) of real learn runs, session 4's benches
+CATCHER_SEED2 = [(1, 0.0017), (2, 0.0037), (3, 0.0145), (4, 0.1234), (5, 0.127), (6, 0.0735)]  # agreement 96.5%
+CATCHER_SEED0 = [(1, 0.0056), (2, 0.0064), (3, 0.0067)]  # 99.97%
+FLAPPER_SEED0 = [(1, 0.0577), (2, 0.0704), (3, 0.0766), (4, 0.072), (5, 0.0492), (6, 0.0007)]  # 100%
+FLAPPER_SEED1 = [(1, 0.0205), (2, 0.0246), (3, 0.0183), (4, 0.0251), (5, 0.0227), (6, 0.0245)]  # 100%
+
+
+def test_confidence_drift_is_said_when_the_last_cycle_is_much_less_sure_on_both_games():
+    w = confidence_drift_warning(CATCHER_SEED2)
+    assert w is not None and "\n" not in w
+    assert "cycle (6)" in w and "7.3%" in w and "0.2% at cycle 1" in w and "--seed" in w
+    for quiet in (CATCHER_SEED0, FLAPPER_SEED0, FLAPPER_SEED1, [(1, 0.3)], []):
+        assert confidence_drift_warning(quiet) is None, quiet
+    # a resumed cycle's later row replaces the interrupted one's
+    assert confidence_drift_warning([(1, 0.001), (2, 0.2), (2, 0.001)]) is None
+    assert confidence_drift_warning([(1, 0.001), (2, 0.001), (2, 0.2)]) is not None

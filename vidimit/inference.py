@@ -24,6 +24,7 @@ the groups' first members, so cloning learns one class for them.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -279,6 +280,29 @@ def changed_fraction(prev: list[np.ndarray], new: list[np.ndarray]) -> float:
     if a.shape != b.shape or a.size == 0:
         return 1.0
     return float(np.mean(a != b))
+
+
+def confidence_drift_warning(low_confidence: Sequence[tuple[int, float]], floor: float = 0.02,
+                             ratio: float = 4.0) -> str | None:
+    """One line when the last cycle's inference is much less sure than an earlier cycle's, else None.
+
+    low_confidence: (cycle, fraction of the expert's steps with a margin under 1), as learn logs it (a resumed
+    cycle's later row wins). Why: f's held-out error is measured on the explorer's replay, so it can keep falling
+    while f fits the expert's states worse (Catcher, seed 2: 0.27 -> 0.09 while the unsure steps grew from 0.2% to
+    7.35% and the agreement fell to 96.5%); the margins on the expert's own frames are the signal learn has for it.
+    """
+    by_cycle = {int(c): float(v) for c, v in low_confidence}
+    if len(by_cycle) < 2:
+        return None
+    cycles = sorted(by_cycle)
+    last = by_cycle[cycles[-1]]
+    best = min(cycles[:-1], key=lambda c: (by_cycle[c], c))
+    if last < max(floor, ratio * by_cycle[best]):
+        return None
+    return (f"f of the last cycle ({cycles[-1]}) is unsure of {100 * last:.1f}% of the expert's steps, against "
+            f"{100 * by_cycle[best]:.1f}% at cycle {best}: the explorer's later data fit f worse on the expert's "
+            "states, so some inferred actions are likely wrong; look at inference/action in the viewer, or learn "
+            "again with another --seed")
 
 
 def balanced_agreement(inferred: InferredActions | np.ndarray, true_actions: np.ndarray) -> float:

@@ -227,7 +227,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     import torch
 
     from vidimit.dynamics import load_dynamics
-    from vidimit.inference import changed_fraction
+    from vidimit.inference import changed_fraction, confidence_drift_warning
     from vidimit.viewer import NullViewer
 
     t_start = time.perf_counter()
@@ -303,6 +303,10 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
                              f"inferred actions changed {100 * changed:.2f}%, action-1 rate "
                              f"{100 * float(np.mean(np.concatenate(actions) == 1)):.1f}%\n")
 
+    drift = confidence_drift_warning(read_metrics(run / "metrics.jsonl").get("inference/low_confidence_fraction", []))
+    if drift is not None and inferred is not None:  # said once, when the cycles ran (summary.json keeps it)
+        sys.stderr.write(f"vidimit learn: warning: {drift}\n")
+
     # 5. Refine the clone by playing (vidimit.refine): policy_bc.pt keeps the clone, policy.pt the best so far.
     refined = refine_clone(env, experts, predictor, dynamics, names, cfg, run, viewer, log, progress)
 
@@ -319,6 +323,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
                         wall_seconds=wall_before + time.perf_counter() - t_start, resumed=resume)
     summary["dynamics_history"] = int(getattr(dynamics, "history", 0))
     summary["merged_actions"] = [list(g) for g in merged]
+    summary["inference_warning"] = drift
     summary.update({k: v for k, v in refined.items() if k != "refine_candidates"})
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
