@@ -81,7 +81,7 @@ FLAPPER_SEED1 = [(1, 0.0205), (2, 0.0246), (3, 0.0183), (4, 0.0251), (5, 0.0227)
 def test_confidence_drift_is_said_when_the_last_cycle_is_much_less_sure_on_both_games():
     w = confidence_drift_warning(CATCHER_SEED2)
     assert w is not None and "\n" not in w
-    assert "cycle (6)" in w and "7.3%" in w and "0.2% at cycle 1" in w and "--seed" in w
+    assert "cycle (6)" in w and "7.3%" in w and "0.2% at cycle 1" in w
     for quiet in (CATCHER_SEED0, FLAPPER_SEED0, FLAPPER_SEED1, [(1, 0.3)], []):
         assert confidence_drift_warning(quiet) is None, quiet
     # a resumed cycle's later row replaces the interrupted one's

@@ -104,3 +104,44 @@ def test_videos_at_another_resolution_are_seen_at_the_envs_scale(one_video, tmp_
     truth = np.load(one_video / "truth" / f"{src.stem}.npz")["pos_px"]
     d = np.linalg.norm(np.asarray(track.pos_px, np.float64) - truth[: len(track.pos_px)], axis=1)
     assert np.mean(d[np.isfinite(d)] <= 2.0) >= 0.95, np.nanmedian(d)
+
+
+@pytest.mark.parametrize("drift", [True, False])
+def test_learn_goes_back_to_the_surest_cycle_when_the_last_one_is_unsure(one_video, tmp_path, monkeypatch, capsys,
+                                                                           drift):
+    """A last cycle whose f is unsure of far more of the expert's steps than an earlier cycle's (made up here: its
+    margins set to 0 and its actions flipped) is not what the policy learns from: learn says so in one line and
+    goes on with the surest cycle's f and actions (RUN/inferred, summary.json inference_cycle). Without the drift
+    the last cycle's are used, as before."""
+    import vidimit.learn as learn_mod
+    from vidimit.refine import RefineConfig
+
+    real = learn_mod.infer_expert_actions
+    seen: list[list[np.ndarray]] = []
+
+    def infer(experts, dynamics, cfg, merged_before):
+        inferred, merged = real(experts, dynamics, cfg, merged_before)
+        last = drift and len(seen) == 1
+        out = [dataclasses.replace(inf, actions=(1 - inf.actions) if last else inf.actions,
+                                   confidence=np.full_like(inf.confidence, 0.0 if last else 5.0))
+               for inf in inferred]
+        seen.append([o.actions.copy() for o in out])
+        return out, merged
+
+    monkeypatch.setattr(learn_mod, "infer_expert_actions", infer)
+    cfg = dataclasses.replace(_micro(seed=6), refine=RefineConfig(env_steps=0))
+    run = tmp_path / "run"
+    s = learn([one_video], cfg, run, progress=False, out=io.StringIO())
+    err = capsys.readouterr().err
+    assert len(seen) == s["cycles"] == 2
+    used = np.load(run / "inferred" / "flapper_s0007.npz")["actions"]
+    if drift:
+        assert s["inference_cycle"] == 1 and s["inference_warning"] is not None
+        assert "goes on with cycle 1's f and actions" in err and err.count("unsure of") == 1
+        assert np.array_equal(used, seen[0][0]) and not np.array_equal(used, seen[1][0])
+    else:
+        assert s["inference_cycle"] == 2 and s["inference_warning"] is None and "unsure of" not in err
+        assert np.array_equal(used, seen[1][0])
+    assert (run / "surest" / "dynamics.pt").is_file()
+    state = json.loads((run / "state.json").read_text())
+    assert state["surest"]["cycle"] == 1 and state["inference_cycle"] == s["inference_cycle"]

@@ -284,7 +284,8 @@ def changed_fraction(prev: list[np.ndarray], new: list[np.ndarray]) -> float:
 
 def confidence_drift_warning(low_confidence: Sequence[tuple[int, float]], floor: float = 0.02,
                              ratio: float = 4.0) -> str | None:
-    """One line when the last cycle's inference is much less sure than an earlier cycle's, else None.
+    """One line when the last cycle's inference is much less sure than an earlier cycle's, else None (learn then
+    goes back to the surest cycle's f and actions).
 
     low_confidence: (cycle, fraction of the expert's steps with a margin under 1), as learn logs it (a resumed
     cycle's later row wins). Why: f's held-out error is measured on the explorer's replay, so it can keep falling
@@ -300,9 +301,8 @@ def confidence_drift_warning(low_confidence: Sequence[tuple[int, float]], floor:
     if last < max(floor, ratio * by_cycle[best]):
         return None
     return (f"f of the last cycle ({cycles[-1]}) is unsure of {100 * last:.1f}% of the expert's steps, against "
-            f"{100 * by_cycle[best]:.1f}% at cycle {best}: the explorer's later data fit f worse on the expert's "
-            "states, so some inferred actions are likely wrong; look at inference/action in the viewer, or learn "
-            "again with another --seed")
+            f"{100 * by_cycle[best]:.1f}% at cycle {best} (the explorer's later data fit f worse on the expert's "
+            "states)")
 
 
 def balanced_agreement(inferred: InferredActions | np.ndarray, true_actions: np.ndarray) -> float:

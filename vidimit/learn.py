@@ -76,6 +76,7 @@ from vidimit.runs import (
 DEFAULT_ENV = "vidimit/Flapper-v0"
 LEARN_FORMAT = 1
 REFINE_FILE = "refine.json"  # refine's figures; written when refine has finished
+SUREST_DIR = "surest"  # the f and inferred actions of the cycle whose inference was surest so far
 
 
 @dataclass(frozen=True)
@@ -265,6 +266,8 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     done = bool(state.get("done", False)) if resume else False
     policy_trained_at = int(state.get("policy_cycle", -1)) if resume else -1
     merged = [tuple(g) for g in state.get("merged_actions", [])] if resume else []
+    surest = state.get("surest") if resume else None  # {"cycle", "low_confidence", "merged_actions"}
+    inference_cycle = int(state.get("inference_cycle", cycle)) if resume else 0
     inferred = None
 
     # 4. The cycles: explore, fit f, infer the expert's actions, (clone the policy), checkpoint.
@@ -283,6 +286,20 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         done = explorer.steps >= cfg.budget_steps or converged
         log_inference(inferred, changed, cycle, len(buffer), log)
         log("dynamics/seconds", cycle, time.perf_counter() - t_dyn)
+        inference_cycle = cycle
+        lc = low_confidence_fraction(inferred)
+        if surest is None or lc < float(surest["low_confidence"]):
+            save_cycle(run / SUREST_DIR, dynamics, experts, inferred)
+            surest = {"cycle": cycle, "low_confidence": lc, "merged_actions": [list(g) for g in merged]}
+        elif done:
+            drift = confidence_drift_warning(read_metrics(run / "metrics.jsonl").get(
+                "inference/low_confidence_fraction", []))
+            if drift is not None:  # the last f fits the expert's states worse than the surest one: go back to it
+                dynamics, inferred = load_cycle(run / SUREST_DIR, experts, names)
+                merged = [tuple(g) for g in surest["merged_actions"]]
+                inference_cycle = int(surest["cycle"])
+                sys.stderr.write(f"vidimit learn: warning: {drift}; learn goes on with cycle {inference_cycle}'s f "
+                                 "and actions\n")
 
         # Write this cycle's outputs, then its checkpoint, then the state that points at them (last).
         save_cycle(run, dynamics, experts, inferred)
@@ -293,7 +310,8 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         # --resume, and RUN/state.json (written after it) is a copy for people and tools.
         cycle_state = {"stage": "cycle", "cycle": cycle, "env_steps": explorer.steps, "stable": stable,
                        "done": done, "policy_cycle": policy_trained_at, "converged": bool(converged),
-                       "merged_actions": [list(g) for g in merged],
+                       "merged_actions": [list(g) for g in merged], "surest": surest,
+                       "inference_cycle": inference_cycle,
                        "wall_seconds": wall_before + time.perf_counter() - t_start}
         commit_checkpoint(run, {"replay.npz": buffer.save, "explorer.zip": explorer.save}, cycle_state)
         log("cycle/seconds", cycle, time.perf_counter() - t_cycle)
@@ -302,10 +320,6 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
             sys.stderr.write(f"cycle {cycle}: {explorer.steps} env steps, {len(buffer)} transitions, "
                              f"inferred actions changed {100 * changed:.2f}%, action-1 rate "
                              f"{100 * float(np.mean(np.concatenate(actions) == 1)):.1f}%\n")
-
-    drift = confidence_drift_warning(read_metrics(run / "metrics.jsonl").get("inference/low_confidence_fraction", []))
-    if drift is not None and inferred is not None:  # said once, when the cycles ran (summary.json keeps it)
-        sys.stderr.write(f"vidimit learn: warning: {drift}\n")
 
     # 5. Refine the clone by playing (vidimit.refine): policy_bc.pt keeps the clone, policy.pt the best so far.
     refined = refine_clone(env, experts, predictor, dynamics, names, cfg, run, viewer, log, progress)
@@ -323,7 +337,9 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
                         wall_seconds=wall_before + time.perf_counter() - t_start, resumed=resume)
     summary["dynamics_history"] = int(getattr(dynamics, "history", 0))
     summary["merged_actions"] = [list(g) for g in merged]
-    summary["inference_warning"] = drift
+    summary["inference_warning"] = confidence_drift_warning(
+        read_metrics(run / "metrics.jsonl").get("inference/low_confidence_fraction", []))
+    summary["inference_cycle"] = inference_cycle  # the cycle whose f and actions the policy learned from
     summary.update({k: v for k, v in refined.items() if k != "refine_candidates"})
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
@@ -546,17 +562,35 @@ def log_inference(inferred: Sequence[Any], changed: float, cycle: int, replay_si
     log("inference/changed_fraction", cycle, changed)
     log("inference/action1_rate", cycle, float(np.mean(all_a == 1)))
     log("inference/mean_confidence", cycle, float(np.mean(all_c)))
-    log("inference/low_confidence_fraction", cycle, float(np.mean(all_c < 1.0)))
+    log("inference/low_confidence_fraction", cycle, low_confidence_fraction(inferred))
     log("replay/size", cycle, replay_size)
 
 
 def save_cycle(run: Path, dynamics: Any, experts: Sequence[ExpertVideo], inferred: Sequence[Any]) -> None:
-    """RUN/dynamics.pt and RUN/inferred/<stem>.npz of this cycle (atomically)."""
+    """RUN/dynamics.pt and RUN/inferred/<stem>.npz of this cycle (atomically); RUN may be RUN/surest."""
     from vidimit.dynamics import save_dynamics
+    run.mkdir(parents=True, exist_ok=True)
     save_dynamics(run / "dynamics.pt", dynamics)
     for e, inf in zip(experts, inferred, strict=True):
         atomic_save_npz(run / "inferred" / f"{e.stem}.npz", actions=inf.actions, confidence=inf.confidence,
                         valid=inf.valid)
+
+
+def load_cycle(folder: Path, experts: Sequence[ExpertVideo], names: tuple[str, ...]) -> tuple[Any, list[Any]]:
+    """What save_cycle wrote to `folder`: (f, the inferred actions of every expert video)."""
+    from vidimit.dynamics import load_dynamics
+    from vidimit.types import InferredActions
+
+    out = []
+    for e in experts:
+        d = load_npz(folder / "inferred" / f"{e.stem}.npz", required=("actions", "confidence", "valid"))
+        out.append(InferredActions(d["actions"], d["confidence"].astype(np.float32), d["valid"].astype(bool)))
+    return load_dynamics(folder / "dynamics.pt", names=names), out
+
+
+def low_confidence_fraction(inferred: Sequence[Any]) -> float:
+    """The fraction of the expert's steps inferred with a margin under 1 (as log_inference logs it)."""
+    return float(np.mean(np.concatenate([inf.confidence for inf in inferred]) < 1.0))
 
 
 def clone_policy(experts: Sequence[ExpertVideo], inferred: Sequence[Any], n_actions: int, cfg: LearnConfig,
