@@ -131,8 +131,10 @@ def test_learn_goes_back_to_the_surest_cycle_when_the_last_one_is_unsure(one_vid
     monkeypatch.setattr(learn_mod, "infer_expert_actions", infer)
     cfg = dataclasses.replace(_micro(seed=6), refine=RefineConfig(env_steps=0))
     run = tmp_path / "run"
-    s = learn([one_video], cfg, run, progress=False, out=io.StringIO())
+    table = io.StringIO()
+    s = learn([one_video], cfg, run, progress=False, out=table)
     err = capsys.readouterr().err
+    assert ("actions from cycle      1 of 2 (the surest" in table.getvalue()) == drift, table.getvalue()
     assert len(seen) == s["cycles"] == 2
     used = np.load(run / "inferred" / "flapper_s0007.npz")["actions"]
     if drift:

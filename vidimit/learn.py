@@ -758,6 +758,9 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
         ("inferred mean margin", f"{s['inferred_mean_confidence']:.2f} (below 1: "
                                  f"{100 * s['inferred_low_confidence_fraction']:.2f}% of steps)"),
     ]
+    if s.get("inference_cycle") and s["inference_cycle"] != s["cycles"]:
+        rows.append(("actions from cycle", f"{s['inference_cycle']} of {s['cycles']} (the surest; the last cycle's f "
+                                           "was unsure of more of the expert's steps)"))
     if "dynamics_val_rmse" in s:
         rows.append(("dynamics val rmse", f"{s['dynamics_val_rmse']:.3f}"))
     if "dynamics_history" in s:
