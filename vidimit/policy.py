@@ -33,6 +33,12 @@ Why the training choices (each measured by PLAYING, 20 episodes; figures and see
   env's frames, 20 episodes) a +-4 px horizontal shift of the foreground gave 14.55, `history_drop` 0.3 / 0.6
   / 0.9 (against copying the previous action from the stack's motion) 15.65 / 12.9 / 13.15, 40 epochs 13.3,
   dropout 0.5 10.85, against 12.6 without: within the noise of 20 episodes (std ~8).
+- What holds Catcher's clone back is the data, not the network's precision: in the expert's videos a still paddle
+  is on target except the step after a catch or a spawn, so the clone learns "start on an event, else copy the
+  stack's motion" and in its own play stands still beside a far object. Positions as numbers (spatial-softmax
+  keypoints), CoordConv, weighting the steps where the action changes, an auxiliary head on the next actions and
+  single-frame training did not lift the play; labels in the clone's own states (DAgger by the scripted expert, an
+  upper bound) did, 12.6 -> 20.4 in 3 rounds (BENCHMARKS.md, "Why Catcher's clone stands still").
 """
 
 from __future__ import annotations
