@@ -28,6 +28,8 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -59,34 +61,66 @@ def agreement(policy, frames: list[np.ndarray], actions: list[np.ndarray]) -> tu
     return float(np.mean(pred == lab)), recall
 
 
-def play(policy, env_id: str, episodes: int, seed: int) -> dict:
-    """Greedy episodes from `seed` up: return, length, action rates, agreement with the expert on its own states."""
+@dataclass(frozen=True)
+class Step:
+    """One env step of `beside_expert`: the state before it (its rgb frame and frame stack), the policy's action
+    (taken), the scripted expert's action there (only asked), the reward and the state after it."""
+
+    episode: int
+    t: int
+    frame: np.ndarray
+    stack: np.ndarray
+    action: int
+    expert_action: int
+    reward: float
+    next_frame: np.ndarray
+    next_stack: np.ndarray
+    done: bool
+
+
+def beside_expert(policy, env_id: str, episodes: int, seed: int) -> Iterator[Step]:
+    """The policy plays `episodes` greedy episodes from `seed` up; in every state it visits the scripted expert is
+    asked what it would do there, and never acts. What `play`, `oracle_episodes` and `model_labels` each read."""
     from vidimit.envs.experts import get_expert
     from vidimit.explorer import make_env, render_rgb
     from vidimit.frames import FrameStacker
 
-    rets, lens, agree = [], [], []
-    counts = np.zeros(policy.n_actions)
     for i in range(episodes):
         env = make_env(env_id, {})
         expert = get_expert(env_id, env)
         obs, info = env.reset(seed=seed + i)
         expert.reset()
         stacker = FrameStacker()
-        stack = stacker.reset(render_rgb(env, env_id))
-        ret, steps = 0.0, 0
+        frame = render_rgb(env, env_id)
+        stack = stacker.reset(frame)
+        t = 0
         while True:
             a = int(policy.act_batch(stack[None])[0])
-            agree.append(a == int(expert.act(obs, info)))
-            counts[a] += 1
+            e = int(expert.act(obs, info))
             obs, r, term, trunc, info = env.step(a)
-            ret, steps = ret + float(r), steps + 1
-            stack = stacker.push(render_rgb(env, env_id))
-            if term or trunc:
+            next_frame = render_rgb(env, env_id)
+            next_stack = stacker.push(next_frame)
+            done = bool(term or trunc)
+            yield Step(i, t, frame, stack, a, e, float(r), next_frame, next_stack, done)
+            if done:
                 break
+            frame, stack, t = next_frame, next_stack, t + 1
         env.close()
-        rets.append(ret)
-        lens.append(steps)
+
+
+def play(policy, env_id: str, episodes: int, seed: int) -> dict:
+    """Greedy episodes from `seed` up: return, length, action rates, agreement with the expert on its own states."""
+    rets, lens, agree = [], [], []
+    counts = np.zeros(policy.n_actions)
+    ret = 0.0
+    for st in beside_expert(policy, env_id, episodes, seed):
+        agree.append(st.action == st.expert_action)
+        counts[st.action] += 1
+        ret += st.reward
+        if st.done:
+            rets.append(ret)
+            lens.append(st.t + 1)
+            ret = 0.0
     return {"return": float(np.mean(rets)), "std": float(np.std(rets)), "mean_length": float(np.mean(lens)),
             "play_rates": (counts / counts.sum()).round(3).tolist(), "on_policy_agreement": float(np.mean(agree))}
 
@@ -130,29 +164,15 @@ def probe(policy, env_id: str) -> dict:
 def oracle_episodes(policy, env_id: str, episodes: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """An UPPER BOUND only (the product has no expert to ask): the policy plays; each state it visits is labelled
     with the scripted expert's action there (DAgger, Ross et al. 2011). [T+1, 80, 80] frames, [T] labels."""
-    from vidimit.envs.experts import get_expert
-    from vidimit.explorer import make_env, render_rgb
-    from vidimit.frames import FrameStacker
-
     frames, labels = [], []
-    for i in range(episodes):
-        env = make_env(env_id, {})
-        expert = get_expert(env_id, env)
-        obs, info = env.reset(seed=seed + i)
-        expert.reset()
-        stacker = FrameStacker()
-        stack = stacker.reset(render_rgb(env, env_id))
-        fr, lab = [stack[-1]], []
-        while True:
-            lab.append(int(expert.act(obs, info)))
-            obs, _, term, trunc, info = env.step(int(policy.act_batch(stack[None])[0]))
-            stack = stacker.push(render_rgb(env, env_id))
-            fr.append(stack[-1])
-            if term or trunc:
-                break
-        env.close()
-        frames.append(np.stack(fr))
-        labels.append(np.asarray(lab, np.int64))
+    for st in beside_expert(policy, env_id, episodes, seed):
+        if st.t == 0:
+            fr, lab = [st.stack[-1]], []
+        lab.append(st.expert_action)
+        fr.append(st.next_stack[-1])
+        if st.done:
+            frames.append(np.stack(fr))
+            labels.append(np.asarray(lab, np.int64))
     return frames, labels
 
 
@@ -166,39 +186,23 @@ def model_labels(policy, run: Path, env_id: str, episodes: int, seed: int) -> di
     sys.path.insert(0, str(ROOT / "bench"))
     from refine_proto import run_inputs
 
-    from vidimit.envs.experts import get_expert
-    from vidimit.explorer import make_env, render_rgb
-    from vidimit.frames import FrameStacker
     from vidimit.refine import RefineConfig
 
     _, _, _, _, sig = run_inputs(run)
     min_margin = RefineConfig().dagger_min_margin
     lab, exp, act, conf = [], [], [], []
-    for i in range(episodes):
-        env = make_env(env_id, {})
-        expert = get_expert(env_id, env)
-        obs, info = env.reset(seed=seed + i)
-        expert.reset()
-        stacker = FrameStacker()
-        frame = render_rgb(env, env_id)
-        stack = stacker.reset(frame)
-        sig.reset(frame, stack[-1])
-        taken: list[int] = []
-        while True:
-            a = int(policy.act_batch(stack[None])[0])
-            label, margin = sig.label(taken[::-1])
-            lab.append(label)
-            conf.append(margin >= min_margin)
-            exp.append(int(expert.act(obs, info)))
-            act.append(a)
-            taken.append(a)
-            obs, _, term, trunc, info = env.step(a)
-            frame = render_rgb(env, env_id)
-            stack = stacker.push(frame)
-            sig.step(frame, stack[-1])
-            if term or trunc:
-                break
-        env.close()
+    taken: list[int] = []
+    for st in beside_expert(policy, env_id, episodes, seed):
+        if st.t == 0:
+            sig.reset(st.frame, st.stack[-1])
+            taken = []
+        label, margin = sig.label(taken[::-1])
+        lab.append(label)
+        conf.append(margin >= min_margin)
+        exp.append(st.expert_action)
+        act.append(st.action)
+        taken.append(st.action)
+        sig.step(st.next_frame, st.next_stack[-1])
     lab, exp, act, conf = (np.asarray(x) for x in (lab, exp, act, conf))
     wrong = act != exp
     return {"label_steps": len(lab), "label_vs_expert": round(float(np.mean(lab == exp)), 4),
