@@ -173,15 +173,16 @@ def _connect_ray(address: str, timeout_s: float = 5.0) -> None:
                          f"{str(e).splitlines()[0] if str(e) else ''})") from None
 
 
-def _one_thread() -> int:
-    """Put OpenCV (and torch, where this process has imported it) on one thread; return OpenCV's former count."""
+def _one_thread(torch: bool = True) -> int:
+    """Put OpenCV (and torch, where this process has imported it and `torch`) on one thread; return OpenCV's
+    former count."""
     import sys
 
     import cv2
 
     before = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    if "torch" in sys.modules:  # pragma: no cover - a spawned worker has not imported it yet
+    if torch and "torch" in sys.modules:  # pragma: no cover - a spawned worker has not imported it yet
         sys.modules["torch"].set_num_threads(1)
     return before
 
@@ -227,8 +228,7 @@ def _pmap_here(fn: Callable[[T], R], items: list[T], bar: Any) -> list[R]:
     stage's own business: evaluation and detection set theirs), restored after."""
     import cv2
 
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(1)
+    before = _one_thread(torch=False)
     try:
         out = []
         for x in items:
