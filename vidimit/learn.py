@@ -268,6 +268,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     merged = [tuple(g) for g in state.get("merged_actions", [])] if resume else []
     surest = state.get("surest") if resume else None  # {"cycle", "low_confidence", "merged_actions"}
     inference_cycle = int(state.get("inference_cycle", cycle)) if resume else 0
+    drift = state.get("inference_warning") if resume else None
     inferred = None
 
     # 4. The cycles: explore, fit f, infer the expert's actions, (clone the policy), checkpoint.
@@ -286,7 +287,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         done = explorer.steps >= cfg.budget_steps or converged
         log_inference(inferred, changed, cycle, len(buffer), log)
         log("dynamics/seconds", cycle, time.perf_counter() - t_dyn)
-        inference_cycle = cycle
+        inference_cycle, drift = cycle, None
         lc = low_confidence_fraction(inferred)
         if surest is None or lc < float(surest["low_confidence"]):
             save_cycle(run / SUREST_DIR, dynamics, experts, inferred)
@@ -311,7 +312,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         cycle_state = {"stage": "cycle", "cycle": cycle, "env_steps": explorer.steps, "stable": stable,
                        "done": done, "policy_cycle": policy_trained_at, "converged": bool(converged),
                        "merged_actions": [list(g) for g in merged], "surest": surest,
-                       "inference_cycle": inference_cycle,
+                       "inference_cycle": inference_cycle, "inference_warning": drift,
                        "wall_seconds": wall_before + time.perf_counter() - t_start}
         commit_checkpoint(run, {"replay.npz": buffer.save, "explorer.zip": explorer.save}, cycle_state)
         log("cycle/seconds", cycle, time.perf_counter() - t_cycle)
@@ -337,8 +338,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
                         wall_seconds=wall_before + time.perf_counter() - t_start, resumed=resume)
     summary["dynamics_history"] = int(getattr(dynamics, "history", 0))
     summary["merged_actions"] = [list(g) for g in merged]
-    summary["inference_warning"] = confidence_drift_warning(
-        read_metrics(run / "metrics.jsonl").get("inference/low_confidence_fraction", []))
+    summary["inference_warning"] = drift  # the warning of the last cycle (from the state after a resume)
     summary["inference_cycle"] = inference_cycle  # the cycle whose f and actions the policy learned from
     summary.update({k: v for k, v in refined.items() if k != "refine_candidates"})
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
