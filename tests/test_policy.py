@@ -207,6 +207,12 @@ def test_ensemble_averages_members_and_round_trips(tmp_path) -> None:
     save_policy(tmp_path / "ens.pt", pol, {})
     loaded, _ = load_policy(tmp_path / "ens.pt")
     np.testing.assert_allclose(loaded.logits(x), pol.logits(x), rtol=1e-6)
+    # play runs the members fused into one net; weights loaded into a net that has played are seen at once
+    other = train_policy(frames, actions, None, 2, cfg, seed=11)
+    before = other.logits(x)
+    assert not np.allclose(before - other.bias, pol.logits(x) - pol.bias, atol=1e-4)
+    other.model.load_state_dict(pol.model.state_dict())
+    np.testing.assert_allclose(other.logits(x) - other.bias, pol.logits(x) - pol.bias, rtol=1e-5, atol=1e-6)
 
 
 def _env_and_mp4_frames80(env_id: str, tmp_path, steps: int = 80) -> tuple[np.ndarray, np.ndarray]:

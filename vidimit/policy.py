@@ -183,9 +183,57 @@ def _net_classes() -> dict[str, type]:
             super().__init__()
             self.members = nn.ModuleList(members)
             self.n_actions = members[0].n_actions
+            self._fused: tuple[torch.Tensor, ...] | None = None
+            self.register_load_state_dict_post_hook(lambda module, _keys: module._unfuse())
+
+        def _unfuse(self) -> None:
+            self._fused = None
+
+        def train(self, mode: bool = True) -> CnnEnsemble:
+            """The weights change in training and in load_state_dict: the fused copy is made again after either.
+            (Weights edited in place by hand need a .train() / .eval() to be seen in no-grad play.)"""
+            self._unfuse()
+            return super().train(mode)
+
+        def _fuse(self) -> tuple[torch.Tensor, ...] | None:
+            """The members' weights as one net (grouped convolutions, batched linear layers): in play a step
+            calls the ensemble once, and one net's dozen ops instead of K times as many make it cost about what
+            one member costs (the convolutions are tiny; per-op overhead dominates on a CPU thread). None where
+            the members standardise differently (then they run one by one)."""
+            ms = list(self.members)
+            m0 = ms[0]
+            if any(m.frame_mean != m0.frame_mean or m.noise_floor != m0.noise_floor
+                   or not torch.equal(m.in_mean, m0.in_mean) or not torch.equal(m.in_std, m0.in_std)
+                   or m.head[2].p != 0.0 for m in ms):
+                return None
+            convs = [[mod for mod in m.features if isinstance(mod, nn.Conv2d)] for m in ms]
+            fused = []
+            for j in range(3):
+                fused.append(torch.cat([c[j].weight for c in convs]).detach())
+                fused.append(torch.cat([c[j].bias for c in convs]).detach())
+            fused.append(torch.stack([m.head[0].weight.t() for m in ms]).detach())  # [K, n_flat, hidden]
+            fused.append(torch.stack([m.head[0].bias for m in ms]).detach()[:, None, :])
+            fused.append(torch.stack([m.head[3].weight.t() for m in ms]).detach())  # [K, hidden, n_actions]
+            fused.append(torch.stack([m.head[3].bias for m in ms]).detach()[:, None, :])
+            return tuple(fused)
 
         def forward(self, stacks: torch.Tensor) -> torch.Tensor:
-            return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
+            if self.training or torch.is_grad_enabled():
+                return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
+            if self._fused is None:
+                self._fused = self._fuse() or ()
+            if not self._fused:
+                return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
+            F = torch.nn.functional
+            w1, b1, w2, b2, w3, b3, h1, hb1, h2, hb2 = self._fused
+            K = len(self.members)
+            x = self.members[0].standardise(stacks)
+            x = F.relu(F.conv2d(x, w1, b1, stride=4))
+            x = F.relu(F.conv2d(x, w2, b2, stride=2, groups=K))
+            x = F.relu(F.conv2d(x, w3, b3, stride=1, groups=K))
+            x = x.reshape(x.shape[0], K, -1).transpose(0, 1)  # [K, B, n_flat], member k's features in order
+            x = F.relu(torch.baddbmm(hb1, x, h1))
+            return torch.baddbmm(hb2, x, h2).mean(dim=0)
 
     for cls in (CnnPolicy, CnnEnsemble):
         cls.__qualname__ = cls.__name__  # vidimit.policy.CnnPolicy, as if defined at the top
