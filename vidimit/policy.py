@@ -93,7 +93,10 @@ class PolicyConfig:
     early_stop: bool = True  # keep the model at the best held-out evaluation (else the last one)
     ema: float = 0.0  # Polyak averaging of the weights per step (e.g. 0.995); the average is what is kept; 0 = off
     cosine: bool = True  # cosine decay of the learning rate to 0 over the run
-    ensemble: int = 1  # train this many nets (seeds seed, seed+1, ...) and average their logits
+    # train this many nets (seeds seed, seed+1, ...) and average their logits. 3, not 1: BC from Flapper's true
+    # actions at training seeds 0 / 1 / 2 (50 episodes) played 102.2 / 109.5 / 116.8 with one net and 111.97 /
+    # 111.99 / 111.84 with 3: one net's play depends on its seed by +-7, the ensemble's hardly at all
+    ensemble: int = 3
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
 
