@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -22,7 +25,7 @@ from vidimit.policy import (
 )
 
 TINY = PolicyConfig(channels=(4, 8, 8), hidden=16, dropout=0.0, epochs=3, batch_size=32, shift_px=1,
-                    brightness=0.05, evals_per_epoch=1)
+                    brightness=0.05, evals_per_epoch=1, ensemble=1)  # one net: these tests are about its mechanics
 
 
 def _square_task(n_videos: int = 3, T: int = 120, seed: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -152,7 +155,8 @@ def test_save_load_round_trip(tmp_path) -> None:
     x = np.random.default_rng(0).integers(0, 255, size=(5, 4, 80, 80), dtype=np.uint8)
     np.testing.assert_allclose(loaded.logits(x), pol.logits(x), rtol=1e-6)
     np.testing.assert_array_equal(loaded.bias, pol.bias)
-    assert loaded.cfg == pol.cfg
+    # the checkpoint describes the net it holds: one CnnPolicy, whatever the config's default ensemble says
+    assert loaded.cfg == dataclasses.replace(pol.cfg, ensemble=1) and pol.cfg.ensemble != 1
     assert [p.name for p in tmp_path.iterdir()] == ["policy.pt"]  # no temporary file left behind
 
 
@@ -213,6 +217,8 @@ def test_ensemble_averages_members_and_round_trips(tmp_path) -> None:
     assert not np.allclose(before - other.bias, pol.logits(x) - pol.bias, atol=1e-4)
     other.model.load_state_dict(pol.model.state_dict())
     np.testing.assert_allclose(other.logits(x) - other.bias, pol.logits(x) - pol.bias, rtol=1e-5, atol=1e-6)
+    # and a policy that has played still travels to evaluate's worker processes
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(pol)).logits(x), pol.logits(x))
 
 
 def _env_and_mp4_frames80(env_id: str, tmp_path, steps: int = 80) -> tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ from vidimit.policy import PolicyConfig, train_policy
 from vidimit.refine import Episode, RefineConfig, Signals, play_episode, refine_policy, selection_seeds
 
 FLAPPER = "vidimit/Flapper-v0"
-TINY_POLICY = PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2, evals_per_epoch=1)
+TINY_POLICY = PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2, evals_per_epoch=1, ensemble=1)
 TINY = RefineConfig(env_steps=3_000, rounds=2, play_episodes=2, select_episodes=2, max_episode_steps=120,
                     epochs=1.0, explore=0.05, horizon=10)
 

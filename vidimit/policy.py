@@ -187,16 +187,20 @@ def _net_classes() -> dict[str, type]:
             self.members = nn.ModuleList(members)
             self.n_actions = members[0].n_actions
             self._fused: tuple[torch.Tensor, ...] | None = None
-            self.register_load_state_dict_post_hook(lambda module, _keys: module._unfuse())
-
-        def _unfuse(self) -> None:
-            self._fused = None
 
         def train(self, mode: bool = True) -> CnnEnsemble:
             """The weights change in training and in load_state_dict: the fused copy is made again after either.
             (Weights edited in place by hand need a .train() / .eval() to be seen in no-grad play.)"""
-            self._unfuse()
+            self._fused = None
             return super().train(mode)
+
+        def load_state_dict(self, *args: Any, **kwargs: Any) -> Any:
+            self._fused = None
+            return super().load_state_dict(*args, **kwargs)
+
+        def __getstate__(self) -> dict[str, Any]:
+            """Pickled (to a worker process) without the fused copy: the worker fuses its own on first use."""
+            return {**super().__getstate__(), "_fused": None}
 
         def _fuse(self) -> tuple[torch.Tensor, ...] | None:
             """The members' weights as one net (grouped convolutions, batched linear layers): in play a step
@@ -677,6 +681,11 @@ def _config_from_dict(d: dict[str, Any]) -> PolicyConfig:
     return PolicyConfig(**{**_BEFORE_IT_EXISTED, **kw})
 
 
+def _n_members(model: nn.Module) -> int:
+    members = getattr(model, "members", None)
+    return len(members) if members is not None else 1
+
+
 def save_policy(path: str | Path, trained: TrainedPolicy, meta: dict[str, Any]) -> None:
     """Write a checkpoint atomically. `meta` should hold env_id and env_kwargs (for `vidimit evaluate`)."""
     from vidimit.runs import atomic_torch_save
@@ -688,7 +697,7 @@ def save_policy(path: str | Path, trained: TrainedPolicy, meta: dict[str, Any]) 
         "format_version": POLICY_FORMAT_VERSION,
         "preprocess_version": PREPROCESS_VERSION,
         "n_actions": trained.n_actions,
-        "config": dataclasses.asdict(trained.cfg),
+        "config": {**dataclasses.asdict(trained.cfg), "ensemble": _n_members(trained.model)},
         "bias": [float(b) for b in trained.bias],
         "state_dict": trained.model.state_dict(),
         "stats": dataclasses.asdict(trained.stats) if trained.stats is not None else None,
@@ -710,10 +719,12 @@ def load_policy(path: str | Path) -> tuple[TrainedPolicy, dict[str, Any]]:
         raise InputError(f"{p}: made with preprocessing version {ckpt.get('preprocess_version')}, this vidimit "
                          f"uses {PREPROCESS_VERSION}; retrain the policy")
     try:
-        cfg = _config_from_dict(ckpt["config"])
+        sd = dict(ckpt["state_dict"])
+        # the net's shape is the state dict's (a checkpoint from before ensembles were the default says nothing)
+        n_members = len({k.split(".")[1] for k in sd if k.startswith("members.")}) or 1
+        cfg = dataclasses.replace(_config_from_dict(ckpt["config"]), ensemble=n_members)
         n_actions = int(ckpt["n_actions"])
         model = build_model(n_actions, cfg)
-        sd = dict(ckpt["state_dict"])
         for k in [k for k in sd if k.endswith("in_mean") and sd[k].ndim == 0]:  # from before the per-pixel mean
             sd[k] = sd[k].expand(FRAME_SIZE, FRAME_SIZE).clone()
         model.load_state_dict(sd)
