@@ -20,6 +20,7 @@ from vidimit.policy import (
     calibrate_bias,
     class_weights,
     load_policy,
+    member_seed,
     save_policy,
     train_policy,
 )
@@ -202,6 +203,8 @@ def test_ensemble_averages_members_and_round_trips(tmp_path) -> None:
     pol = train_policy(frames, actions, None, 2, cfg, seed=3)
     single = train_policy(frames, actions, None, 2, PolicyConfig(**{**cfg.__dict__, "ensemble": 1}), seed=3)
     x = stack_frames(frames[0])[:60]
+    # two training seeds' ensembles share no member (seed + k had seeds 0 and 1 share two of three)
+    assert not {member_seed(0, k) for k in range(3)} & {member_seed(1, k) for k in range(3)}
     # member 0 is the single net of the same seed; the ensemble's raw logits are the members' mean
     members = pol.model.members
     np.testing.assert_allclose(members[0](torch.from_numpy(x)).detach().numpy(),

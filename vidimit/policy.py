@@ -93,10 +93,9 @@ class PolicyConfig:
     early_stop: bool = True  # keep the model at the best held-out evaluation (else the last one)
     ema: float = 0.0  # Polyak averaging of the weights per step (e.g. 0.995); the average is what is kept; 0 = off
     cosine: bool = True  # cosine decay of the learning rate to 0 over the run
-    # train this many nets (seeds seed, seed+1, ...) and average their logits. 3, not 1: BC from Flapper's true
-    # actions at training seeds 0 / 1 / 2 (50 episodes) played 102.2 / 109.5 / 116.8 with one net and 111.97 /
-    # 111.99 / 111.84 with 3: one net's play depends on its seed by +-7, the ensemble's hardly at all
-    ensemble: int = 3
+    # train this many nets and average their logits. 3, not 1: one net's play depends on its training seed by
+    # +-7 (BC from Flapper's true actions, seeds 0 / 1 / 2, 50 episodes: 102.2 / 109.5 / 116.8); BENCHMARKS.md
+    ensemble: int = 3  # member seeds: `member_seed`
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
 
@@ -573,6 +572,15 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     return model, best_step, (best_acc if best_acc >= 0 else float("nan")), step
 
 
+def member_seed(seed: int, k: int) -> int:
+    """Member k's training seed: member 0 is the single net of `seed`; the others come from (seed, k), so the
+    ensembles of two training seeds share no member (with seed + k, seeds 0 and 1 shared two of three nets and
+    their runs were not independent)."""
+    if k == 0:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed) % 2**32, int(k)]).generate_state(1)[0])
+
+
 def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
                  valid: Sequence[np.ndarray] | None, n_actions: int, cfg: PolicyConfig = PolicyConfig(),
                  seed: int = 0, device: str = "cpu", log: LogFn | None = None, init: TrainedPolicy | None = None,
@@ -624,7 +632,8 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
             inits = list(m.members) if isinstance(m, _net_classes()["CnnEnsemble"]) else [m]
         plog = None if log is None else (log if log_prefix == "policy" else _prefixed(log, log_prefix))
         for k, init_k in enumerate(inits):
-            member, best_step, best_acc, n = _fit(samples, train_sel, val_sel, n_actions, cfg, seed + k, weights,
+            member, best_step, best_acc, n = _fit(samples, train_sel, val_sel, n_actions, cfg, member_seed(seed, k),
+                                                  weights,
                                                   plog if k == 0 else None, init=init_k, step0=step0,
                                                   device="cuda" if device == "cuda" and torch.cuda.is_available()
                                                   else "cpu")
