@@ -147,7 +147,7 @@ def test_bad_training_input() -> None:
 def test_save_load_round_trip(tmp_path) -> None:
     torch.manual_seed(0)
     pol = TrainedPolicy(CnnPolicy(3, channels=(4, 8, 8), hidden=16), np.array([0.0, -0.5, 0.25]),
-                        PolicyConfig(channels=(4, 8, 8), hidden=16))
+                        PolicyConfig(channels=(4, 8, 8), hidden=16, ensemble=3))
     path = tmp_path / "policy.pt"
     save_policy(path, pol, {"env_id": "vidimit/Flapper-v0", "env_kwargs": {"a": 1}})
     loaded, meta = load_policy(path)
@@ -156,7 +156,7 @@ def test_save_load_round_trip(tmp_path) -> None:
     x = np.random.default_rng(0).integers(0, 255, size=(5, 4, 80, 80), dtype=np.uint8)
     np.testing.assert_allclose(loaded.logits(x), pol.logits(x), rtol=1e-6)
     np.testing.assert_array_equal(loaded.bias, pol.bias)
-    # the checkpoint describes the net it holds: one CnnPolicy, whatever the config's default ensemble says
+    # the checkpoint describes the net it holds: one CnnPolicy, whatever its config's ensemble says
     assert loaded.cfg == dataclasses.replace(pol.cfg, ensemble=1) and pol.cfg.ensemble != 1
     assert [p.name for p in tmp_path.iterdir()] == ["policy.pt"]  # no temporary file left behind
 

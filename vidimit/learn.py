@@ -139,7 +139,7 @@ def preset(name: str, **overrides: Any) -> LearnConfig:
             explorer=ExplorerConfig(learning_starts=300, buffer_size=2_000, eps_decay_steps=1_500,
                                     target_update_interval=250, train_freq=8),
             dynamics=DynamicsConfig(steps=2_500),
-            policy=PolicyConfig(epochs=2, evals_per_epoch=1, ensemble=2),
+            policy=PolicyConfig(epochs=2, evals_per_epoch=1),
             refine=RefineConfig(env_steps=1_500, rounds=2, play_episodes=2, select_episodes=2, signal_episodes=1,
                                 max_episode_steps=100, epochs=1.0),
         )

@@ -93,9 +93,10 @@ class PolicyConfig:
     early_stop: bool = True  # keep the model at the best held-out evaluation (else the last one)
     ema: float = 0.0  # Polyak averaging of the weights per step (e.g. 0.995); the average is what is kept; 0 = off
     cosine: bool = True  # cosine decay of the learning rate to 0 over the run
-    # train this many nets and average their logits. 3, not 1: one net's play depends on its training seed by
-    # +-7 (BC from Flapper's true actions, seeds 0 / 1 / 2, 50 episodes: 102.2 / 109.5 / 116.8); BENCHMARKS.md
-    ensemble: int = 3  # member seeds: `member_seed`
+    # train this many nets (seeds: `member_seed`) and average their logits. 1: with 3 (BENCHMARKS.md, session 5)
+    # BC from Flapper's true actions rose (seed 0: 102.2 -> 112.2), but learn's clone did not (104.5 -> 103.2),
+    # refine gained less from it (115.8 -> 105.3) and learn took 1.8x as long
+    ensemble: int = 1
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
 
