@@ -104,6 +104,9 @@ def test_refine_keeps_the_best_by_episode_length_and_reports_each_new_best(clone
     assert res.best_round == max(lengths, key=lambda k: (lengths[k], -k))  # ties: the earlier candidate
     assert [k for k, _ in seen] == [r["round"] for r in res.rounds if r.get("best")]
     assert res.improved == (res.best_round > 0)
+    # every candidate's per-episode lengths on the same selection seeds (for paired comparisons), their mean the score
+    for r in res.rounds:
+        assert len(r["lengths"]) == TINY.select_episodes and np.mean(r["lengths"]) == pytest.approx(r["mean_length"])
     # the refine curve: one point per candidate, against refine's env steps
     assert [s for s, _ in logged["refine/mean_length"]] == [r["env_steps"] for r in res.rounds]
     assert "refine_policy/loss" in logged

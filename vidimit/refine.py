@@ -257,6 +257,8 @@ class Score:
     terminated: int  # episodes ended by the env's termination (a crash in a game that ends on failure)
     est_reward: float  # mean eq. 1 reward per step (NaN without signals)
     env_steps: int
+    lengths: tuple[int, ...] = ()  # per selection episode, in seed order: every candidate plays the same seeds,
+    # so a later analysis can compare two candidates episode by episode (paired), not only by their means
 
     def key(self) -> tuple[float, float]:
         return (self.mean_length, -np.inf if np.isnan(self.est_reward) else self.est_reward)
@@ -271,7 +273,8 @@ def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_step
     rewards = [e.est_reward for e in eps if e.est_reward is not None and len(e.est_reward)]
     est = float(np.mean(np.concatenate(rewards))) if rewards else float("nan")
     return Score(mean_length=float(np.mean([e.length for e in eps])), terminated=sum(e.terminated for e in eps),
-                 est_reward=est, env_steps=int(sum(e.length for e in eps)))
+                 est_reward=est, env_steps=int(sum(e.length for e in eps)),
+                 lengths=tuple(int(e.length) for e in eps))
 
 
 @dataclass(frozen=True)
@@ -349,7 +352,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         steps += sc.env_steps
         bar.update(sc.env_steps)
         row = {"round": round_, "env_steps": steps, "mean_length": sc.mean_length, "terminated": sc.terminated,
-               "est_reward": None if np.isnan(sc.est_reward) else sc.est_reward, **extra}
+               "est_reward": None if np.isnan(sc.est_reward) else sc.est_reward, "lengths": list(sc.lengths),
+               **extra}
         rows.append(row)
         if log is not None:
             log("refine/mean_length", steps, sc.mean_length)
