@@ -169,3 +169,26 @@ def test_dagger_labels_through_lag_with_the_actions_taken_before(prev, pred_dx, 
     sig.filled = False
     label, margin = sig.label(prev)
     assert label == want and margin >= 2.9
+
+
+def test_paired_z_and_promote_z_keep_the_best_unless_clearly_beaten():
+    from vidimit.refine import Score, paired_z, promotes
+
+    assert paired_z([10, 12, 14], [10, 12, 14]) == 0.0
+    assert paired_z([11, 13, 15], [10, 12, 14]) == float("inf")  # +1 on every seed
+    assert paired_z([12, 12, 16], [10, 12, 14]) == pytest.approx(4 / 3 / (np.std([2, 0, 2], ddof=1) / np.sqrt(3)))
+    assert paired_z([9, 12, 14], [10, 12, 14]) < 0
+    with pytest.raises(InputError, match="promote_z"):
+        RefineConfig(promote_z=-1.0)
+
+    def score(lengths: list[int]) -> Score:
+        return Score(float(np.mean(lengths)), 0, float("nan"), int(sum(lengths)), tuple(lengths))
+
+    best = score([500, 900, 300, 1000, 700, 400])
+    lucky = score([1000, 400, 800, 1000, 300, 900])  # longer on average, by chance on some seeds (z 0.52)
+    clear = score([700, 1000, 600, 1000, 900, 700])  # longer on every seed but one that ties (z 3.84)
+    assert paired_z(lucky.lengths, best.lengths) < 2 < paired_z(clear.lengths, best.lengths)
+    plain, strict = RefineConfig(), RefineConfig(promote_z=2.0)
+    assert promotes(lucky, best, plain) and not promotes(lucky, best, strict)
+    assert promotes(clear, best, plain) and promotes(clear, best, strict)
+    assert not promotes(best, clear, plain) and not promotes(best, clear, strict)

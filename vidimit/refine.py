@@ -68,6 +68,10 @@ class RefineConfig:
     epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
     seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
+    promote_z: 0 (the default) keeps the candidate with the best Score.key(); > 0 also asks that its episode lengths
+    beat the best so far's on the same selection seeds by this many standard errors of the paired difference
+    (`paired_z`), against the winner's curse of 20 noisy episodes (BENCHMARKS.md, "Refine's candidates episode by
+    episode"). Not yet measured as a default. With it, candidates whose lengths tie are not told apart.
     """
 
     method: str = "self_imitation"
@@ -84,6 +88,7 @@ class RefineConfig:
     dagger_min_margin: float = 0.5  # phi units, as inference confidence
     max_episode_steps: int | None = None
     seed_base: int = 100_000
+    promote_z: float = 0.0
     threads: int = 1
 
     def __post_init__(self) -> None:
@@ -97,6 +102,8 @@ class RefineConfig:
             raise InputError(f"refine explore must be in [0, 1), got {self.explore}")
         if self.horizon < 0 or self.epochs <= 0 or self.lr <= 0:
             raise InputError("refine needs horizon >= 0, epochs > 0 and lr > 0")
+        if self.promote_z < 0:
+            raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise InputError(f"refine max_episode_steps must be >= 1, got {self.max_episode_steps}")
 
@@ -264,6 +271,26 @@ class Score:
         return (self.mean_length, -np.inf if np.isnan(self.est_reward) else self.est_reward)
 
 
+def paired_z(a: Sequence[float], b: Sequence[float]) -> float:
+    """How many standard errors the mean of a - b (paired: the same seeds) lies above 0; +inf where every
+    difference is the same positive number, 0 where a equals b."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    if len(d) == 0 or not d.any():
+        return 0.0
+    se = float(d.std(ddof=1)) / np.sqrt(len(d)) if len(d) > 1 else 0.0
+    if se == 0.0:
+        return float(np.inf) if d.mean() > 0 else float(-np.inf)
+    return float(d.mean() / se)
+
+
+def promotes(cand: Score, best: Score, cfg: RefineConfig) -> bool:
+    """Whether a candidate replaces the best so far: a better Score.key(), and with cfg.promote_z > 0 also
+    paired episode lengths at least that many standard errors above the best's."""
+    if not cand.key() > best.key():
+        return False
+    return cfg.promote_z <= 0 or paired_z(cand.lengths, best.lengths) >= cfg.promote_z
+
+
 def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
                  signals: Signals | None = None, signal_episodes: int | None = None) -> Score:
     """Greedy play on `seeds` -> Score; the estimated reward over the first `signal_episodes` (None: all)."""
@@ -425,7 +452,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             train_s += time.perf_counter() - tt
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept})
             cands.append(cand)
-            if sc.key() > best_score.key():
+            if promotes(sc, best_score, cfg):
                 best, best_score, best_round = cand, sc, r
                 row["best"] = True
                 if on_best is not None:
