@@ -214,8 +214,9 @@ def _net_classes() -> dict[str, type]:
                    or m.head[2].p != 0.0 for m in ms):
                 return None
             convs = [[mod for mod in m.features if isinstance(mod, nn.Conv2d)] for m in ms]
+            self._strides = tuple(int(c.stride[0]) for c in convs[0])  # the members' own, not a copy of them
             fused = []
-            for j in range(3):
+            for j in range(len(convs[0])):
                 fused.append(torch.cat([c[j].weight for c in convs]).detach())
                 fused.append(torch.cat([c[j].bias for c in convs]).detach())
             fused.append(torch.stack([m.head[0].weight.t() for m in ms]).detach())  # [K, n_flat, hidden]
@@ -225,19 +226,22 @@ def _net_classes() -> dict[str, type]:
             return tuple(fused)
 
         def forward(self, stacks: torch.Tensor) -> torch.Tensor:
-            if self.training or torch.is_grad_enabled():
-                return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
-            if self._fused is None:
-                self._fused = self._fuse() or ()
-            if not self._fused:
-                return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
+            if not (self.training or torch.is_grad_enabled()):
+                if self._fused is None:
+                    self._fused = self._fuse() or ()
+                if self._fused:
+                    return self._fused_forward(stacks)
+            return torch.stack([m(stacks) for m in self.members]).mean(dim=0)
+
+        def _fused_forward(self, stacks: torch.Tensor) -> torch.Tensor:
             F = torch.nn.functional
             w1, b1, w2, b2, w3, b3, h1, hb1, h2, hb2 = self._fused
+            s1, s2, s3 = self._strides
             K = len(self.members)
             x = self.members[0].standardise(stacks)
-            x = F.relu(F.conv2d(x, w1, b1, stride=4))
-            x = F.relu(F.conv2d(x, w2, b2, stride=2, groups=K))
-            x = F.relu(F.conv2d(x, w3, b3, stride=1, groups=K))
+            x = F.relu(F.conv2d(x, w1, b1, stride=s1))  # the input is shared: member k's maps are block k
+            x = F.relu(F.conv2d(x, w2, b2, stride=s2, groups=K))
+            x = F.relu(F.conv2d(x, w3, b3, stride=s3, groups=K))
             x = x.reshape(x.shape[0], K, -1).transpose(0, 1)  # [K, B, n_flat], member k's features in order
             x = F.relu(torch.baddbmm(hb1, x, h1))
             return torch.baddbmm(hb2, x, h2).mean(dim=0)

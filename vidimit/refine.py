@@ -299,9 +299,9 @@ def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_step
            for i, s in enumerate(seeds)]
     rewards = [e.est_reward for e in eps if e.est_reward is not None and len(e.est_reward)]
     est = float(np.mean(np.concatenate(rewards))) if rewards else float("nan")
-    return Score(mean_length=float(np.mean([e.length for e in eps])), terminated=sum(e.terminated for e in eps),
-                 est_reward=est, env_steps=int(sum(e.length for e in eps)),
-                 lengths=tuple(int(e.length) for e in eps))
+    lengths = tuple(int(e.length) for e in eps)
+    return Score(mean_length=float(np.mean(lengths)), terminated=sum(e.terminated for e in eps), est_reward=est,
+                 env_steps=sum(lengths), lengths=lengths)
 
 
 @dataclass(frozen=True)
