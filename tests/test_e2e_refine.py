@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from _cli import ENV, interrupt_cli, one_line_exit_2, record
 from _cli import cli as run_cli
+from _refine_rule import kept_round
 
 TESTS = Path(__file__).resolve().parent
 NAN_ENV = {**ENV, "PYTHONPATH": os.pathsep.join([str(TESTS), ENV.get("PYTHONPATH", "")])}
@@ -68,10 +69,15 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     assert len(lengths) == 1 + s["refine_rounds"] >= 2  # the clone's score, then one per round
     assert [r["step"] for r in lengths] == sorted(r["step"] for r in lengths)  # against refine's env steps
     assert lengths[-1]["step"] <= s["refine_env_steps"]
-    # policy.pt is the best candidate by episode length, then estimated reward: the clone when nothing beat it
+    # policy.pt is the candidate refine's promotion rule keeps (replayed from refine.json's candidates, which match
+    # the curve): the clone when nothing beat it
     est = [r["value"] for r in rows if r["metric"] == "refine/estimated_reward"]
     assert len(est) == len(lengths)
-    best = max(range(len(lengths)), key=lambda i: (lengths[i]["value"], est[i], -i))
+    cands = json.loads((run / "refine.json").read_text())["refine_candidates"]
+    assert [c["mean_length"] for c in cands] == [r["value"] for r in lengths]
+    from vidimit.refine import RefineConfig
+
+    best = kept_round(cands, RefineConfig(**cfg["refine"]))
     assert s["refine_best_round"] == best
     assert _same(run / "policy.pt", run / "policy_bc.pt") == (best == 0)
     from vidimit.viewer import read_rrd_summary

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _refine_rule import kept_round
 from nan_reward_env import NaNReward
 
 import vidimit  # noqa: F401  (headless SDL before pygame)
@@ -100,8 +101,7 @@ def test_refine_keeps_the_best_by_episode_length_and_reports_each_new_best(clone
                         on_best=lambda p, row: seen.append((row["round"], row["mean_length"])),
                         log=lambda m, s, v: logged.setdefault(m, []).append((s, v)))
     assert seen[0][0] == 0  # the clone is the first best
-    lengths = {r["round"]: r["mean_length"] for r in res.rounds}
-    assert res.best_round == max(lengths, key=lambda k: (lengths[k], -k))  # ties: the earlier candidate
+    assert res.best_round == kept_round(res.rounds, TINY)  # the promotion rule, replayed on the rows it logged
     assert [k for k, _ in seen] == [r["round"] for r in res.rounds if r.get("best")]
     assert res.improved == (res.best_round > 0)
     # every candidate's per-episode lengths on the same selection seeds (for paired comparisons), their mean the score
@@ -110,6 +110,29 @@ def test_refine_keeps_the_best_by_episode_length_and_reports_each_new_best(clone
     # the refine curve: one point per candidate, against refine's env steps
     assert [s for s, _ in logged["refine/mean_length"]] == [r["env_steps"] for r in res.rounds]
     assert "refine_policy/loss" in logged
+
+
+@pytest.mark.parametrize("z, kept", [(0.0, 1), (2.0, 2)])
+def test_refine_promotes_a_candidate_only_when_it_clearly_beats_the_best(clone, monkeypatch, z, kept):
+    """The loop applies promote_z: scripted selection lengths (the play and fine-tuning are real) where round 1 is
+    longer on average only by luck (paired z 0.52 over the clone) and round 2, shorter on average than round 1, is
+    longer than the clone on every seed but one that ties (z 4.4)."""
+    import vidimit.refine as refine_mod
+    from vidimit.refine import Score
+
+    policy, frames, actions = clone
+    scripted = iter([[50, 90, 30, 100, 70, 40], [100, 40, 80, 100, 30, 90], [60, 95, 40, 100, 80, 50]])
+
+    def fake_score(*args, **kwargs) -> Score:
+        lengths = next(scripted)
+        return Score(float(np.mean(lengths)), 0, float("nan"), int(sum(lengths)), tuple(lengths))
+
+    monkeypatch.setattr(refine_mod, "score_policy", fake_score)
+    cfg = RefineConfig(**{**TINY.__dict__, "select_episodes": 6, "promote_z": z})
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
+    assert [r["round"] for r in res.rounds] == [0, 1, 2]
+    assert res.best_round == kept == kept_round(res.rounds, cfg)
+    assert [r["round"] for r in res.rounds if r.get("best")] == ([0, 1] if z == 0 else [0, 2])
 
 
 def test_refine_budget_is_never_exceeded_and_zero_is_off(clone):
@@ -188,7 +211,7 @@ def test_paired_z_and_promote_z_keep_the_best_unless_clearly_beaten():
     lucky = score([1000, 400, 800, 1000, 300, 900])  # longer on average, by chance on some seeds (z 0.52)
     clear = score([700, 1000, 600, 1000, 900, 700])  # longer on every seed but one that ties (z 3.84)
     assert paired_z(lucky.lengths, best.lengths) < 2 < paired_z(clear.lengths, best.lengths)
-    plain, strict = RefineConfig(), RefineConfig(promote_z=2.0)
+    plain, strict = RefineConfig(promote_z=0.0), RefineConfig(promote_z=2.0)
     assert promotes(lucky, best, plain) and not promotes(lucky, best, strict)
     assert promotes(clear, best, plain) and promotes(clear, best, strict)
     assert not promotes(best, clear, plain) and not promotes(best, clear, strict)

@@ -653,8 +653,10 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
                          f"({cfg.refine.select_episodes} episodes of up to {res.episode_limit} steps); refine "
                          "skipped, policy.pt is the clone\n")
     elif not res.improved:
-        sys.stderr.write("vidimit learn: refine: no refined policy played longer than the clone on refine's own "
-                         "episodes; policy.pt is the clone\n")
+        clearly = (f" clearly (by {cfg.refine.promote_z:g} standard errors, refine__promote_z)"
+                   if cfg.refine.promote_z > 0 else "")
+        sys.stderr.write(f"vidimit learn: refine: no refined policy played longer{clearly} than the clone on refine's "
+                         "own episodes; policy.pt is the clone\n")
     atomic_write_json(done, out)
     return out
 

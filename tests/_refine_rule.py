@@ -1,0 +1,19 @@
+"""The round refine should have kept, replayed from the candidate rows it logged (refine.json's candidates, or
+RefineResult.rounds): each candidate against the best before it, by `promotes`. Shared by the unit and e2e tests,
+so both check the loop's bookkeeping against the same rule whatever promote_z is."""
+
+from __future__ import annotations
+
+from vidimit.refine import RefineConfig, Score, promotes
+
+
+def kept_round(rows: list[dict], cfg: RefineConfig) -> int:
+    def score(r: dict) -> Score:
+        est = float("nan") if r["est_reward"] is None else r["est_reward"]
+        return Score(r["mean_length"], r["terminated"], est, 0, tuple(r["lengths"]))
+
+    best = rows[0]
+    for r in rows[1:]:
+        if promotes(score(r), score(best), cfg):
+            best = r
+    return best["round"]
