@@ -22,7 +22,9 @@ Methods (`RefineConfig.method`; figures with seeds in BENCHMARKS.md):
 Selection: every candidate (the clone first, then one per round) plays the same `select_episodes` greedy
 episodes, on seeds of their own (`selection_seeds`: from `seed_base` up, never an evaluation seed below it),
 and the one with the longest mean episode is kept (ties: the higher mean estimated reward; ties again: the
-earlier one, so the clone unless something beat it). Rounds fine-tune the best policy so far. Episode length
+earlier one, so the clone unless something beat it), but only if its lengths beat the best so far's on the
+same seeds by `promote_z` standard errors of the paired difference: the best of several candidates scored on
+20 noisy episodes is often only the luckiest. Rounds fine-tune the best policy so far. Episode length
 is what a failure-ends-the-episode game rewards and the only outcome refine may see; the estimated reward
 (how expert-like the motion is) ranks candidates that all reach the time limit.
 
@@ -68,10 +70,13 @@ class RefineConfig:
     epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
     seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
-    promote_z: 0 (the default) keeps the candidate with the best Score.key(); > 0 also asks that its episode lengths
-    beat the best so far's on the same selection seeds by this many standard errors of the paired difference
-    (`paired_z`), against the winner's curse of 20 noisy episodes (BENCHMARKS.md, "Refine's candidates episode by
-    episode"). Not yet measured as a default. With it, candidates whose lengths tie are not told apart.
+    promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
+    selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
+    Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
+    no candidate is clearly better (refined >= clone at seeds 0/1/2; the plain rule kept lucky rounds that
+    evaluated below the clone at seeds 0 and 2), and on Flapper it plays as the plain rule did (seed 1: 115.20
+    against 115.01, seeds 0 and 2 the same rounds kept). BENCHMARKS.md, "Session 6". Candidates whose lengths
+    tie are not told apart by it.
     """
 
     method: str = "self_imitation"
@@ -88,7 +93,7 @@ class RefineConfig:
     dagger_min_margin: float = 0.5  # phi units, as inference confidence
     max_episode_steps: int | None = None
     seed_base: int = 100_000
-    promote_z: float = 0.0
+    promote_z: float = 2.0
     threads: int = 1
 
     def __post_init__(self) -> None:
