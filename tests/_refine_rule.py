@@ -4,7 +4,14 @@ so both check the loop's bookkeeping against the same rule whatever promote_z is
 
 from __future__ import annotations
 
+import numpy as np
+
 from vidimit.refine import RefineConfig, Score, promotes
+
+
+def score_of(lengths: list[int]) -> Score:
+    """A Score from selection lengths alone (no estimated reward, no terminations), as the rule tests need."""
+    return Score(float(np.mean(lengths)), 0, float("nan"), int(sum(lengths)), tuple(lengths))
 
 
 def kept_round(rows: list[dict], cfg: RefineConfig) -> int:

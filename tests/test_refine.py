@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _refine_rule import kept_round
+from _refine_rule import kept_round, score_of
 from nan_reward_env import NaNReward
 
 import vidimit  # noqa: F401  (headless SDL before pygame)
@@ -118,16 +118,11 @@ def test_refine_promotes_a_candidate_only_when_it_clearly_beats_the_best(clone, 
     longer on average only by luck (paired z 0.52 over the clone) and round 2, shorter on average than round 1, is
     longer than the clone on every seed but one that ties (z 4.4)."""
     import vidimit.refine as refine_mod
-    from vidimit.refine import Score
 
     policy, frames, actions = clone
     scripted = iter([[50, 90, 30, 100, 70, 40], [100, 40, 80, 100, 30, 90], [60, 95, 40, 100, 80, 50]])
 
-    def fake_score(*args, **kwargs) -> Score:
-        lengths = next(scripted)
-        return Score(float(np.mean(lengths)), 0, float("nan"), int(sum(lengths)), tuple(lengths))
-
-    monkeypatch.setattr(refine_mod, "score_policy", fake_score)
+    monkeypatch.setattr(refine_mod, "score_policy", lambda *args, **kwargs: score_of(next(scripted)))
     cfg = RefineConfig(**{**TINY.__dict__, "select_episodes": 6, "promote_z": z})
     res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
     assert [r["round"] for r in res.rounds] == [0, 1, 2]
@@ -195,7 +190,7 @@ def test_dagger_labels_through_lag_with_the_actions_taken_before(prev, pred_dx, 
 
 
 def test_paired_z_and_promote_z_keep_the_best_unless_clearly_beaten():
-    from vidimit.refine import Score, paired_z, promotes
+    from vidimit.refine import paired_z, promotes
 
     assert paired_z([10, 12, 14], [10, 12, 14]) == 0.0
     assert paired_z([11, 13, 15], [10, 12, 14]) == float("inf")  # +1 on every seed
@@ -204,12 +199,9 @@ def test_paired_z_and_promote_z_keep_the_best_unless_clearly_beaten():
     with pytest.raises(InputError, match="promote_z"):
         RefineConfig(promote_z=-1.0)
 
-    def score(lengths: list[int]) -> Score:
-        return Score(float(np.mean(lengths)), 0, float("nan"), int(sum(lengths)), tuple(lengths))
-
-    best = score([500, 900, 300, 1000, 700, 400])
-    lucky = score([1000, 400, 800, 1000, 300, 900])  # longer on average, by chance on some seeds (z 0.52)
-    clear = score([700, 1000, 600, 1000, 900, 700])  # longer on every seed but one that ties (z 3.84)
+    best = score_of([500, 900, 300, 1000, 700, 400])
+    lucky = score_of([1000, 400, 800, 1000, 300, 900])  # longer on average, by chance on some seeds (z 0.52)
+    clear = score_of([700, 1000, 600, 1000, 900, 700])  # longer on every seed but one that ties (z 3.84)
     assert paired_z(lucky.lengths, best.lengths) < 2 < paired_z(clear.lengths, best.lengths)
     plain, strict = RefineConfig(promote_z=0.0), RefineConfig(promote_z=2.0)
     assert promotes(lucky, best, plain) and not promotes(lucky, best, strict)
