@@ -80,30 +80,6 @@ def test_play_episode_explores_at_the_asked_rate_and_ignores_reward_and_info(clo
     assert 0.3 < flipped < 0.7, flipped
 
 
-def test_play_episode_explore_from_stores_only_the_explored_stretch_with_its_stack(clone):
-    """explore_from k: the greedy steps before k are played (they count) but not stored, except the 3 frames
-    that step k's stack still shows; what is stored is exactly the full episode's tail, and only steps >= k
-    (not followed by the termination within the horizon) are kept for training."""
-    policy = clone[0]
-    full = play_episode(policy, make_env(FLAPPER), 7, 200)
-    k = min(40, full.length - 5)
-    tail = play_episode(policy, make_env(FLAPPER), 7, 200, explore_from=k)  # explore 0: the same greedy play
-    assert tail.length == full.length and tail.first == k - 3 and tail.terminated == full.terminated
-    np.testing.assert_array_equal(tail.actions, full.actions[k - 3:])
-    np.testing.assert_array_equal(tail.frames80, full.frames80[k - 3:])
-    kept = tail.kept(horizon=5)
-    t = np.arange(k - 3, full.length)
-    np.testing.assert_array_equal(kept, (t >= k) & (~full.terminated | (t < full.length - 5)))
-    # from step k on it explores, before it never: the first k actions are the greedy episode's
-    e = play_episode(policy, make_env(FLAPPER), 7, 200, explore=0.5, rng=np.random.default_rng(0), explore_from=k)
-    assert e.first == k - 3
-    np.testing.assert_array_equal(e.actions[:3], full.actions[k - 3:k])
-    # an episode that ends before k stores no step and keeps nothing
-    late = play_episode(policy, make_env(FLAPPER), 7, 200, explore_from=full.length + 50)
-    assert late.length == full.length and len(late.actions) == 0 and late.frames80.shape == (1, 80, 80)
-    assert not late.kept(5).any()
-
-
 def test_refine_never_reads_the_env_reward_bit_identical(clone):
     """The issue's test: the env's reward replaced by NaN (and info emptied) -> the same refined policy, bit for bit."""
     policy, frames, actions = clone
@@ -171,7 +147,7 @@ def test_selection_seeds_are_refines_own():
 
 
 @pytest.mark.parametrize("kw", [{"env_steps": -1}, {"method": "gail"}, {"explore": 1.0}, {"play_episodes": 0},
-                                {"explore_start": "middle"}, {"max_episode_steps": 0}])
+                                {"max_episode_steps": 0}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

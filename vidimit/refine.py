@@ -43,12 +43,11 @@ from typing import Any
 import numpy as np
 
 from vidimit.errors import InputError
-from vidimit.frames import STACK, FrameStacker
+from vidimit.frames import FrameStacker
 from vidimit.policy import TrainedPolicy, train_policy
 from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
 
 METHODS = ("self_imitation", "dagger")
-EXPLORE_STARTS = ("start", "uniform")
 LogFn = Callable[[str, int, float], None]
 
 
@@ -67,9 +66,6 @@ class RefineConfig:
     signal_episodes: the first this many selection episodes also run the detector and the predictor for the
     estimated reward (the tie-break and a curve; the detector costs more than the policy and the env together).
     explore: per-step probability of a random other action while playing for data (never in selection).
-    explore_start: where a play episode starts exploring: "start" = from its first step; "uniform" = from a step
-    drawn uniformly below the best policy's mean selection length, greedy before it (those steps are the policy's
-    own choices, not kept): the played data then covers the whole episode, not only its first ~130 steps.
     horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them).
     epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
@@ -90,7 +86,6 @@ class RefineConfig:
     select_episodes: int = 20
     signal_episodes: int = 5  # of the selection episodes, those that also measure the estimated reward
     explore: float = 0.03
-    explore_start: str = "start"
     horizon: int = 30
     epochs: float = 2.0
     lr: float = 3e-4
@@ -108,9 +103,6 @@ class RefineConfig:
             raise InputError(f"--refine-steps must be >= 0, got {self.env_steps}")
         if self.rounds < 0 or self.play_episodes < 1 or self.select_episodes < 1:
             raise InputError("refine needs rounds >= 0, play_episodes >= 1 and select_episodes >= 1")
-        if self.explore_start not in EXPLORE_STARTS:
-            raise InputError(f"refine explore_start must be one of {', '.join(EXPLORE_STARTS)}, "
-                             f"got {self.explore_start!r}")
         if not 0.0 <= self.explore < 1.0:
             raise InputError(f"refine explore must be in [0, 1), got {self.explore}")
         if self.horizon < 0 or self.epochs <= 0 or self.lr <= 0:
@@ -184,9 +176,7 @@ class Signals:
 @dataclass(frozen=True)
 class Episode:
     """One played episode. frames80: [T+1, 80, 80] uint8 (frame t before action t); actions: [T] taken;
-    est_reward: [T] eq. 1 (None without signals); labels / margins: [T] DAgger labels (None unless asked).
-    first: the episode's steps before this one are not stored (T counts the stored ones); steps: all its env
-    steps; explore_from: the first step that explored (the steps before it were greedy, and are not kept)."""
+    est_reward: [T] eq. 1 (None without signals); labels / margins: [T] DAgger labels (None unless asked)."""
 
     seed: int
     frames80: np.ndarray | None
@@ -195,22 +185,16 @@ class Episode:
     est_reward: np.ndarray | None = None
     labels: np.ndarray | None = None
     margins: np.ndarray | None = None
-    first: int = 0
-    steps: int = -1  # -1: first + the stored steps
-    explore_from: int = 0
 
     @property
     def length(self) -> int:
-        """All env steps of the episode (stored or not)."""
-        return self.steps if self.steps >= 0 else self.first + len(self.actions)
+        return len(self.actions)
 
     def kept(self, horizon: int) -> np.ndarray:
-        """[T] bool over the stored steps: those from `explore_from` on that were not followed by the episode's
-        termination within `horizon` steps."""
-        t = self.first + np.arange(len(self.actions))
-        keep = t >= self.explore_from
+        """[T] bool: the steps not followed by the episode's termination within `horizon` steps."""
+        keep = np.ones(self.length, bool)
         if self.terminated:
-            keep &= t < self.length - horizon
+            keep[max(0, self.length - horizon):] = False
         return keep
 
 
@@ -223,12 +207,11 @@ def render_frame(env: Any) -> np.ndarray:
 
 def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, explore: float = 0.0,
                  rng: np.random.Generator | None = None, signals: Signals | None = None, dagger: bool = False,
-                 keep_frames: bool = True, budget: int | None = None, explore_from: int = 0) -> Episode:
-    """One episode from `env.reset(seed=seed)`: greedy on the policy's calibrated logits, except that from step
-    `explore_from` on, with probability `explore` a step takes a uniformly random other action. Reads only the
-    rendered frames and the env's terminated / truncated flags (its reward and info are discarded). `budget`: stop
-    after this many steps even if the episode goes on (it then counts as not terminated). With explore_from > 0
-    the greedy steps before it are not stored, but the frame stack of step explore_from is (its 3 frames before)."""
+                 keep_frames: bool = True, budget: int | None = None) -> Episode:
+    """One episode from `env.reset(seed=seed)`: greedy on the policy's calibrated logits, except that with
+    probability `explore` a step takes a uniformly random other action. Reads only the rendered frames and the
+    env's terminated / truncated flags (its reward and info are discarded). `budget`: stop after this many steps
+    even if the episode goes on (it then counts as not terminated)."""
     n = int(policy.n_actions)
     env.reset(seed=int(seed))
     frame = render_frame(env)
@@ -240,15 +223,9 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
     actions, rewards, labels, margins = [], [], [], []
     terminated = False
     limit = max_steps if budget is None else min(max_steps, budget)
-    # with explore_from > 0 the greedy stretch is not stored: frames from `first` on (the stack of step
-    # explore_from still shows its STACK - 1 frames before), and the actions, rewards and labels from there
-    first = max(0, int(explore_from) - (STACK - 1))
     while len(actions) < limit:
-        t = len(actions)
-        if frames is not None and t == first and first > 0:
-            frames = frames[-1:]  # frame t, the one before action t
         a = int(policy.act_batch(stack[None])[0])
-        if explore > 0 and rng is not None and t >= explore_from and rng.random() < explore:
+        if explore > 0 and rng is not None and rng.random() < explore:
             a = int((a + rng.integers(1, n)) % n)  # a random OTHER action
         if dagger and signals is not None:
             lab, m = signals.label(actions[::-1])
@@ -265,16 +242,11 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
         if term or trunc:
             terminated = bool(term)
             break
-    first = min(first, len(actions))
-    if frames is not None and first > 0 and len(frames) != len(actions) - first + 1:
-        frames = frames[-(len(actions) - first + 1):]  # the episode ended before `first`: its last frame only
     return Episode(
-        seed=int(seed), frames80=None if frames is None else np.stack(frames),
-        actions=np.asarray(actions[first:], np.int64), terminated=terminated,
-        est_reward=np.asarray(rewards[first:], np.float32) if signals is not None else None,
-        labels=np.asarray(labels[first:], np.int64) if dagger and signals is not None else None,
-        margins=np.asarray(margins[first:], np.float32) if dagger and signals is not None else None,
-        first=first, steps=len(actions), explore_from=int(explore_from),
+        seed=int(seed), frames80=None if frames is None else np.stack(frames), actions=np.asarray(actions, np.int64),
+        terminated=terminated, est_reward=np.asarray(rewards, np.float32) if signals is not None else None,
+        labels=np.asarray(labels, np.int64) if dagger and signals is not None else None,
+        margins=np.asarray(margins, np.float32) if dagger and signals is not None else None,
     )
 
 
@@ -446,21 +418,14 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             dagger = cfg.method == "dagger"
             for i, s in enumerate(play_seeds(cfg, seed, r)):
                 rng = np.random.default_rng([int(seed) % (2**32), r, i])
-                start = 0
-                if cfg.explore_start == "uniform":  # a point of the best policy's typical episode
-                    start = int(rng.integers(0, max(1, int(best_score.mean_length))))
-                e = play_episode(best, env, s, limit, cfg.explore, rng, signals if dagger else None, dagger=dagger,
-                                 explore_from=start)
+                e = play_episode(best, env, s, limit, cfg.explore, rng, signals if dagger else None, dagger=dagger)
+                eps.append(e)
                 steps += e.length
                 bar.update(e.length)
-                if len(e.actions):
-                    eps.append(e)
             play_s += time.perf_counter() - tp
-            if not eps:
-                continue
             if dagger:
                 new_actions = [e.labels for e in eps]
-                new_valid = [(e.margins >= cfg.dagger_min_margin) & e.kept(0) for e in eps]
+                new_valid = [e.margins >= cfg.dagger_min_margin for e in eps]
                 agree = float(np.mean(np.concatenate([e.labels == e.actions for e in eps])))
             else:
                 new_actions = [e.actions for e in eps]
@@ -472,7 +437,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             kept_actions += new_actions
             kept_valid += new_valid
             n_kept = int(sum(v.sum() for v in new_valid))
-            play_len = float(np.mean([e.length for e in eps]))  # (of the episodes that stored a step)
+            play_len = float(np.mean([e.length for e in eps]))
             if log is not None:
                 log("refine/play_mean_length", steps, play_len)
                 log("refine/kept_steps", steps, n_kept)
