@@ -1,0 +1,145 @@
+"""Benchmark (issue 10): how well refine's own selection judges its candidates, against a long evaluation.
+
+    .venv/bin/python bench/bench_refine_candidates.py RUN [RUN ...] [--episodes 50] [--eval-seed 1000]
+        [--scratch runs/bench-candidates] [--set refine__K=V ...] [--json bench/results/refine_candidates.json]
+
+Refine scores every candidate (the clone, then one per round) on 20 selection episodes and keeps one; the
+evaluation then sees only the kept policy. This bench sees them all: per finished `vidimit learn` run it copies
+the run to SCRATCH, restarts refine there from the run's own clone (`vidimit learn --resume` of a copy without
+refine.json: the same seeds, so without --set the same candidates and a bit-identical policy.pt, which it checks),
+keeps every candidate (vidimit.refine.RefineResult.candidates) and plays each on the same `--episodes`
+evaluation episodes. It prints, per run, each candidate's selection mean length and paired z against the clone
+(what refine decided on) beside its evaluation return and paired z (what a user gets), and the rank correlation of
+the two: near 0 means that refine's 20 episodes cannot tell its candidates apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import vidimit  # noqa: F401  (headless SDL before pygame)
+import vidimit.refine as refine_mod
+from vidimit.cli import main as cli_main
+from vidimit.evaluate import evaluate
+from vidimit.policy import load_policy
+from vidimit.refine import paired_z
+from vidimit.runs import atomic_write_json
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _stamp import stamp
+
+
+def rerun_refine(run: Path, scratch: Path, sets: list[str]) -> Any:
+    """Refine re-run from `run`'s clone in a copy at `scratch`; returns its RefineResult (every candidate)."""
+    if scratch.exists():
+        shutil.rmtree(scratch)
+    shutil.copytree(run, scratch)
+    for name in ("refine.json", "summary.json"):
+        (scratch / name).unlink(missing_ok=True)
+    for rrd in scratch.glob("*.rrd"):
+        rrd.unlink()
+    shutil.copy(scratch / "policy_bc.pt", scratch / "policy.pt")
+    cfg = json.loads((scratch / "config.json").read_text())
+    for kv in sets:
+        key, value = kv.split("=", 1)
+        if not key.startswith("refine__"):
+            raise SystemExit(f"--set {kv}: only refine__ settings can change (the clone is the run's own)")
+        cfg["refine"][key.removeprefix("refine__")] = json.loads(value)
+    (scratch / "config.json").write_text(json.dumps(cfg, indent=2))
+    kept: dict[str, Any] = {}
+    original = refine_mod.refine_policy
+
+    def keeping(*a: Any, **k: Any) -> Any:  # learn imports refine_policy at call time: this one is used
+        kept["result"] = original(*a, **k)
+        return kept["result"]
+
+    refine_mod.refine_policy = keeping
+    try:
+        rc = cli_main(["learn", "--resume", str(scratch), "--workers", "1", "--quiet"])
+    finally:
+        refine_mod.refine_policy = original
+    if rc not in (0, None) or "result" not in kept:
+        raise SystemExit(f"{run}: the refine re-run failed (exit {rc})")
+    return kept["result"]
+
+
+def same_weights(a: Any, b: Any) -> bool:
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa) and np.array_equal(a.bias, b.bias)
+
+
+def ranks(x: list[float]) -> np.ndarray:
+    """Ranks with ties averaged (Spearman's): equal figures do not make a correlation."""
+    x = np.asarray(x, float)
+    r = np.empty(len(x))
+    r[np.argsort(x, kind="stable")] = np.arange(len(x), dtype=float)
+    for v in np.unique(x):
+        r[x == v] = r[x == v].mean()
+    return r
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="finished `vidimit learn` runs (with policy_bc.pt and refine.json)")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--eval-seed", type=int, default=1000)
+    ap.add_argument("--scratch", default="runs/bench-candidates")
+    ap.add_argument("--set", dest="sets", nargs="*", default=[], help="refine__K=V (JSON values) for the re-run")
+    ap.add_argument("--json", default="bench/results/refine_candidates.json")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    out: dict[str, Any] = {**stamp(), "episodes": args.episodes, "eval_seed": args.eval_seed, "set": args.sets,
+                           "command": "python bench/bench_refine_candidates.py " + " ".join(sys.argv[1:]), "runs": {}}
+    for i, run_s in enumerate(args.runs):
+        run = Path(run_s)
+        cfg = json.loads((run / "config.json").read_text())
+        res = rerun_refine(run, Path(args.scratch) / f"{i}-{run.name}", args.sets)
+        original, _ = load_policy(run / "policy.pt")
+        reproduced = same_weights(res.policy, original)
+        rows = []
+        clone_sel = res.rounds[0]["lengths"]
+        for cand, r in zip(res.candidates, res.rounds, strict=True):
+            ev = evaluate(cand, cfg["env_id"], {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
+            rows.append({"round": int(r["round"]), "selection_mean_length": float(r["mean_length"]),
+                         "selection_lengths": list(r["lengths"]), "selection_terminated": int(r["terminated"]),
+                         "selection_z": None if not rows else paired_z(r["lengths"], clone_sel),
+                         "eval_mean_return": float(ev.mean_return), "eval_terminated": int((~ev.truncated).sum()),
+                         "eval_returns": [float(x) for x in ev.returns]})
+        for r in rows[1:]:
+            r["eval_z"] = paired_z(r["eval_returns"], rows[0]["eval_returns"])
+        sel = [r["selection_mean_length"] for r in rows]
+        evs = [r["eval_mean_return"] for r in rows]
+        rho = float(np.corrcoef(ranks(sel), ranks(evs))[0, 1]) if len(rows) > 2 else float("nan")
+        best_eval = int(np.argmax(evs))
+        out["runs"][str(run)] = {"env": cfg["env_id"], "seed": cfg["seed"], "kept_round": int(res.best_round),
+                                 "reproduced_policy": reproduced if not args.sets else None,
+                                 "selection_eval_rank_correlation": rho, "best_eval_round": best_eval,
+                                 "candidates": rows}
+        print(f"\n{run} ({cfg['env_id']}, seed {cfg['seed']}): kept round {res.best_round}"
+              + ("" if args.sets else f", policy.pt reproduced bit for bit: {'yes' if reproduced else 'NO'}"))
+        print(f"| round | selection mean length (terminated / {len(clone_sel)}) | selection z vs clone | "
+              f"evaluation return, {args.episodes} episodes (terminated) | evaluation z vs clone |")
+        print("|---|---|---|---|---|")
+        for r in rows:
+            b = "**" if r["round"] == res.best_round else ""
+            zs = "-" if r["selection_z"] is None else f"{r['selection_z']:+.2f}"
+            ze = f"{r['eval_z']:+.2f}" if "eval_z" in r else "-"
+            print(f"| {b}{r['round']}{b} | {r['selection_mean_length']:.1f} ({r['selection_terminated']}) | {zs} | "
+                  f"{b}{r['eval_mean_return']:.2f}{b} ({r['eval_terminated']}) | {ze} |")
+        print(f"rank correlation, selection against evaluation: {rho:+.2f}; best on the evaluation: round "
+              f"{best_eval} ({evs[best_eval]:.2f}), kept: round {res.best_round} ({evs[res.best_round]:.2f})",
+              flush=True)
+        atomic_write_json(args.json, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
