@@ -141,40 +141,13 @@ def test_refine_budget_is_never_exceeded_and_zero_is_off(clone):
     assert off.policy is policy and off.env_steps == 0 and off.rounds == []
 
 
-@pytest.mark.parametrize("q", [0.0, 0.5])
-def test_keep_quantile_keeps_only_the_rounds_longer_play_episodes(clone, monkeypatch, q):
-    """keep_quantile q: a round's kept steps come only from its play episodes at least as long as the q-quantile
-    of their lengths (q 0: every episode), each still without the steps before its termination."""
-    import vidimit.refine as refine_mod
-
-    policy, frames, actions = clone
-    played: list[Episode] = []
-    real = refine_mod.play_episode
-
-    def recording(*a, **k):
-        e = real(*a, **k)
-        if e.frames80 is not None:  # play for data (selection keeps no frames)
-            played.append(e)
-        return e
-
-    monkeypatch.setattr(refine_mod, "play_episode", recording)
-    cfg = RefineConfig(**{**TINY.__dict__, "rounds": 1, "play_episodes": 4, "keep_quantile": q})
-    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
-    assert len(played) == 4 and len({e.length for e in played}) > 1  # episodes of different lengths
-    cut = np.quantile([e.length for e in played], q)
-    want = sum(int(e.kept(cfg.horizon).sum()) for e in played if e.length >= cut)
-    assert res.rounds[1]["kept_steps"] == want
-    if q > 0:
-        assert want < sum(int(e.kept(cfg.horizon).sum()) for e in played)
-
-
 def test_selection_seeds_are_refines_own():
     seeds = selection_seeds(RefineConfig(), 0) + selection_seeds(RefineConfig(), 2)
     assert min(seeds) >= 100_000 and len(set(seeds)) == len(seeds)
 
 
 @pytest.mark.parametrize("kw", [{"env_steps": -1}, {"method": "gail"}, {"explore": 1.0}, {"play_episodes": 0},
-                                {"keep_quantile": 1.0}, {"max_episode_steps": 0}])
+                                {"max_episode_steps": 0}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

@@ -67,9 +67,6 @@ class RefineConfig:
     estimated reward (the tie-break and a curve; the detector costs more than the policy and the env together).
     explore: per-step probability of a random other action while playing for data (never in selection).
     horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them).
-    keep_quantile: self-imitation keeps only the play episodes at least as long as this quantile of the round's
-    play lengths (0 = all): where a failure does not end the episode at once (a game with lives), the steps
-    before the end are not where the mistakes are, but the longer episodes are the better-played ones.
     epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
     seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
@@ -92,7 +89,6 @@ class RefineConfig:
     horizon: int = 30
     epochs: float = 2.0
     lr: float = 3e-4
-    keep_quantile: float = 0.0
     aggregate: bool = True  # train on every round's play (else only the latest round's)
     dagger_min_margin: float = 0.5  # phi units, as inference confidence
     max_episode_steps: int | None = None
@@ -111,8 +107,6 @@ class RefineConfig:
             raise InputError(f"refine explore must be in [0, 1), got {self.explore}")
         if self.horizon < 0 or self.epochs <= 0 or self.lr <= 0:
             raise InputError("refine needs horizon >= 0, epochs > 0 and lr > 0")
-        if not 0.0 <= self.keep_quantile < 1.0:
-            raise InputError(f"refine keep_quantile must be in [0, 1), got {self.keep_quantile}")
         if self.promote_z < 0:
             raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
@@ -436,10 +430,6 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             else:
                 new_actions = [e.actions for e in eps]
                 new_valid = [e.kept(cfg.horizon) for e in eps]
-                if cfg.keep_quantile > 0:  # only the longer episodes of the round
-                    cut = float(np.quantile([e.length for e in eps], cfg.keep_quantile))
-                    new_valid = [v if e.length >= cut else np.zeros_like(v)
-                                 for e, v in zip(eps, new_valid, strict=True)]
                 agree = float("nan")
             if not cfg.aggregate:
                 kept_frames, kept_actions, kept_valid = [], [], []
