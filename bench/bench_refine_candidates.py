@@ -28,7 +28,9 @@ import torch
 import vidimit  # noqa: F401  (headless SDL before pygame)
 import vidimit.refine as refine_mod
 from vidimit.cli import main as cli_main
+from vidimit.errors import InputError
 from vidimit.evaluate import evaluate
+from vidimit.learn import apply_settings, config_from_dict, config_to_dict
 from vidimit.policy import load_policy
 from vidimit.refine import paired_z
 from vidimit.runs import atomic_write_json
@@ -47,13 +49,15 @@ def rerun_refine(run: Path, scratch: Path, sets: list[str]) -> Any:
     for rrd in scratch.glob("*.rrd"):
         rrd.unlink()
     shutil.copy(scratch / "policy_bc.pt", scratch / "policy.pt")
-    cfg = json.loads((scratch / "config.json").read_text())
+    raw = json.loads((scratch / "config.json").read_text())
     for kv in sets:
-        key, value = kv.split("=", 1)
-        if not key.startswith("refine__"):
+        if not kv.startswith("refine__"):
             raise SystemExit(f"--set {kv}: only refine__ settings can change (the clone is the run's own)")
-        cfg["refine"][key.removeprefix("refine__")] = json.loads(value)
-    (scratch / "config.json").write_text(json.dumps(cfg, indent=2))
+    try:
+        cfg = apply_settings(config_from_dict(raw), sets)  # learn's own --set: the same parsing and field checks
+    except InputError as e:
+        raise SystemExit(f"bench_refine_candidates: {e}") from None
+    atomic_write_json(scratch / "config.json", {"videos": raw["videos"], **config_to_dict(cfg)})
     kept: dict[str, Any] = {}
     original = refine_mod.refine_policy
 
@@ -92,7 +96,7 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--eval-seed", type=int, default=1000)
     ap.add_argument("--scratch", default="runs/bench-candidates")
-    ap.add_argument("--set", dest="sets", nargs="*", default=[], help="refine__K=V (JSON values) for the re-run")
+    ap.add_argument("--set", dest="sets", nargs="*", default=[], help="refine__K=V for the re-run (as learn's --set)")
     ap.add_argument("--json", default="bench/results/refine_candidates.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
