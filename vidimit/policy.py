@@ -24,15 +24,17 @@ Why the training choices (each measured by PLAYING, 20 episodes; figures and see
   frames match the label frequencies. It uses only the training labels (no env, no reward, no truth).
 - 20 epochs with a cosine-decaying learning rate: BC from the true actions returned 103 / 91 / 99 (training
   seeds 0 / 1 / 2; expert 125) against 67 / 66 with 10 epochs at a constant rate.
-- The checkpoint is chosen by balanced accuracy on held-out videos (early stopping), although that accuracy
-  did not rank policies by play. (On Catcher it kept step 280 of 2,820, and the last model played better:
-  12.6 against 6.95 for a clone on the env's own frames; but on Flapper BC from the true actions without it
-  returned 92.45 against 100.92 on the same 20 episodes, so it stays on until measured on more seeds.)
-- Augmentation is available but off: random shifts of +-2 px (80x80) kept the net from learning anything
-  in 10 epochs, brightness jitter slowed it; weight averaging (EMA) did not help play. On Catcher (clone on the
-  env's frames, 20 episodes) a +-4 px horizontal shift of the foreground gave 14.55, `history_drop` 0.3 / 0.6
-  / 0.9 (against copying the previous action from the stack's motion) 15.65 / 12.9 / 13.15, 40 epochs 13.3,
-  dropout 0.5 10.85, against 12.6 without: within the noise of 20 episodes (std ~8).
+- The last model is kept, not the one at the best held-out balanced accuracy (`early_stop` off), and the
+  foreground is shifted by up to +-4 px (80x80) in both axes (`shift_px` 4): the static scene stays put (the mean
+  image is subtracted, the rest shifted, the mean image added back), so the agent and what it must react to move
+  together. Measured as BC from the TRUE actions, 50 evaluation episodes from seed 1000 (BENCHMARKS.md,
+  "Session 8"): on Catcher 5.82 / 6.32 / 10.26 -> 15.44 / 16.26 / 20.82 at training seeds 0 / 1 / 2 (with 40
+  videos instead of 10 the old settings gave 16.42 / 10.54); on Flapper 102.22 / 109.52 -> 111.86 / 107.69 at
+  seeds 0 / 1. Each alone is not enough: the shift with early stopping gave Flapper 92.88 / 96.50, early stopping
+  off without the shift Catcher 11.20 / 10.54 and Flapper 111.71 / 97.69. Early stopping had kept Catcher's step
+  280-490 and Flapper's 840-1,610 of 2,820: the held-out accuracy never ranked policies by play. Brightness
+  jitter slowed learning; weight averaging (EMA) did not help play; `history_drop` and dropout were within the
+  noise on Catcher.
 - What holds Catcher's clone back is the data, not the network's precision: in the expert's videos a still paddle
   is on target except the step after a catch or a spawn, so the clone learns "start on an event, else copy the
   stack's motion" and in its own play stands still beside a far object. Positions as numbers (spatial-softmax
@@ -84,13 +86,13 @@ class PolicyConfig:
     label_smoothing: float = 0.0
     class_balance: float = 1.0  # class weight = (N / (K n_c)) ** class_balance; 0 = unweighted, 1 = balanced
     calibrate: bool = True  # bias the logits so predicted action frequencies match the labels' (training frames)
-    shift_px: int = 0  # max random shift (80x80 px) of a stack, vertically and horizontally; 0 = off
+    shift_px: int = 4  # max random shift (80x80 px) of a stack's foreground, both axes; 0 = off
     shift_y_px: int | None = None  # vertical max shift if different from shift_px
     history_drop: float = 0.0  # probability that a training stack shows its newest frame in all 4 places
     brightness: float = 0.0  # random contrast factor in [1-b, 1+b] and offset in [-b, b] * 255; 0 = off
     val_fraction: float = 0.1  # fraction of videos held out for early stopping (at least one if >= 2 videos)
     evals_per_epoch: int = 2  # held-out evaluations per epoch; the best one (balanced accuracy) is kept
-    early_stop: bool = True  # keep the model at the best held-out evaluation (else the last one)
+    early_stop: bool = False  # keep the model at the best held-out evaluation (else the last one)
     ema: float = 0.0  # Polyak averaging of the weights per step (e.g. 0.995); the average is what is kept; 0 = off
     cosine: bool = True  # cosine decay of the learning rate to 0 over the run
     # train this many nets (seeds: `member_seed`) and average their logits. 1: with 3 (BENCHMARKS.md, session 5)
