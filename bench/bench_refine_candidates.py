@@ -126,7 +126,7 @@ def main() -> int:
         out["runs"][str(run)] = {"env": cfg["env_id"], "seed": cfg["seed"], "kept_round": int(res.best_round),
                                  "reproduced_policy": reproduced if not args.sets else None,
                                  "selection_eval_rank_correlation": rho, "best_eval_round": best_eval,
-                                 "candidates": rows}
+                                 "confirmation": res.confirmation, "candidates": rows}
         print(f"\n{run} ({cfg['env_id']}, seed {cfg['seed']}): kept round {res.best_round}"
               + ("" if args.sets else f", policy.pt reproduced bit for bit: {'yes' if reproduced else 'NO'}"))
         print(f"| round | selection mean length (terminated / {len(clone_sel)}) | selection z vs clone | "
@@ -138,6 +138,12 @@ def main() -> int:
             ze = f"{r['eval_z']:+.2f}" if "eval_z" in r else "-"
             print(f"| {b}{r['round']}{b} | {r['selection_mean_length']:.1f} ({r['selection_terminated']}) | {zs} | "
                   f"{b}{r['eval_mean_return']:.2f}{b} ({r['eval_terminated']}) | {ze} |")
+        if res.confirmation is not None:
+            c = res.confirmation
+            print(f"confirmation on {c['episodes']} fresh episodes: round {c['runner_up']} "
+                  f"{c['runner_up_mean_length']:.1f} against the kept round {c['kept_before']}'s "
+                  f"{c['kept_mean_length']:.1f}, z {c['z']:+.2f}: "
+                  + ("promoted" if c["promoted"] else "not promoted"))
         print(f"rank correlation, selection against evaluation: {rho:+.2f}; best on the evaluation: round "
               f"{best_eval} ({evs[best_eval]:.2f}), kept: round {res.best_round} ({evs[res.best_round]:.2f})",
               flush=True)

@@ -15,7 +15,16 @@ from vidimit.errors import InputError
 from vidimit.explorer import make_env
 from vidimit.frames import FrameStacker
 from vidimit.policy import PolicyConfig, train_policy
-from vidimit.refine import Episode, RefineConfig, Signals, play_episode, refine_policy, selection_seeds
+from vidimit.refine import (
+    Episode,
+    RefineConfig,
+    Signals,
+    confirm_seeds,
+    play_episode,
+    play_seeds,
+    refine_policy,
+    selection_seeds,
+)
 
 FLAPPER = "vidimit/Flapper-v0"
 TINY_POLICY = PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2, evals_per_epoch=1, ensemble=1)
@@ -130,6 +139,49 @@ def test_refine_promotes_a_candidate_only_when_it_clearly_beats_the_best(clone, 
     assert [r["round"] for r in res.rounds if r.get("best")] == ([0, 1] if z == 0 else [0, 2])
 
 
+@pytest.mark.parametrize("fresh, promoted", [([90, 100, 80, 100, 95, 85], True), ([60, 95, 40, 100, 80, 50], False)])
+def test_confirmation_judges_the_runner_up_on_fresh_seeds_only(clone, monkeypatch, fresh, promoted):
+    """The clone drew lucky selection seeds, so promote_z 2 keeps it; the runner-up (round 2, the best-looking
+    round) then plays fresh seeds beside the clone and replaces it only if it is better THERE by confirm_z."""
+    import vidimit.refine as refine_mod
+
+    policy, frames, actions = clone
+    scripted = iter([[100, 100, 90, 100, 100, 95], [50, 90, 30, 100, 70, 40], [95, 100, 60, 100, 90, 70],
+                     fresh, [70, 90, 50, 100, 70, 60]])  # clone, round 1, round 2; then runner-up, kept, fresh
+    calls: list[tuple[object, list[int]]] = []
+
+    def fake(pol, env, seeds, *args, **kwargs):
+        calls.append((pol, list(seeds)))
+        return score_of(next(scripted))
+
+    monkeypatch.setattr(refine_mod, "score_policy", fake)
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 6_000, "select_episodes": 6, "confirm_episodes": 6})
+    logged: dict[str, list[tuple[int, float]]] = {}
+    seen: list[int] = []
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=3, progress=False,
+                        on_best=lambda p, row: seen.append(row["round"]),
+                        log=lambda m, s, v: logged.setdefault(m, []).append((s, v)))
+    c = res.confirmation
+    assert c is not None and c["runner_up"] == 2 and c["kept_before"] == 0 and c["episodes"] == 6
+    # the two confirmation calls: the runner-up and the kept clone, on the same fresh seeds
+    (pa, sa), (pb, sb) = calls[-2:]
+    assert pa is res.candidates[2] and pb is res.candidates[0] and sa == sb == confirm_seeds(cfg, 3)
+    used = set(selection_seeds(cfg, 3)) | {s for r in (1, 2) for s in play_seeds(cfg, 3, r)}
+    assert not used & set(sa)
+    assert c["promoted"] is promoted and c["z"] == pytest.approx(refine_mod.paired_z(fresh, c["kept_lengths"]))
+    assert res.best_round == (2 if promoted else 0) and seen == ([0, 2] if promoted else [0])
+    assert res.policy is res.candidates[res.best_round]
+    assert res.env_steps <= cfg.env_steps and [s for s, _ in logged["refine/confirm_z"]] == [c["env_steps"]]
+
+
+def test_confirmation_is_skipped_when_the_budget_cannot_fit_five_pairs(clone):
+    policy, frames, actions = clone
+    # room for the clone's score and a round (worst case 6 x 120 steps), not for 5 pairs of 120-step episodes more
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 820, "confirm_episodes": 20})
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
+    assert len(res.rounds) > 1 and res.confirmation is None and res.env_steps <= cfg.env_steps
+
+
 def test_refine_budget_is_never_exceeded_and_zero_is_off(clone):
     policy, frames, actions = clone
     small = RefineConfig(**{**TINY.__dict__, "env_steps": 2 * 120 + 1})  # room for the clone's score, not a round
@@ -147,7 +199,7 @@ def test_selection_seeds_are_refines_own():
 
 
 @pytest.mark.parametrize("kw", [{"env_steps": -1}, {"method": "gail"}, {"explore": 1.0}, {"play_episodes": 0},
-                                {"max_episode_steps": 0}])
+                                {"max_episode_steps": 0}, {"confirm_episodes": -1}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

@@ -340,7 +340,10 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     summary["merged_actions"] = [list(g) for g in merged]
     summary["inference_warning"] = drift  # the warning of the last cycle (from the state after a resume)
     summary["inference_cycle"] = inference_cycle  # the cycle whose f and actions the policy learned from
-    summary.update({k: v for k, v in refined.items() if k != "refine_candidates"})
+    summary.update({k: v for k, v in refined.items() if k not in ("refine_candidates", "refine_confirmation")})
+    if "refine_confirmation" in refined:
+        summary["refine_confirm_z"] = refined["refine_confirmation"]["z"]
+        summary["refine_confirm_promoted"] = refined["refine_confirmation"]["promoted"]
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
         summary["truth_agreement"] = float(np.mean(agree))
@@ -645,6 +648,13 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
     out = {"refine_env_steps": int(res.env_steps), "refine_best_round": int(res.best_round),
            "refine_rounds": max(0, len(res.rounds) - 1), "refine_seconds": time.perf_counter() - t0,
            "refine_method": cfg.refine.method, "refine_candidates": res.rounds}
+    if res.confirmation is not None:
+        c = res.confirmation
+        out["refine_confirmation"] = c
+        sys.stderr.write(f"vidimit learn: refine: confirmation on {c['episodes']} fresh episodes: candidate "
+                         f"{c['runner_up']} {c['runner_up_mean_length']:.1f} steps against the kept "
+                         f"{c['kept_before']}'s {c['kept_mean_length']:.1f} (z {c['z']:.2f}, needs "
+                         f"{cfg.refine.confirm_z:g}): {'promoted' if c['promoted'] else 'not promoted'}\n")
     if res.rounds:
         out["refine_clone_mean_length"] = float(res.rounds[0]["mean_length"])
         out["refine_best_mean_length"] = float(res.rounds[res.best_round]["mean_length"])

@@ -28,6 +28,14 @@ same seeds by `promote_z` standard errors of the paired difference: the best of 
 is what a failure-ends-the-episode game rewards and the only outcome refine may see; the estimated reward
 (how expert-like the motion is) ranks candidates that all reach the time limit.
 
+Confirmation (`confirm_episodes` > 0; off by default until measured on both games at three seeds): after the
+rounds, the best-looking candidate that was not kept (by its selection score) and the kept one play
+`confirm_episodes` FRESH seeds (`confirm_seeds`), and the runner-up replaces the kept one if its lengths there beat
+the kept one's by `confirm_z` standard errors of the paired difference. The fresh seeds carry neither the winner's
+curse of the selection episodes nor the kept one's luck on them (a clone that drew easy selection seeds keeps
+every round out); only one comparison is made, so no threshold has to cover five. It plays as many pairs as the
+remaining budget allows (worst case), and is skipped below 5.
+
 Budget: `env_steps` counts every env step refine takes (play and selection). A round starts only if its
 worst case (all its episodes to the limit) still fits, so refine never exceeds it.
 """
@@ -70,6 +78,7 @@ class RefineConfig:
     epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
     seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
+    confirm_episodes / confirm_z: the confirmation of the runner-up on fresh seeds (module docstring); 0 = off.
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -94,6 +103,8 @@ class RefineConfig:
     max_episode_steps: int | None = None
     seed_base: int = 100_000
     promote_z: float = 2.0
+    confirm_episodes: int = 0  # 0 = off; else at most this many fresh paired episodes (see the module docstring)
+    confirm_z: float = 0.5
     threads: int = 1
 
     def __post_init__(self) -> None:
@@ -109,6 +120,8 @@ class RefineConfig:
             raise InputError("refine needs horizon >= 0, epochs > 0 and lr > 0")
         if self.promote_z < 0:
             raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
+        if self.confirm_episodes < 0:
+            raise InputError(f"refine confirm_episodes must be >= 0, got {self.confirm_episodes}")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise InputError(f"refine max_episode_steps must be >= 1, got {self.max_episode_steps}")
 
@@ -261,6 +274,15 @@ def play_seeds(cfg: RefineConfig, seed: int, round_: int) -> list[int]:
     return [base + i for i in range(cfg.play_episodes)]
 
 
+CONFIRM_MIN = 5  # fewer fresh pairs than this cannot tell two candidates apart: the confirmation is skipped
+
+
+def confirm_seeds(cfg: RefineConfig, seed: int) -> list[int]:
+    """The confirmation's fresh seeds: disjoint from selection's and from every round's play."""
+    base = cfg.seed_base + 10_000 * (int(seed) % 1000) + 5_000
+    return [base + i for i in range(cfg.confirm_episodes)]
+
+
 @dataclass(frozen=True)
 class Score:
     """A candidate's selection episodes: what refine may judge a policy by."""
@@ -323,6 +345,7 @@ class RefineResult:
     play_seconds: float
     episode_limit: int = 0  # the cap on one episode that refine used
     candidates: list[TrainedPolicy] = field(default_factory=list)  # every scored candidate, rounds' order
+    confirmation: dict[str, Any] | None = None  # the runner-up against the kept one on fresh seeds, if it ran
 
     @property
     def improved(self) -> bool:
@@ -400,6 +423,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
         cands = [policy]
+        scores = [best_score]
         row["best"] = True
         if on_best is not None:
             on_best(best, row)
@@ -457,6 +481,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             train_s += time.perf_counter() - tt
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept})
             cands.append(cand)
+            scores.append(sc)
             if promotes(sc, best_score, cfg):
                 best, best_score, best_round = cand, sc, r
                 row["best"] = True
@@ -464,8 +489,36 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                     on_best(best, row)
             if log is not None:
                 log("refine/best_mean_length", steps, best_score.mean_length)
+        confirmation = None
+        n_pairs = min(cfg.confirm_episodes, (cfg.env_steps - steps) // (2 * limit))
+        if cfg.confirm_episodes > 0 and len(cands) > 1 and n_pairs >= CONFIRM_MIN:
+            others = [i for i in range(len(cands)) if i != best_round]
+            ru = max(others, key=lambda i: (scores[i].key(), -i))  # ties: the earlier one
+            seeds = confirm_seeds(cfg, seed)[:n_pairs]
+            tp = time.perf_counter()
+            a = score_policy(cands[ru], env, seeds, limit)
+            b = score_policy(best, env, seeds, limit)
+            play_s += time.perf_counter() - tp
+            steps += a.env_steps + b.env_steps
+            bar.update(a.env_steps + b.env_steps)
+            z = paired_z(a.lengths, b.lengths)
+            promoted = bool(z >= cfg.confirm_z)
+            confirmation = {"runner_up": ru, "kept_before": best_round, "episodes": len(seeds),
+                            "runner_up_mean_length": a.mean_length, "kept_mean_length": b.mean_length,
+                            "runner_up_lengths": list(a.lengths), "kept_lengths": list(b.lengths), "z": z,
+                            "promoted": promoted, "env_steps": steps}
+            if log is not None:
+                log("refine/confirm_z", steps, z)
+            if promoted:
+                best, best_round = cands[ru], ru
+                rows[ru]["best"] = True
+                if on_best is not None:
+                    on_best(best, rows[ru])
+            if log is not None:
+                log("refine/best_mean_length", steps, rows[best_round]["mean_length"])
     finally:
         bar.close()
         torch.set_num_threads(prev_threads)
-    return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit, cands)
+    return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit, cands,
+                        confirmation)
 
