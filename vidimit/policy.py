@@ -35,6 +35,11 @@ Why the training choices (each measured by PLAYING, 20 episodes; figures and see
   280-490 and Flapper's 840-1,610 of 2,820: the held-out accuracy never ranked policies by play. Brightness
   jitter slowed learning; weight averaging (EMA) did not help play; `history_drop` and dropout were within the
   noise on Catcher.
+- 40 epochs, not 20: with the shift the net starts to learn later, and at some training seeds 20 epochs stop it
+  half-trained. learn's Flapper clone at seed 0 (its own inferred actions, 100% right) played 45.40 (48 of 50
+  episodes crashed; training balanced accuracy 0.84), the same clone with 40 epochs 117.50 (6 crashes); BC from
+  the true actions 113.08 -> 117.38 (Flapper seed 2), 15.44 -> 19.86 (Catcher seed 0). Training takes twice as
+  long (~4-5 min on one core).
 - What holds Catcher's clone back is the data, not the network's precision: in the expert's videos a still paddle
   is on target except the step after a catch or a spawn, so the clone learns "start on an event, else copy the
   stack's motion" and in its own play stands still beside a far object. Positions as numbers (spatial-softmax
@@ -79,7 +84,7 @@ class PolicyConfig:
     pixel_mean: bool = True  # standardise by the training frames' mean IMAGE (else their mean value)
     frame_mean: bool = False  # also subtract each frame's own mean level: a global brightness offset cancels
     noise_floor: float = 0.0  # grey levels: deviations from the mean image smaller than this are shrunk to 0 (3)
-    epochs: int = 20  # passes over the training samples (20 with cosine decay played better than 10 flat)
+    epochs: int = 40  # passes over the training samples (40: the foreground shift makes 20 too few; docstring)
     batch_size: int = 64
     lr: float = 1e-3  # Adam
     weight_decay: float = 1e-5
