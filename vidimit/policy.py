@@ -22,8 +22,8 @@ Why the training choices (each measured by PLAYING, 20 episodes; figures and see
   18% of the expert's return instead of 99%, same data and seed). So after training the decision is
   *calibrated*: a per-class bias on the logits makes the predicted action frequencies on the training
   frames match the label frequencies. It uses only the training labels (no env, no reward, no truth).
-- 20 epochs with a cosine-decaying learning rate: BC from the true actions returned 103 / 91 / 99 (training
-  seeds 0 / 1 / 2; expert 125) against 67 / 66 with 10 epochs at a constant rate.
+- A cosine-decaying learning rate: BC from the true actions (20 epochs, before the shift) returned 103 / 91 / 99
+  (training seeds 0 / 1 / 2; expert 125) against 67 / 66 with 10 epochs at a constant rate.
 - The last model is kept, not the one at the best held-out balanced accuracy (`early_stop` off), and the
   foreground is shifted by up to +-4 px (80x80) in both axes (`shift_px` 4): the static scene stays put (the mean
   image is subtracted, the rest shifted, the mean image added back), so the agent and what it must react to move
