@@ -198,8 +198,20 @@ def test_selection_seeds_are_refines_own():
     assert min(seeds) >= 100_000 and len(set(seeds)) == len(seeds)
 
 
+def test_selection_play_and_confirmation_seeds_never_meet():
+    # at the largest settings the config accepts, and for neighbouring training seeds, no seed is used twice
+    cfg = RefineConfig(select_episodes=1000, rounds=3, play_episodes=1000, confirm_episodes=5000)
+    seeds = []
+    for s in (0, 1):
+        seeds += selection_seeds(cfg, s) + confirm_seeds(cfg, s)
+        for r in range(cfg.rounds + 1):
+            seeds += play_seeds(cfg, s, r)
+    assert len(set(seeds)) == len(seeds)
+
+
 @pytest.mark.parametrize("kw", [{"env_steps": -1}, {"method": "gail"}, {"explore": 1.0}, {"play_episodes": 0},
-                                {"max_episode_steps": 0}, {"confirm_episodes": -1}])
+                                {"max_episode_steps": 0}, {"confirm_episodes": -1}, {"select_episodes": 1001},
+                                {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

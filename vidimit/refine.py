@@ -56,6 +56,11 @@ from vidimit.policy import TrainedPolicy, train_policy
 from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
 
 METHODS = ("self_imitation", "dagger")
+# one training seed's block of episode seeds, from RefineConfig.seed_base + _SEED_BLOCK * (seed % 1000): selection
+# at +0, round r's play at +_PLAY_OFFSET + r * play_episodes, the confirmation at +_CONFIRM_OFFSET
+_SEED_BLOCK = 10_000
+_PLAY_OFFSET = 1_000
+_CONFIRM_OFFSET = 5_000
 LogFn = Callable[[str, int, float], None]
 
 
@@ -124,6 +129,16 @@ class RefineConfig:
             raise InputError(f"refine confirm_episodes must be >= 0, got {self.confirm_episodes}")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise InputError(f"refine max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        # the seed layout of one training seed's block (selection_seeds, play_seeds, confirm_seeds): the three
+        # kinds of episodes must not share a seed, or a candidate would be scored on what it was trained on
+        if self.select_episodes > _PLAY_OFFSET:
+            raise InputError(f"refine select_episodes must be <= {_PLAY_OFFSET}, got {self.select_episodes}")
+        if (self.rounds + 1) * self.play_episodes > _CONFIRM_OFFSET - _PLAY_OFFSET:
+            raise InputError(f"refine needs (rounds + 1) x play_episodes <= {_CONFIRM_OFFSET - _PLAY_OFFSET}, "
+                             f"got ({self.rounds} + 1) x {self.play_episodes}")
+        if self.confirm_episodes > _SEED_BLOCK - _CONFIRM_OFFSET:
+            raise InputError(f"refine confirm_episodes must be <= {_SEED_BLOCK - _CONFIRM_OFFSET}, "
+                             f"got {self.confirm_episodes}")
 
 
 @dataclass
@@ -263,14 +278,18 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
     )
 
 
+def _seed_block(cfg: RefineConfig, seed: int) -> int:
+    return cfg.seed_base + _SEED_BLOCK * (int(seed) % 1000)
+
+
 def selection_seeds(cfg: RefineConfig, seed: int) -> list[int]:
     """The seeds every candidate is scored on: the same for all candidates of a run, disjoint from play's."""
-    base = cfg.seed_base + 10_000 * (int(seed) % 1000)
+    base = _seed_block(cfg, seed)
     return [base + i for i in range(cfg.select_episodes)]
 
 
 def play_seeds(cfg: RefineConfig, seed: int, round_: int) -> list[int]:
-    base = cfg.seed_base + 10_000 * (int(seed) % 1000) + 1_000 + round_ * cfg.play_episodes
+    base = _seed_block(cfg, seed) + _PLAY_OFFSET + round_ * cfg.play_episodes
     return [base + i for i in range(cfg.play_episodes)]
 
 
@@ -279,7 +298,7 @@ CONFIRM_MIN = 5  # fewer fresh pairs than this cannot tell two candidates apart:
 
 def confirm_seeds(cfg: RefineConfig, seed: int) -> list[int]:
     """The confirmation's fresh seeds: disjoint from selection's and from every round's play."""
-    base = cfg.seed_base + 10_000 * (int(seed) % 1000) + 5_000
+    base = _seed_block(cfg, seed) + _CONFIRM_OFFSET
     return [base + i for i in range(cfg.confirm_episodes)]
 
 
