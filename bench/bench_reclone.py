@@ -21,7 +21,7 @@ import torch
 
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.evaluate import evaluate
-from vidimit.learn import apply_settings, config_from_dict
+from vidimit.learn import apply_settings, config_from_dict, open_env
 from vidimit.policy import train_policy
 from vidimit.runs import atomic_write_json
 
@@ -42,15 +42,12 @@ def main() -> int:
     cfg = config_from_dict(json.loads((run / "config.json").read_text()))
     cfg = apply_settings(cfg, [f"policy__{kv}" for kv in args.sets])
     frames, acts, valid = expert_data(run)
-    from vidimit.envs import make_env
-
-    env = make_env(cfg.env_id)
-    n_actions = int(env.action_space.n)
+    env, n_actions, _ = open_env(cfg)  # learn's own env check, with the run's env_kwargs
     env.close()
     t0 = time.perf_counter()
     pol = train_policy(frames, acts, valid, n_actions, cfg.policy, cfg.seed)
     train_s = time.perf_counter() - t0
-    ev = evaluate(pol, cfg.env_id, {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
+    ev = evaluate(pol, cfg.env_id, cfg.env_kwargs, episodes=args.episodes, seed=args.eval_seed, progress=False)
     out = {"run": str(run), "set": args.sets, "seed": cfg.seed, "train_seconds": round(train_s, 1),
            "mean_return": float(ev.mean_return), "terminated": int((~ev.truncated).sum()),
            "train_balanced_accuracy": pol.stats.train_balanced_accuracy, "episodes": args.episodes,
