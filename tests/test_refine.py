@@ -211,7 +211,8 @@ def test_selection_play_and_confirmation_seeds_never_meet():
 
 @pytest.mark.parametrize("kw", [{"env_steps": -1}, {"method": "gail"}, {"explore": 1.0}, {"play_episodes": 0},
                                 {"max_episode_steps": 0}, {"confirm_episodes": -1}, {"select_episodes": 1001},
-                                {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001}])
+                                {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
+                                {"branch_stride": 0}, {"branch_weight": 0}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

@@ -57,6 +57,13 @@ class FrameStacker:
     def __init__(self) -> None:
         self._frames: deque[np.ndarray] = deque(maxlen=STACK)
 
+    @classmethod
+    def from_stack(cls, stack_u8: np.ndarray) -> FrameStacker:
+        """A stacker that goes on from a stack it returned before (a branch from a copy of the env)."""
+        st = cls()
+        st._frames.extend(np.asarray(stack_u8, np.uint8))
+        return st
+
     def reset(self, frame_rgb: np.ndarray) -> np.ndarray:
         g = preprocess(frame_rgb)
         self._frames.clear()

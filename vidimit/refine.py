@@ -18,6 +18,18 @@ Methods (`RefineConfig.method`; figures with seeds in BENCHMARKS.md):
   vidimit.inference, with the predictor's expert-like next phi in place of an observed one; an f with an action
   history (input lag) is given the actions the policy took before, as in play they are known); labels whose
   margin is under `dagger_min_margin` are left out; the data are aggregated and the policy fine-tuned on them.
+- "branch", self-imitation with counterfactual branches at the failures: the policy plays `play_episodes` greedy
+  episodes; refine keeps a copy of the env (`copy.deepcopy`) every `branch_stride` steps, and where an episode
+  ends in its termination at step T, each kept step t of the last `horizon` is replayed from its copy with each
+  other action (in the policy's own order of preference) and the policy then plays on; an action after which the
+  episode survives to T + `horizon` (or to its limit) is kept as the label of state t: there it did better than
+  what the policy did. The policy is fine-tuned on the expert's samples, the greedy play's steps that
+  self-imitation keeps, and every round's branch labels (each counted `branch_weight` times: a clone fails in few
+  places). The labels carry what neither the videos nor the clone have (which action avoids a failure, from the
+  env's own episode end); the kept play anchors the policy's own states around them (the labels alone, without
+  it, lowered Catcher's clone: BENCHMARKS.md, "Session 10"). An env that cannot be deep-copied is replayed from
+  its seed with the actions taken (those steps count in the budget); one whose replay does not reproduce the
+  episode's frames is not branched (`branch_skipped` in the round's row).
 
 Selection: every candidate (the clone first, then one per round) plays the same `select_episodes` greedy
 episodes, on seeds of their own (`selection_seeds`: from `seed_base` up, never an evaluation seed below it),
@@ -42,8 +54,10 @@ worst case (all its episodes to the limit) still fits, so refine never exceeds i
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -51,11 +65,11 @@ from typing import Any
 import numpy as np
 
 from vidimit.errors import InputError
-from vidimit.frames import FrameStacker
+from vidimit.frames import STACK, FrameStacker, preprocess
 from vidimit.policy import TrainedPolicy, train_policy
 from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
 
-METHODS = ("self_imitation", "dagger")
+METHODS = ("self_imitation", "dagger", "branch")
 # one training seed's block of episode seeds, from RefineConfig.seed_base + _SEED_BLOCK * (seed % 1000): selection
 # at +0, round r's play at +_PLAY_OFFSET + r * play_episodes, the confirmation at +_CONFIRM_OFFSET
 _SEED_BLOCK = 10_000
@@ -79,7 +93,9 @@ class RefineConfig:
     signal_episodes: the first this many selection episodes also run the detector and the predictor for the
     estimated reward (the tie-break and a curve; the detector costs more than the policy and the env together).
     explore: per-step probability of a random other action while playing for data (never in selection).
-    horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them).
+    horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them); for
+    "branch", the steps before a termination that are branched from, and how far past it a branch must survive.
+    branch_stride / branch_weight: "branch"'s steps between two env copies, and the weight of each of its labels.
     epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
     seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
@@ -105,6 +121,8 @@ class RefineConfig:
     lr: float = 3e-4
     aggregate: bool = True  # train on every round's play (else only the latest round's)
     dagger_min_margin: float = 0.5  # phi units, as inference confidence
+    branch_stride: int = 2  # "branch": steps between two env copies (branch points) in play
+    branch_weight: int = 10  # "branch": how many times each branch label counts in the fine-tuning
     max_episode_steps: int | None = None
     seed_base: int = 100_000
     promote_z: float = 2.0
@@ -125,6 +143,8 @@ class RefineConfig:
             raise InputError("refine needs horizon >= 0, epochs > 0 and lr > 0")
         if self.promote_z < 0:
             raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
+        if self.branch_stride < 1 or self.branch_weight < 1:
+            raise InputError("refine needs branch_stride >= 1 and branch_weight >= 1")
         if self.confirm_episodes < 0:
             raise InputError(f"refine confirm_episodes must be >= 0, got {self.confirm_episodes}")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
@@ -213,6 +233,7 @@ class Episode:
     est_reward: np.ndarray | None = None
     labels: np.ndarray | None = None
     margins: np.ndarray | None = None
+    snapshots: tuple[tuple[int, Any], ...] = ()  # (t, a copy of the env before action t), the latest ones
 
     @property
     def length(self) -> int:
@@ -235,11 +256,14 @@ def render_frame(env: Any) -> np.ndarray:
 
 def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, explore: float = 0.0,
                  rng: np.random.Generator | None = None, signals: Signals | None = None, dagger: bool = False,
-                 keep_frames: bool = True, budget: int | None = None) -> Episode:
+                 keep_frames: bool = True, budget: int | None = None, snapshot_every: int = 0,
+                 snapshot_keep: int = 0) -> Episode:
     """One episode from `env.reset(seed=seed)`: greedy on the policy's calibrated logits, except that with
     probability `explore` a step takes a uniformly random other action. Reads only the rendered frames and the
     env's terminated / truncated flags (its reward and info are discarded). `budget`: stop after this many steps
-    even if the episode goes on (it then counts as not terminated)."""
+    even if the episode goes on (it then counts as not terminated). snapshot_every > 0: keep a copy of the env
+    (before the step's action) every that many steps, the latest `snapshot_keep` of them ("branch"); none where
+    the env cannot be deep-copied."""
     n = int(policy.n_actions)
     env.reset(seed=int(seed))
     frame = render_frame(env)
@@ -251,7 +275,14 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
     actions, rewards, labels, margins = [], [], [], []
     terminated = False
     limit = max_steps if budget is None else min(max_steps, budget)
+    snaps: deque[tuple[int, Any]] = deque(maxlen=max(1, snapshot_keep))
+    copyable = snapshot_every > 0
     while len(actions) < limit:
+        if copyable and len(actions) % snapshot_every == 0:
+            snap = env_copy(env)
+            copyable = snap is not None
+            if copyable:
+                snaps.append((len(actions), snap))
         a = int(policy.act_batch(stack[None])[0])
         if explore > 0 and rng is not None and rng.random() < explore:
             a = int((a + rng.integers(1, n)) % n)  # a random OTHER action
@@ -275,7 +306,84 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
         terminated=terminated, est_reward=np.asarray(rewards, np.float32) if signals is not None else None,
         labels=np.asarray(labels, np.int64) if dagger and signals is not None else None,
         margins=np.asarray(margins, np.float32) if dagger and signals is not None else None,
+        snapshots=tuple(snaps) if copyable else (),
     )
+
+
+def env_copy(env: Any) -> Any | None:
+    """A copy of the env to branch from: vidimit's games and most pure-Python envs deep-copy (their random
+    generator with them); None where the env holds something that cannot be copied (then branches replay)."""
+    try:
+        return copy.deepcopy(env)
+    except Exception:  # any failure to copy means: replay from the seed instead
+        return None
+
+
+def stack_at(frames80: np.ndarray, t: int) -> np.ndarray:
+    """The policy's input at step t of a played episode: frames t-3..t, the first repeated before the start."""
+    idx = np.clip(np.arange(t - STACK + 1, t + 1), 0, None)
+    return np.ascontiguousarray(frames80[idx])
+
+
+def _play_on(policy: TrainedPolicy, env: Any, stack: np.ndarray, first: int, steps: int) -> tuple[bool, int]:
+    """From the env's current state (the policy's input `stack`): take `first`, then greedy play for at most
+    `steps` steps in all. -> (it did not end in the env's termination, steps taken)."""
+    stacker = FrameStacker.from_stack(stack)
+    a = int(first)
+    for k in range(steps):
+        _, _reward, term, trunc, _info = env.step(a)  # the env's reward and info are never used
+        if term:
+            return False, k + 1
+        if trunc:
+            return True, k + 1
+        st = stacker.push(render_frame(env))
+        a = int(policy.act_batch(st[None])[0])
+    return True, steps
+
+
+def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int, horizon: int, stride: int,
+                  budget: int) -> tuple[list[tuple[int, int]], int, dict[str, int]]:
+    """The "branch" labels of one played episode (module docstring): [(t, the action that survived)], the env
+    steps spent (never more than `budget`), and counts (branched steps, tries, skipped for a replay that did not
+    match). Nothing for an episode that did not end in its termination. Works from `episode.snapshots`, else by
+    replaying `env` from the episode's seed with the actions it took."""
+    counts = {"points": 0, "tries": 0, "skipped": 0}
+    T = episode.length
+    if not episode.terminated or episode.frames80 is None:
+        return [], 0, counts
+    end = min(limit, T + horizon)
+    snaps = dict(episode.snapshots)
+    first = max(0, T - horizon)
+    points = [t for t in range(first, T) if t % stride == 0]
+    labels: list[tuple[int, int]] = []
+    spent = 0
+    for t in reversed(points):  # from the last chance back
+        stack = stack_at(episode.frames80, t)
+        order = np.argsort(-policy.logits(stack[None])[0], kind="stable")
+        alts = [int(a) for a in order if int(a) != int(episode.actions[t])]
+        counts["points"] += 1
+        for alt in alts:
+            replay = 0 if t in snaps else t
+            if spent + replay + (end - t) > budget:
+                return labels, spent, counts
+            if t in snaps:
+                branch = copy.deepcopy(snaps[t])
+            else:
+                branch = env
+                branch.reset(seed=int(episode.seed))
+                for a in episode.actions[:t]:
+                    branch.step(int(a))
+                spent += t
+                if not np.array_equal(preprocess(render_frame(branch)), episode.frames80[t]):
+                    counts["skipped"] += 1  # the env does not replay: no branch can be trusted
+                    return labels, spent, counts
+            counts["tries"] += 1
+            survived, n = _play_on(policy, branch, stack, alt, end - t)
+            spent += n
+            if survived:
+                labels.append((t, alt))
+                break
+    return labels, spent, counts
 
 
 def _seed_block(cfg: RefineConfig, seed: int) -> int:
@@ -459,14 +567,47 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             tp = time.perf_counter()
             eps = []
             dagger = cfg.method == "dagger"
+            branching = cfg.method == "branch"
+            extra: dict[str, Any] = {}
             for i, s in enumerate(play_seeds(cfg, seed, r)):
                 rng = np.random.default_rng([int(seed) % (2**32), r, i])
-                e = play_episode(best, env, s, limit, cfg.explore, rng, signals if dagger else None, dagger=dagger)
+                if branching:  # greedy: the failures to branch from are the policy's own
+                    e = play_episode(best, env, s, limit, 0.0, None, snapshot_every=cfg.branch_stride,
+                                     snapshot_keep=cfg.horizon // cfg.branch_stride + 1)
+                else:
+                    e = play_episode(best, env, s, limit, cfg.explore, rng, signals if dagger else None,
+                                     dagger=dagger)
                 eps.append(e)
                 steps += e.length
                 bar.update(e.length)
+            if branching:
+                b_frames, b_actions, b_valid = [], [], []
+                tally = {"points": 0, "tries": 0, "skipped": 0}
+                for e in eps:
+                    reserve = len(sel) * limit  # the round's candidate must still be scored
+                    labs, spent, counts = branch_labels(best, env, e, limit, cfg.horizon, cfg.branch_stride,
+                                                        max(0, cfg.env_steps - steps - reserve))
+                    steps += spent
+                    bar.update(spent)
+                    for k in tally:
+                        tally[k] += counts[k]
+                    for t, a in labs:  # each label a tiny episode: its stack, the label on the last frame
+                        b_frames += [stack_at(e.frames80, t)] * cfg.branch_weight
+                        b_actions += [np.full(STACK, a, np.int64)] * cfg.branch_weight
+                        b_valid += [np.arange(STACK) == STACK - 1] * cfg.branch_weight
+                n_labels = len(b_frames) // cfg.branch_weight
+                extra = {"branch_failures": sum(e.terminated for e in eps), "branch_points": tally["points"],
+                         "branch_tries": tally["tries"], "branch_labels": n_labels, "branch_skipped": tally["skipped"]}
+                if log is not None:
+                    log("refine/branch_labels", steps, n_labels)
             play_s += time.perf_counter() - tp
-            if dagger:
+            play_len = float(np.mean([e.length for e in eps]))
+            if branching:  # self-imitation of the greedy play, plus the branch labels at its failures
+                new_frames = [e.frames80 for e in eps] + b_frames
+                new_actions = [e.actions for e in eps] + b_actions
+                new_valid = [e.kept(cfg.horizon) for e in eps] + b_valid
+                agree = float("nan")
+            elif dagger:
                 new_actions = [e.labels for e in eps]
                 new_valid = [e.margins >= cfg.dagger_min_margin for e in eps]
                 agree = float(np.mean(np.concatenate([e.labels == e.actions for e in eps])))
@@ -474,13 +615,15 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 new_actions = [e.actions for e in eps]
                 new_valid = [e.kept(cfg.horizon) for e in eps]
                 agree = float("nan")
+            if not branching:
+                new_frames = [e.frames80 for e in eps]
+            del eps  # the played frames (and any env copies) are no longer needed
             if not cfg.aggregate:
                 kept_frames, kept_actions, kept_valid = [], [], []
-            kept_frames += [e.frames80 for e in eps]
+            kept_frames += new_frames
             kept_actions += new_actions
             kept_valid += new_valid
             n_kept = int(sum(v.sum() for v in new_valid))
-            play_len = float(np.mean([e.length for e in eps]))
             if log is not None:
                 log("refine/play_mean_length", steps, play_len)
                 log("refine/kept_steps", steps, n_kept)
@@ -498,7 +641,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 cand = train_policy(frames, actions, valid, n, ft_cfg, seed=int(seed) * 100 + r, log=log,
                                     init=best, log_prefix="refine_policy", step0=(r - 1) * 100_000, device=device)
             train_s += time.perf_counter() - tt
-            sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept})
+            sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept, **extra})
             cands.append(cand)
             scores.append(sc)
             if promotes(sc, best_score, cfg):

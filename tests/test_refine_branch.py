@@ -1,0 +1,149 @@
+"""vidimit.refine's "branch" method on both built-in games: the labels it finds at a failure are exactly the
+actions after which the episode survives (checked by replaying each from its seed), the same with or without env
+copies, within the budget, and none where an env does not replay.
+
+The policy here is a test double that knows the game (tests may): it stands still (action 0) until step `s_on`,
+then plays the scripted expert, reading the true state of whichever copy of the env it plays in. With `s_on` the
+latest start from which the expert alone still fails, one other action before the failure can save the episode."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium
+import numpy as np
+import pytest
+
+import vidimit  # noqa: F401  (headless SDL before pygame)
+from vidimit.envs.experts import get_expert
+from vidimit.explorer import make_env
+from vidimit.refine import RefineConfig, branch_labels, play_episode, refine_policy
+
+HORIZON, STRIDE, LIMIT, SEED = 30, 2, 1000, 7
+
+
+class _Tracked(gymnasium.Wrapper):
+    """Remembers its last info, and which env (original or copy) stepped last."""
+
+    current: _Tracked | None = None
+
+    def reset(self, **kw):
+        obs, self.info = self.env.reset(**kw)
+        _Tracked.current = self
+        return obs, self.info
+
+    def step(self, a):
+        out = self.env.step(a)
+        self.info = out[4]
+        _Tracked.current = self
+        return out
+
+
+class _LateExpert:
+    def __init__(self, env_id: str, n: int, s_on: int):
+        self.expert, self.n_actions, self.s_on = get_expert(env_id), n, s_on
+
+    def _action(self) -> int:
+        info = _Tracked.current.info
+        return 0 if info["step"] < self.s_on else int(self.expert.rule(info))
+
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        z = np.zeros((len(x), self.n_actions), np.float32)
+        z[:, self._action()] = 1.0
+        return z
+
+    def act_batch(self, x: np.ndarray) -> np.ndarray:
+        return np.full(len(x), self._action(), np.int64)
+
+
+def _failing_late_expert(env_id: str):
+    """(env, policy, its failed episode with env copies): the latest s_on from which the expert still fails."""
+    env = _Tracked(make_env(env_id))
+    n = int(env.action_space.n)
+    T0 = play_episode(_LateExpert(env_id, n, 10**9), env, SEED, LIMIT).length  # standing still all along
+    for d in range(0, T0):
+        late = _LateExpert(env_id, n, T0 - d - 1)
+        if not play_episode(late, env, SEED, LIMIT).terminated:  # one step earlier the expert makes it
+            pol = _LateExpert(env_id, n, T0 - d)
+            ep = play_episode(pol, env, SEED, LIMIT, snapshot_every=STRIDE, snapshot_keep=HORIZON // STRIDE + 1)
+            assert ep.terminated
+            return env, pol, ep
+    raise AssertionError(f"{env_id}: the expert never recovered")
+
+
+def _survives(env_id: str, pol: _LateExpert, ep, t: int, action: int) -> bool:
+    """Independently of refine: replay the episode from its seed to t, take `action`, let the policy play on."""
+    env = _Tracked(make_env(env_id))
+    env.reset(seed=ep.seed)
+    for a in ep.actions[:t]:
+        env.step(int(a))
+    a = action
+    for _ in range(t, min(LIMIT, ep.length + HORIZON)):
+        _, _, term, trunc, _ = env.step(a)
+        if term:
+            return False
+        if trunc:
+            return True
+        a = int(pol.act_batch(np.zeros((1, 4, 80, 80), np.uint8))[0])
+    return True
+
+
+@pytest.mark.parametrize("env_id", ["vidimit/Flapper-v0", "vidimit/Catcher-v0"])
+def test_branch_labels_are_the_actions_that_survive_the_failure(env_id):
+    env, pol, ep = _failing_late_expert(env_id)
+    labels, spent, counts = branch_labels(pol, env, ep, LIMIT, HORIZON, STRIDE, budget=10**6)
+    assert labels, f"{env_id}: no branch saved the episode"
+    T = ep.length
+    points = [t for t in range(max(0, T - HORIZON), T) if t % STRIDE == 0]
+    snaps = {t for t, _ in ep.snapshots}  # play kept an env copy at every branch point, and only the latest ones
+    assert set(points) <= snaps and len(snaps) <= HORIZON // STRIDE + 1
+    assert counts["points"] == len(points) and counts["skipped"] == 0
+    found = dict(labels)
+    for t in points:  # a label wherever some other action survives, and it is one that does; none elsewhere
+        alts = [a for a in range(pol.n_actions) if a != int(ep.actions[t])]
+        ok = [a for a in alts if _survives(env_id, pol, ep, t, a)]
+        if t in found:
+            assert found[t] in ok
+        else:
+            assert not ok, f"{env_id}: step {t} could be saved by {ok} but got no label"
+    # the same labels without env copies (replayed from the seed), which costs the replayed steps as well
+    labels2, spent2, _ = branch_labels(pol, env, dataclasses.replace(ep, snapshots=()), LIMIT, HORIZON, STRIDE,
+                                       budget=10**6)
+    assert labels2 == labels and spent2 > spent
+    # a smaller budget is never exceeded, and what it finds is what the full search found first
+    few, spent3, _ = branch_labels(pol, env, ep, LIMIT, HORIZON, STRIDE, budget=spent - 1)
+    assert spent3 <= spent - 1 and few == labels[: len(few)]
+
+
+def test_no_branches_for_an_episode_that_did_not_fail_or_an_env_that_does_not_replay():
+    env_id = "vidimit/Flapper-v0"
+    env, pol, ep = _failing_late_expert(env_id)
+    ok = dataclasses.replace(ep, terminated=False)
+    assert branch_labels(pol, env, ok, LIMIT, HORIZON, STRIDE, 10**6)[:2] == ([], 0)
+
+    class Unseeded(_Tracked):  # reset ignores the seed: a replay from it is another episode
+        resets = 0
+
+        def reset(self, **kw):
+            Unseeded.resets += 1
+            return super().reset(seed=1000 + Unseeded.resets)
+
+    labels, _, counts = branch_labels(pol, Unseeded(make_env(env_id)), dataclasses.replace(ep, snapshots=()),
+                                      LIMIT, HORIZON, STRIDE, 10**6)
+    assert labels == [] and counts["skipped"] == 1
+
+
+def test_refine_branch_rounds_report_their_labels_within_the_budget():
+    from test_refine import TINY, _expert_data
+
+    from vidimit.policy import PolicyConfig, train_policy
+
+    frames, actions = _expert_data()
+    policy = train_policy(frames, actions, None, 2, PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2,
+                                                                  evals_per_epoch=1, ensemble=1), seed=0)
+    cfg = RefineConfig(**{**TINY.__dict__, "method": "branch"})
+    res = refine_policy(policy, make_env("vidimit/Flapper-v0"), frames, actions, None, cfg, seed=1, progress=False)
+    assert [r["round"] for r in res.rounds] == [0, 1, 2] and res.env_steps <= cfg.env_steps
+    for r in res.rounds[1:]:
+        assert r["branch_failures"] >= 1 and r["branch_points"] >= 1 and r["branch_skipped"] == 0
+        assert r["kept_steps"] >= r["branch_labels"] * cfg.branch_weight  # the kept greedy play, and the labels
