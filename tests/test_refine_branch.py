@@ -133,7 +133,12 @@ def test_no_branches_for_an_episode_that_did_not_fail_or_an_env_that_does_not_re
     assert labels == [] and counts["skipped"] == 1
 
 
-def test_refine_branch_rounds_report_their_labels_within_the_budget():
+class _Uncopyable(gymnasium.Wrapper):
+    def __deepcopy__(self, memo):
+        raise TypeError("this env holds something that cannot be copied")
+
+
+def test_refine_branch_rounds_report_their_labels_within_the_budget_with_or_without_env_copies():
     from test_refine import TINY, _expert_data
 
     from vidimit.policy import PolicyConfig, train_policy
@@ -141,9 +146,17 @@ def test_refine_branch_rounds_report_their_labels_within_the_budget():
     frames, actions = _expert_data()
     policy = train_policy(frames, actions, None, 2, PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2,
                                                                   evals_per_epoch=1, ensemble=1), seed=0)
-    cfg = RefineConfig(**{**TINY.__dict__, "method": "branch"})
+    cfg = RefineConfig(**{**TINY.__dict__, "method": "branch", "env_steps": 20_000})
     res = refine_policy(policy, make_env("vidimit/Flapper-v0"), frames, actions, None, cfg, seed=1, progress=False)
     assert [r["round"] for r in res.rounds] == [0, 1, 2] and res.env_steps <= cfg.env_steps
     for r in res.rounds[1:]:
-        assert r["branch_failures"] >= 1 and r["branch_points"] >= 1 and r["branch_skipped"] == 0
+        assert r["branch_failures"] >= 1 and r["branch_points"] >= 1
+        assert r["branch_skipped"] == 0 and r["branch_replayed"] == 0  # vidimit's games deep-copy
         assert r["kept_steps"] >= r["branch_labels"] * cfg.branch_weight  # the kept greedy play, and the labels
+    # an env that cannot be copied: every failure is replayed from its seed, with the same labels, at a cost
+    rep = refine_policy(policy, _Uncopyable(make_env("vidimit/Flapper-v0")), frames, actions, None, cfg, seed=1,
+                        progress=False)
+    for a, b in zip(res.rounds[1:], rep.rounds[1:], strict=True):
+        assert b["branch_replayed"] == b["branch_failures"] == a["branch_failures"]
+        assert b["branch_labels"] == a["branch_labels"] and b["lengths"] == a["lengths"]
+    assert rep.env_steps > res.env_steps

@@ -655,6 +655,12 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
                          f"{c['runner_up']} {c['runner_up_mean_length']:.1f} steps against the kept "
                          f"{c['kept_before']}'s {c['kept_mean_length']:.1f} (z {c['z']:.2f}, needs "
                          f"{cfg.refine.confirm_z:g}): {'promoted' if c['promoted'] else 'not promoted'}\n")
+    if any(r.get("branch_skipped") for r in res.rounds):
+        sys.stderr.write("vidimit learn: refine: the env does not replay an episode from its seed and cannot be "
+                         "copied, so no branch was tried; use another refine__method\n")
+    elif any(r.get("branch_replayed") for r in res.rounds):
+        sys.stderr.write("vidimit learn: refine: the env cannot be copied (copy.deepcopy), so branches replayed "
+                         "their episodes from the seed, which costs env steps\n")
     if res.rounds:
         out["refine_clone_mean_length"] = float(res.rounds[0]["mean_length"])
         out["refine_best_mean_length"] = float(res.rounds[res.best_round]["mean_length"])

@@ -597,7 +597,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                         b_valid += [np.arange(STACK) == STACK - 1] * cfg.branch_weight
                 n_labels = len(b_frames) // cfg.branch_weight
                 extra = {"branch_failures": sum(e.terminated for e in eps), "branch_points": tally["points"],
-                         "branch_tries": tally["tries"], "branch_labels": n_labels, "branch_skipped": tally["skipped"]}
+                         "branch_tries": tally["tries"], "branch_labels": n_labels, "branch_skipped": tally["skipped"],
+                         "branch_replayed": sum(e.terminated and not e.snapshots for e in eps)}
                 if log is not None:
                     log("refine/branch_labels", steps, n_labels)
             play_s += time.perf_counter() - tp
