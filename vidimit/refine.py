@@ -8,7 +8,7 @@ method needs them, the detector on the env's frames, phi, the predictor, the heu
 dynamics f. It never reads the env's reward, its `info`, or truth/.
 
 Methods (`RefineConfig.method`; figures with seeds in BENCHMARKS.md):
-- "self_imitation" (the default), filtered self-imitation: the policy plays `play_episodes` episodes with a
+- "self_imitation", filtered self-imitation: the policy plays `play_episodes` episodes with a
   little exploration (with probability `explore` a step takes a random other action); the steps that were not
   followed by the episode's termination within `horizon` steps are kept as (frame stack, action taken), and the
   policy is fine-tuned on the expert's samples plus every round's kept steps. A random action that did not
@@ -18,18 +18,18 @@ Methods (`RefineConfig.method`; figures with seeds in BENCHMARKS.md):
   vidimit.inference, with the predictor's expert-like next phi in place of an observed one; an f with an action
   history (input lag) is given the actions the policy took before, as in play they are known); labels whose
   margin is under `dagger_min_margin` are left out; the data are aggregated and the policy fine-tuned on them.
-- "branch", self-imitation with counterfactual branches at the failures: the policy plays `play_episodes` greedy
-  episodes; refine keeps a copy of the env (`copy.deepcopy`) every `branch_stride` steps, and where an episode
-  ends in its termination at step T, each kept step t of the last `horizon` is replayed from its copy with each
-  other action (in the policy's own order of preference) and the policy then plays on; an action after which the
-  episode survives to T + `horizon` (or to its limit) is kept as the label of state t: there it did better than
-  what the policy did. The policy is fine-tuned on the expert's samples, the greedy play's steps that
+- "branch" (the default), self-imitation with counterfactual branches at the failures: the policy plays
+  `play_episodes` greedy episodes; refine keeps a copy of the env (`copy.deepcopy`) every `branch_stride` steps, and
+  where an episode ends in its termination at step T, each kept step t of the last `horizon` is replayed from its
+  copy with each other action (in the policy's own order of preference) and the policy then plays on; an action
+  after which the episode survives to T + `horizon` (or to its limit) is kept as the label of state t: there it did
+  better than what the policy did. The policy is fine-tuned on the expert's samples, the greedy play's steps that
   self-imitation keeps, and every round's branch labels (each counted `branch_weight` times: a clone fails in few
   places). The labels carry what neither the videos nor the clone have (which action avoids a failure, from the
-  env's own episode end); the kept play anchors the policy's own states around them (the labels alone, without
-  it, lowered Catcher's clone: BENCHMARKS.md, "Session 10"). An env that cannot be deep-copied is replayed from
-  its seed with the actions taken (those steps count in the budget); one whose replay does not reproduce the
-  episode's frames is not branched (`branch_skipped` in the round's row).
+  env's own episode end); the kept play anchors the policy's own states around them (the labels alone, without it,
+  lowered Catcher's clone: BENCHMARKS.md, "Session 10"). An env that cannot be deep-copied is replayed from its seed
+  with the actions taken (those steps count in the budget); one whose replay does not reproduce the episode's frames
+  is not branched (`branch_skipped` in the round's row).
 
 Selection: every candidate (the clone first, then one per round) plays the same `select_episodes` greedy
 episodes, on seeds of their own (`selection_seeds`: from `seed_base` up, never an evaluation seed below it),
@@ -81,7 +81,12 @@ LogFn = Callable[[str, int, float], None]
 @dataclass(frozen=True)
 class RefineConfig:
     """Refine settings. The defaults fit the issue's budgets: <= 170,000 env steps (with the explorer's 20,000-30,000,
-    under 200,000 in all) and ~5 min on 2 CPU cores for 1000-step episodes; shorter episodes cost less.
+    under 200,000 in all) and ~5-6 min on 2 CPU cores for 1000-step episodes; shorter episodes cost less.
+
+    method "branch", not "self_imitation" (session 10, every candidate evaluated on 50 episodes at the same three
+    training seeds; BENCHMARKS.md, "Session 10"): on Catcher its rounds beat the clone (round 4: 21.82 / 24.02 /
+    23.24 against 16.66 / 18.78 / 16.90) where self-imitation's did not, and refine kept round 3 at seed 0 (21.94);
+    on Flapper its rounds play about as self-imitation's (below the clone), and refine keeps the clone.
 
     rounds 5, not 3: at training seeds 0 / 1 / 2 (Flapper, 50 episodes) 3 rounds kept rounds 3 / 3 / 2 and returned
     118.54 / 116.85 / 109.20; with 5 the same first rounds (same seeds), and seed 2 kept its round 4: 114.49. Later
@@ -92,7 +97,8 @@ class RefineConfig:
     play_episodes / select_episodes: episodes per round that are played for data / to score a candidate.
     signal_episodes: the first this many selection episodes also run the detector and the predictor for the
     estimated reward (the tie-break and a curve; the detector costs more than the policy and the env together).
-    explore: per-step probability of a random other action while playing for data (never in selection).
+    explore: per-step probability of a random other action while playing for data (never in selection; not in
+    "branch", whose play is greedy: its failures to branch from are the policy's own).
     horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them); for
     "branch", the steps before a termination that are branched from, and how far past it a branch must survive.
     branch_stride / branch_weight: "branch"'s steps between two env copies, and the weight of each of its labels.
@@ -109,7 +115,7 @@ class RefineConfig:
     tie are not told apart by it.
     """
 
-    method: str = "self_imitation"
+    method: str = "branch"
     env_steps: int = 170_000
     rounds: int = 5
     play_episodes: int = 20
