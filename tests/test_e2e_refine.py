@@ -110,6 +110,13 @@ def test_nan_reward_interrupted_in_refine_and_resumed_is_bit_identical(run, rec,
     a = json.loads((run / "summary.json").read_text())
     b = json.loads((run_dir / "summary.json").read_text())
     assert a["refine_env_steps"] == b["refine_env_steps"] and a["refine_best_round"] == b["refine_best_round"]
+    # the plotted curve is the resumed refine's alone (metrics.jsonl keeps both tries, with a restart mark between)
+    from vidimit.runs import read_metrics
+
+    cands = json.loads((run_dir / "refine.json").read_text())["refine_candidates"]
+    curve = read_metrics(metrics, last_attempt=True)["refine/mean_length"]
+    assert [v for _, v in curve] == [c["mean_length"] for c in cands]
+    assert len(read_metrics(metrics)["refine/mean_length"]) > len(curve)  # the interrupted try's rows are still there
 
 
 def test_resume_of_a_run_made_before_refine_finishes_without_it(run, tmp_path):

@@ -80,6 +80,32 @@ def test_metrics_log_round_trip_skips_torn_line(tmp_path):
     assert read_metrics(p) == {"policy/loss": [(1, 0.5), (2, 0.25)]}
 
 
+def test_read_metrics_last_attempt_keeps_the_resumed_curve_only(tmp_path):
+    p = tmp_path / "metrics.jsonl"
+    with MetricsLog(p) as m:
+        for step, v in [(10, 1.0), (20, 2.0), (30, 3.0), (20, 2.5), (30, 3.5), (40, 4.5)]:  # a resume at step 20
+            m.log("refine/mean_length", v, step=step)
+        m.log("policy/loss", 0.5, step=5)
+        m.restart(["refine"])  # refine starts over from the clone: all its rows go, other stages' stay
+        m.log("refine/mean_length", 9.0, step=15)
+    assert read_metrics(p)["refine/mean_length"][3] == (20, 2.5)  # as written, by default (no restart row)
+    assert len(read_metrics(p)["refine/mean_length"]) == 7
+    got = read_metrics(p, last_attempt=True)
+    assert got == {"refine/mean_length": [(15, 9.0)], "policy/loss": [(5, 0.5)]}
+    m = MetricsLog(p)
+    m.log("refine/mean_length", 9.5, step=25)
+    m.close()
+    assert read_metrics(p, last_attempt=True)["refine/mean_length"] == [(15, 9.0), (25, 9.5)]
+
+
+def test_a_step_that_goes_back_replaces_that_metrics_later_rows(tmp_path):
+    p = tmp_path / "metrics.jsonl"
+    with MetricsLog(p) as m:
+        for step, v in [(10, 1.0), (20, 2.0), (30, 3.0), (20, 2.5), (30, 3.5), (40, 4.5)]:  # a resume at step 20
+            m.log("explorer/return", v, step=step)
+    assert read_metrics(p, last_attempt=True)["explorer/return"] == [(10, 1.0), (20, 2.5), (30, 3.5), (40, 4.5)]
+
+
 def test_parse_kv_literals():
     assert parse_kv(["a=3", "b=0.5", "c=False", "d=hello", "e='x y'"]) == {
         "a": 3, "b": 0.5, "c": False, "d": "hello", "e": "x y"}

@@ -196,6 +196,10 @@ class _Log:
     def __init__(self, metrics: Any, viewer: Any):
         self.metrics, self.viewer = metrics, viewer
 
+    def restart(self, stages: Sequence[str]) -> None:
+        """These stages start over (metrics.jsonl's restart mark: the plots show the new try only)."""
+        self.metrics.restart(stages)
+
     def __call__(self, metric: str, step: int, value: float) -> None:
         self.metrics.log(metric, value, step)
         v = self.viewer
@@ -613,7 +617,7 @@ def clone_policy(experts: Sequence[ExpertVideo], inferred: Sequence[Any], n_acti
 
 
 def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynamics: Any, names: tuple[str, ...],
-                 cfg: LearnConfig, run: Path, viewer: Any, log: LogFn, progress: bool) -> dict[str, Any]:
+                 cfg: LearnConfig, run: Path, viewer: Any, log: _Log, progress: bool) -> dict[str, Any]:
     """The clone (RUN/policy_bc.pt) refined by playing the env (vidimit.refine); RUN/policy.pt is the best policy
     so far at every moment (the clone first), so a Ctrl-C during refine leaves it playable. RUN/refine.json
     (written last) says refine is done; a resumed run without it restarts refine from the clone, with the same
@@ -633,6 +637,7 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
     if not bc.is_file():  # the clone, kept before refine may replace policy.pt
         atomic_write_bytes(bc, (run / "policy.pt").read_bytes())
     clone, meta = load_policy(bc)
+    log.restart(("refine", "refine_policy"))  # a resumed refine starts again from the clone: its curves too
     data = [load_npz(run / "inferred" / f"{e.stem}.npz", required=("actions", "confidence", "valid")) for e in experts]
     valid = [d["valid"].astype(bool) & (d["confidence"] >= cfg.min_confidence) for d in data]
     signals = Signals(make_detector(cfg.detector, cfg.env_id), OnlinePhi(cfg.phi), predictor, names, cfg.reward,
@@ -740,7 +745,7 @@ def plot_metrics(run: str | Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     run = Path(run)
-    metrics = read_metrics(run / "metrics.jsonl")
+    metrics = read_metrics(run / "metrics.jsonl", last_attempt=True)  # a resumed stage's curve, not both tries
     by_stage: dict[str, list[str]] = {}
     for m, rows in metrics.items():
         if len(rows) >= 2 and not m.endswith("/seconds"):

@@ -183,6 +183,14 @@ class MetricsLog:
         self._f.write(json.dumps(row, default=_json_default) + "\n")
         self._f.flush()
 
+    def restart(self, stages: Sequence[str], step: int = 0) -> None:
+        """Mark that these stages start over from `step` (refine restarts from the clone on `--resume`): readers
+        asked for the last attempt drop those stages' earlier rows from that step on."""
+        row = {"metric": "run/restart", "step": int(step), "value": 0.0, "restart": list(stages),
+               "time": round(time.time(), 3)}  # a row as any other, for readers that do not know the mark
+        self._f.write(json.dumps(row) + "\n")
+        self._f.flush()
+
     def close(self) -> None:
         self._f.close()
 
@@ -193,8 +201,14 @@ class MetricsLog:
         self.close()
 
 
-def read_metrics(path: str | os.PathLike[str]) -> dict[str, list[tuple[int, float]]]:
-    """Read `metrics.jsonl` back as {metric: [(step, value), ...]}, skipping a torn last line."""
+def read_metrics(path: str | os.PathLike[str], last_attempt: bool = False) -> dict[str, list[tuple[int, float]]]:
+    """Read `metrics.jsonl` back as {metric: [(step, value), ...]}, skipping a torn last line.
+
+    last_attempt: a curve of what the run's outcome came from, not a zig-zag between an interrupted try and the
+    resumed one: at a restart mark (`MetricsLog.restart`) the named stages' rows from its step on are dropped, and
+    where a metric's step goes back (a `--resume` re-runs a cycle from its checkpoint, logging those steps again)
+    its rows from that step on are replaced by the new ones.
+    """
     out: dict[str, list[tuple[int, float]]] = {}
     p = Path(path)
     if not p.is_file():
@@ -204,7 +218,17 @@ def read_metrics(path: str | os.PathLike[str]) -> dict[str, list[tuple[int, floa
             row = json.loads(line)
         except json.JSONDecodeError:
             continue
-        out.setdefault(row["metric"], []).append((int(row["step"]), float(row["value"])))
+        if "restart" in row:  # a restart mark, not a metric
+            if last_attempt:
+                for m, rs in out.items():
+                    if m.split("/", 1)[0] in row["restart"]:
+                        rs[:] = [r for r in rs if r[0] < int(row["step"])]
+            continue
+        rows = out.setdefault(row["metric"], [])
+        step = int(row["step"])
+        if last_attempt and rows and step < rows[-1][0]:
+            rows[:] = [r for r in rows if r[0] < step]
+        rows.append((step, float(row["value"])))
     return out
 
 
