@@ -57,7 +57,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -588,15 +588,14 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 bar.update(e.length)
             if branching:
                 b_frames, b_actions, b_valid = [], [], []
-                tally = {"points": 0, "tries": 0, "skipped": 0}
+                tally: Counter[str] = Counter()
+                reserve = len(sel) * limit  # the round's candidate must still be scored
                 for e in eps:
-                    reserve = len(sel) * limit  # the round's candidate must still be scored
                     labs, spent, counts = branch_labels(best, env, e, limit, cfg.horizon, cfg.branch_stride,
                                                         max(0, cfg.env_steps - steps - reserve))
                     steps += spent
                     bar.update(spent)
-                    for k in tally:
-                        tally[k] += counts[k]
+                    tally.update(counts)
                     for t, a in labs:  # each label a tiny episode: its stack, the label on the last frame
                         b_frames += [stack_at(e.frames80, t)] * cfg.branch_weight
                         b_actions += [np.full(STACK, a, np.int64)] * cfg.branch_weight
@@ -609,8 +608,9 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                     log("refine/branch_labels", steps, n_labels)
             play_s += time.perf_counter() - tp
             play_len = float(np.mean([e.length for e in eps]))
+            new_frames = [e.frames80 for e in eps]
             if branching:  # self-imitation of the greedy play, plus the branch labels at its failures
-                new_frames = [e.frames80 for e in eps] + b_frames
+                new_frames += b_frames
                 new_actions = [e.actions for e in eps] + b_actions
                 new_valid = [e.kept(cfg.horizon) for e in eps] + b_valid
                 agree = float("nan")
@@ -622,8 +622,6 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 new_actions = [e.actions for e in eps]
                 new_valid = [e.kept(cfg.horizon) for e in eps]
                 agree = float("nan")
-            if not branching:
-                new_frames = [e.frames80 for e in eps]
             del eps  # the played frames (and any env copies) are no longer needed
             if not cfg.aggregate:
                 kept_frames, kept_actions, kept_valid = [], [], []

@@ -186,10 +186,7 @@ class MetricsLog:
     def restart(self, stages: Sequence[str], step: int = 0) -> None:
         """Mark that these stages start over from `step` (refine restarts from the clone on `--resume`): readers
         asked for the last attempt drop those stages' earlier rows from that step on."""
-        row = {"metric": "run/restart", "step": int(step), "value": 0.0, "restart": list(stages),
-               "time": round(time.time(), 3)}  # a row as any other, for readers that do not know the mark
-        self._f.write(json.dumps(row) + "\n")
-        self._f.flush()
+        self.log("run/restart", 0.0, step, restart=list(stages))  # a row as any other, for readers that skip marks
 
     def close(self) -> None:
         self._f.close()
