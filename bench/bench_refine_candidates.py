@@ -97,6 +97,8 @@ def main() -> int:
     ap.add_argument("--eval-seed", type=int, default=1000)
     ap.add_argument("--scratch", default="runs/bench-candidates")
     ap.add_argument("--set", dest="sets", nargs="*", default=[], help="refine__K=V for the re-run (as learn's --set)")
+    ap.add_argument("--eval-rounds", default="all",
+                    help="rounds to evaluate, e.g. 4,8,12 (the clone, the kept one and the last are always evaluated)")
     ap.add_argument("--json", default="bench/results/refine_candidates.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -110,23 +112,32 @@ def main() -> int:
         reproduced = same_weights(res.policy, original)
         rows = []
         clone_sel = res.rounds[0]["lengths"]
+        last = len(res.rounds) - 1
+        wanted = (set(range(last + 1)) if args.eval_rounds == "all"
+                  else {int(x) for x in args.eval_rounds.split(",")} | {0, int(res.best_round), last})
         for cand, r in zip(res.candidates, res.rounds, strict=True):
-            ev = evaluate(cand, cfg["env_id"], {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
-            rows.append({"round": int(r["round"]), "selection_mean_length": float(r["mean_length"]),
-                         "selection_lengths": list(r["lengths"]), "selection_terminated": int(r["terminated"]),
-                         "selection_z": None if not rows else paired_z(r["lengths"], clone_sel),
-                         "eval_mean_return": float(ev.mean_return), "eval_terminated": int((~ev.truncated).sum()),
-                         "eval_returns": [float(x) for x in ev.returns]})
+            row = {"round": int(r["round"]), "selection_mean_length": float(r["mean_length"]),
+                   "selection_lengths": list(r["lengths"]), "selection_terminated": int(r["terminated"]),
+                   "selection_z": None if not rows else paired_z(r["lengths"], clone_sel),
+                   "play_mean_length": r.get("play_mean_length"), "branch_labels": r.get("branch_labels")}
+            if row["round"] in wanted:
+                ev = evaluate(cand, cfg["env_id"], {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
+                row.update({"eval_mean_return": float(ev.mean_return), "eval_terminated": int((~ev.truncated).sum()),
+                            "eval_returns": [float(x) for x in ev.returns]})
+            rows.append(row)
         for r in rows[1:]:
-            r["eval_z"] = paired_z(r["eval_returns"], rows[0]["eval_returns"])
-        sel = [r["selection_mean_length"] for r in rows]
-        evs = [r["eval_mean_return"] for r in rows]
-        rho = float(np.corrcoef(ranks(sel), ranks(evs))[0, 1]) if len(rows) > 2 else float("nan")
-        best_eval = int(np.argmax(evs))
+            if "eval_returns" in r:
+                r["eval_z"] = paired_z(r["eval_returns"], rows[0]["eval_returns"])
+        done = [r for r in rows if "eval_returns" in r]
+        sel = [r["selection_mean_length"] for r in done]
+        evs = [r["eval_mean_return"] for r in done]
+        rho = float(np.corrcoef(ranks(sel), ranks(evs))[0, 1]) if len(done) > 2 else float("nan")
+        best_eval = done[int(np.argmax(evs))]["round"]
+        kept_eval = next(r["eval_mean_return"] for r in done if r["round"] == res.best_round)
         out["runs"][str(run)] = {"env": cfg["env_id"], "seed": cfg["seed"], "kept_round": int(res.best_round),
                                  "reproduced_policy": reproduced if not args.sets else None,
                                  "selection_eval_rank_correlation": rho, "best_eval_round": best_eval,
-                                 "confirmation": res.confirmation, "candidates": rows}
+                                 "confirmation": res.confirmation, "final": res.final, "candidates": rows}
         print(f"\n{run} ({cfg['env_id']}, seed {cfg['seed']}): kept round {res.best_round}"
               + ("" if args.sets else f", policy.pt reproduced bit for bit: {'yes' if reproduced else 'NO'}"))
         print(f"| round | selection mean length (terminated / {len(clone_sel)}) | selection z vs clone | "
@@ -136,8 +147,13 @@ def main() -> int:
             b = "**" if r["round"] == res.best_round else ""
             zs = "-" if r["selection_z"] is None else f"{r['selection_z']:+.2f}"
             ze = f"{r['eval_z']:+.2f}" if "eval_z" in r else "-"
+            ev_s = f"{b}{r['eval_mean_return']:.2f}{b} ({r['eval_terminated']})" if "eval_returns" in r else "-"
             print(f"| {b}{r['round']}{b} | {r['selection_mean_length']:.1f} ({r['selection_terminated']}) | {zs} | "
-                  f"{b}{r['eval_mean_return']:.2f}{b} ({r['eval_terminated']}) | {ze} |")
+                  f"{ev_s} | {ze} |")
+        if res.final is not None:
+            f = res.final
+            print(f"the last candidate (round {f['round']}) against the kept round {f['kept_before']}: z "
+                  f"{f['z']:+.2f}: " + ("promoted" if f["promoted"] else "not promoted"))
         if res.confirmation is not None:
             c = res.confirmation
             print(f"confirmation on {c['episodes']} fresh episodes: round {c['runner_up']} "
@@ -145,8 +161,7 @@ def main() -> int:
                   f"{c['kept_mean_length']:.1f}, z {c['z']:+.2f}: "
                   + ("promoted" if c["promoted"] else "not promoted"))
         print(f"rank correlation, selection against evaluation: {rho:+.2f}; best on the evaluation: round "
-              f"{best_eval} ({evs[best_eval]:.2f}), kept: round {res.best_round} ({evs[res.best_round]:.2f})",
-              flush=True)
+              f"{best_eval} ({max(evs):.2f}), kept: round {res.best_round} ({kept_eval:.2f})", flush=True)
         atomic_write_json(args.json, out)
     return 0
 

@@ -1,12 +1,13 @@
 """The round refine should have kept, replayed from the candidate rows it logged (refine.json's candidates, or
-RefineResult.rounds): each candidate against the best before it, by `promotes`. Shared by the unit and e2e tests,
-so both check the loop's bookkeeping against the same rule whatever promote_z is."""
+RefineResult.rounds): each candidate against the best before it, by `promotes`, then the last one against the kept
+one by `final_z`. Shared by the unit and e2e tests, so both check the loop's bookkeeping against the same rule
+whatever promote_z and final_z are."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from vidimit.refine import RefineConfig, Score, promotes
+from vidimit.refine import RefineConfig, Score, paired_z, promotes
 
 
 def score_of(lengths: list[int]) -> Score:
@@ -23,4 +24,8 @@ def kept_round(rows: list[dict], cfg: RefineConfig) -> int:
     for r in rows[1:]:
         if promotes(score(r), score(best), cfg):
             best = r
+    last = rows[-1]
+    if cfg.final_z > 0 and last is not best and score(last).key() > score(best).key() \
+            and paired_z(score(last).lengths, score(best).lengths) >= cfg.final_z:
+        best = last
     return best["round"]

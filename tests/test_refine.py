@@ -139,6 +139,63 @@ def test_refine_promotes_a_candidate_only_when_it_clearly_beats_the_best(clone, 
     assert [r["round"] for r in res.rounds if r.get("best")] == ([0, 1] if z == 0 else [0, 2])
 
 
+@pytest.mark.parametrize("final_z, kept", [(0.0, 0), (1.0, 2), (2.5, 0)])
+def test_the_last_candidate_replaces_the_kept_one_if_it_beats_it_by_final_z(clone, monkeypatch, final_z, kept):
+    """Neither round clears promote_z 2 against the clone; the last one (round 2) beats it by a paired z between 1
+    and 2, so the one planned comparison at the end keeps it with final_z 1, not with 0 (off) or 2.5."""
+    import vidimit.refine as refine_mod
+    from vidimit.refine import paired_z
+
+    policy, frames, actions = clone
+    lengths = [[50, 90, 30, 100, 70, 40], [40, 80, 20, 90, 60, 30], [60, 85, 45, 100, 75, 45]]
+    assert 1.0 < paired_z(lengths[2], lengths[0]) < 2.0
+    scripted = iter(lengths)
+    monkeypatch.setattr(refine_mod, "score_policy", lambda *args, **kwargs: score_of(next(scripted)))
+    seen: list[int] = []
+    cfg = RefineConfig(**{**TINY.__dict__, "select_episodes": 6, "final_z": final_z})
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False,
+                        on_best=lambda p, row: seen.append(row["round"]))
+    assert [r["round"] for r in res.rounds] == [0, 1, 2]
+    assert res.best_round == kept == kept_round(res.rounds, cfg)
+    assert seen == ([0, 2] if kept else [0]) and (res.policy is res.candidates[kept])
+    assert (res.final is None) == (final_z == 0)
+    if res.final is not None:
+        assert res.final["promoted"] == (kept == 2) and res.final["kept_before"] == 0
+
+
+@pytest.mark.parametrize("play_from", ["best", "latest"])
+def test_rounds_play_and_fine_tune_the_best_or_the_newest_candidate(clone, monkeypatch, play_from):
+    """Round 1 scores worse than the clone (never promoted): with play_from "best" round 2 plays and fine-tunes the
+    clone again, with "latest" it plays and fine-tunes round 1's candidate (DAgger's on-policy data)."""
+    import vidimit.refine as refine_mod
+
+    policy, frames, actions = clone
+    scripted = iter([[90, 100, 80, 100], [50, 40, 60, 30], [60, 50, 70, 40]])
+    monkeypatch.setattr(refine_mod, "score_policy", lambda *args, **kwargs: score_of(next(scripted)))
+    played, inits = [], []
+    real_play, real_train = refine_mod.play_episode, refine_mod.train_policy
+
+    def play(p, *args, **kwargs):
+        played.append(p)
+        return real_play(p, *args, **kwargs)
+
+    def train(*args, **kwargs):
+        inits.append(kwargs["init"])
+        return real_train(*args, **kwargs)
+
+    monkeypatch.setattr(refine_mod, "play_episode", play)
+    monkeypatch.setattr(refine_mod, "train_policy", train)
+    cfg = RefineConfig(**{**TINY.__dict__, "select_episodes": 4, "play_from": play_from})
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
+    assert [r["round"] for r in res.rounds] == [0, 1, 2] and res.best_round == 0
+    round1 = res.candidates[1]
+    assert round1 is not policy
+    want = policy if play_from == "best" else round1
+    assert inits == [policy, want]
+    half = len(played) // 2
+    assert all(p is policy for p in played[:half]) and all(p is want for p in played[half:])
+
+
 @pytest.mark.parametrize("fresh, promoted", [([90, 100, 80, 100, 95, 85], True), ([60, 95, 40, 100, 80, 50], False)])
 def test_confirmation_judges_the_runner_up_on_fresh_seeds_only(clone, monkeypatch, fresh, promoted):
     """The clone drew lucky selection seeds, so promote_z 2 keeps it; the runner-up (round 2, the best-looking
@@ -212,7 +269,8 @@ def test_selection_play_and_confirmation_seeds_never_meet():
 @pytest.mark.parametrize("kw", [{"env_steps": -1}, {"method": "gail"}, {"explore": 1.0}, {"play_episodes": 0},
                                 {"max_episode_steps": 0}, {"confirm_episodes": -1}, {"select_episodes": 1001},
                                 {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
-                                {"branch_stride": 0}, {"branch_weight": 0}])
+                                {"branch_stride": 0}, {"branch_weight": 0},
+                                {"play_from": "worst"}, {"final_z": -1.0}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

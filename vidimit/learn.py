@@ -344,7 +344,11 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     summary["merged_actions"] = [list(g) for g in merged]
     summary["inference_warning"] = drift  # the warning of the last cycle (from the state after a resume)
     summary["inference_cycle"] = inference_cycle  # the cycle whose f and actions the policy learned from
-    summary.update({k: v for k, v in refined.items() if k not in ("refine_candidates", "refine_confirmation")})
+    summary.update({k: v for k, v in refined.items() if k not in ("refine_candidates", "refine_confirmation",
+                                                                    "refine_final")})
+    if "refine_final" in refined:
+        summary["refine_final_z"] = refined["refine_final"]["z"]
+        summary["refine_final_promoted"] = refined["refine_final"]["promoted"]
     if "refine_confirmation" in refined:
         summary["refine_confirm_z"] = refined["refine_confirmation"]["z"]
         summary["refine_confirm_promoted"] = refined["refine_confirmation"]["promoted"]
@@ -653,6 +657,12 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
     out = {"refine_env_steps": int(res.env_steps), "refine_best_round": int(res.best_round),
            "refine_rounds": max(0, len(res.rounds) - 1), "refine_seconds": time.perf_counter() - t0,
            "refine_method": cfg.refine.method, "refine_candidates": res.rounds}
+    if res.final is not None:
+        f = res.final
+        out["refine_final"] = f
+        sys.stderr.write(f"vidimit learn: refine: the last candidate (round {f['round']}) against the kept "
+                         f"{f['kept_before']}: z {f['z']:.2f}, needs {cfg.refine.final_z:g}: "
+                         f"{'promoted' if f['promoted'] else 'not promoted'}\n")
     if res.confirmation is not None:
         c = res.confirmation
         out["refine_confirmation"] = c

@@ -70,6 +70,7 @@ from vidimit.policy import TrainedPolicy, train_policy
 from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
 
 METHODS = ("self_imitation", "dagger", "branch")
+PLAYERS = ("best", "latest")
 # one training seed's block of episode seeds, from RefineConfig.seed_base + _SEED_BLOCK * (seed % 1000): selection
 # at +0, round r's play at +_PLAY_OFFSET + r * play_episodes, the confirmation at +_CONFIRM_OFFSET
 _SEED_BLOCK = 10_000
@@ -106,6 +107,12 @@ class RefineConfig:
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
     seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
     confirm_episodes / confirm_z: the confirmation of the runner-up on fresh seeds (module docstring); 0 = off.
+    play_from: "best", each round plays and fine-tunes the best policy so far; "latest", the newest candidate
+    (DAgger's on-policy data, whether or not it was promoted).
+    final_z: after the rounds, the last candidate (the one fine-tuned on the most play, chosen before any score)
+    replaces the kept one if its lengths beat the kept one's on the selection seeds by this many standard errors of
+    the paired difference; 0 = off. One comparison planned in advance, so it needs no margin against the luckiest
+    of several.
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -135,10 +142,14 @@ class RefineConfig:
     confirm_episodes: int = 0  # 0 = off; else at most this many fresh paired episodes (see the module docstring)
     confirm_z: float = 0.5
     threads: int = 1
+    play_from: str = "best"  # "best": each round plays and fine-tunes the best so far; "latest": the newest candidate
+    final_z: float = 0.0  # > 0: after the rounds the last candidate replaces the kept one if it beats it by this z
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise InputError(f"refine method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.play_from not in PLAYERS:
+            raise InputError(f"refine play_from must be one of {', '.join(PLAYERS)}, got {self.play_from!r}")
         if self.env_steps < 0:
             raise InputError(f"--refine-steps must be >= 0, got {self.env_steps}")
         if self.rounds < 0 or self.play_episodes < 1 or self.select_episodes < 1:
@@ -147,6 +158,8 @@ class RefineConfig:
             raise InputError(f"refine explore must be in [0, 1), got {self.explore}")
         if self.horizon < 0 or self.epochs <= 0 or self.lr <= 0:
             raise InputError("refine needs horizon >= 0, epochs > 0 and lr > 0")
+        if self.final_z < 0:
+            raise InputError(f"refine final_z must be >= 0 (0 = off), got {self.final_z}")
         if self.promote_z < 0:
             raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
         if self.branch_stride < 1 or self.branch_weight < 1:
@@ -479,6 +492,7 @@ class RefineResult:
     episode_limit: int = 0  # the cap on one episode that refine used
     candidates: list[TrainedPolicy] = field(default_factory=list)  # every scored candidate, rounds' order
     confirmation: dict[str, Any] | None = None  # the runner-up against the kept one on fresh seeds, if it ran
+    final: dict[str, Any] | None = None  # the last candidate against the kept one (final_z > 0), if it ran
 
     @property
     def improved(self) -> bool:
@@ -569,7 +583,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             worst_case = (cfg.play_episodes + len(sel)) * limit
             if steps + worst_case > cfg.env_steps:
                 break
-            # Play for data: the best policy so far, a little exploration, seeds of this round.
+            # Play for data: the best policy so far (or the newest candidate), a little exploration, this round's seeds.
+            player = cands[-1] if cfg.play_from == "latest" else best
             tp = time.perf_counter()
             eps = []
             dagger = cfg.method == "dagger"
@@ -578,10 +593,10 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             for i, s in enumerate(play_seeds(cfg, seed, r)):
                 rng = np.random.default_rng([int(seed) % (2**32), r, i])
                 if branching:  # greedy: the failures to branch from are the policy's own
-                    e = play_episode(best, env, s, limit, 0.0, None, snapshot_every=cfg.branch_stride,
+                    e = play_episode(player, env, s, limit, 0.0, None, snapshot_every=cfg.branch_stride,
                                      snapshot_keep=cfg.horizon // cfg.branch_stride + 1)
                 else:
-                    e = play_episode(best, env, s, limit, cfg.explore, rng, signals if dagger else None,
+                    e = play_episode(player, env, s, limit, cfg.explore, rng, signals if dagger else None,
                                      dagger=dagger)
                 eps.append(e)
                 steps += e.length
@@ -591,7 +606,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 tally: Counter[str] = Counter()
                 reserve = len(sel) * limit  # the round's candidate must still be scored
                 for e in eps:
-                    labs, spent, counts = branch_labels(best, env, e, limit, cfg.horizon, cfg.branch_stride,
+                    labs, spent, counts = branch_labels(player, env, e, limit, cfg.horizon, cfg.branch_stride,
                                                         max(0, cfg.env_steps - steps - reserve))
                     steps += spent
                     bar.update(spent)
@@ -641,10 +656,10 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             actions = [*expert_actions, *kept_actions]
             valid = [*ev, *kept_valid]
             if sum(int(v.sum()) for v in kept_valid) == 0:
-                cand = best  # nothing to learn from this round's play
+                cand = player  # nothing to learn from this round's play
             else:
                 cand = train_policy(frames, actions, valid, n, ft_cfg, seed=int(seed) * 100 + r, log=log,
-                                    init=best, log_prefix="refine_policy", step0=(r - 1) * 100_000, device=device)
+                                    init=player, log_prefix="refine_policy", step0=(r - 1) * 100_000, device=device)
             train_s += time.perf_counter() - tt
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept, **extra})
             cands.append(cand)
@@ -656,6 +671,21 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                     on_best(best, row)
             if log is not None:
                 log("refine/best_mean_length", steps, best_score.mean_length)
+        final = None
+        last = len(cands) - 1
+        if cfg.final_z > 0 and last > 0 and best_round != last:
+            z = paired_z(scores[last].lengths, best_score.lengths)
+            promoted = bool(scores[last].key() > best_score.key() and z >= cfg.final_z)
+            final = {"round": last, "kept_before": best_round, "z": z, "promoted": promoted}
+            if log is not None:
+                log("refine/final_z", steps, z)
+            if promoted:
+                best, best_score, best_round = cands[last], scores[last], last
+                rows[last]["best"] = True
+                if on_best is not None:
+                    on_best(best, rows[last])
+                if log is not None:
+                    log("refine/best_mean_length", steps, best_score.mean_length)
         confirmation = None
         n_pairs = min(cfg.confirm_episodes, (cfg.env_steps - steps) // (2 * limit))
         if cfg.confirm_episodes > 0 and len(cands) > 1 and n_pairs >= CONFIRM_MIN:
@@ -687,5 +717,5 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         bar.close()
         torch.set_num_threads(prev_threads)
     return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit, cands,
-                        confirmation)
+                        confirmation, final)
 
