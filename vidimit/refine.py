@@ -89,9 +89,10 @@ class RefineConfig:
     23.24 against 16.66 / 18.78 / 16.90) where self-imitation's did not, and refine kept round 3 at seed 0 (21.94);
     on Flapper its rounds play about as self-imitation's (below the clone), and refine keeps the clone.
 
-    rounds 5, not 3: at training seeds 0 / 1 / 2 (Flapper, 50 episodes) 3 rounds kept rounds 3 / 3 / 2 and returned
-    118.54 / 116.85 / 109.20; with 5 the same first rounds (same seeds), and seed 2 kept its round 4: 114.49. Later
-    rounds that play worse on refine's own episodes are not kept, so more rounds only add candidates.
+    rounds 15: the budget, not the count, ends refine (170,000 env steps fit 3 rounds of Flapper and 4 of Catcher,
+    as with the earlier 5), so `--refine-steps N` alone buys more rounds: on Catcher rounds keep improving past the
+    4th (seed 1 with 400,000 steps: round 4 24.02, round 9 27.24, round 10 25.08 on 50 episodes against the clone's
+    18.78; BENCHMARKS.md, "Session 11"). Rounds that play worse on refine's own episodes are not kept.
 
     env_steps: the whole env-step budget of refine (play + selection); 0 turns refine off.
     rounds: at most this many play-and-fine-tune rounds (fewer when the budget runs out).
@@ -112,7 +113,10 @@ class RefineConfig:
     final_z: after the rounds, the last candidate (the one fine-tuned on the most play, chosen before any score)
     replaces the kept one if its lengths beat the kept one's on the selection seeds by this many standard errors of
     the paired difference; 0 = off. One comparison planned in advance, so it needs no margin against the luckiest
-    of several.
+    of several. 1 (session 11; BENCHMARKS.md, "Session 11"): on session 10's candidates (every one evaluated on 50
+    episodes) it keeps Catcher's round 4 at seeds 1 / 2 (24.02 / 23.24 against the clones' 18.78 / 16.90; selection
+    z +1.70 / +1.40, under promote_z), changes nothing at Catcher seed 0 and Flapper seeds 0 / 2, and at Flapper
+    seed 1 keeps round 3 (119.30 against the clone's 122.99, z +1.64).
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -124,7 +128,7 @@ class RefineConfig:
 
     method: str = "branch"
     env_steps: int = 170_000
-    rounds: int = 5
+    rounds: int = 15
     play_episodes: int = 20
     select_episodes: int = 20
     signal_episodes: int = 5  # of the selection episodes, those that also measure the estimated reward
@@ -143,7 +147,7 @@ class RefineConfig:
     confirm_z: float = 0.5
     threads: int = 1
     play_from: str = "best"  # "best": each round plays and fine-tunes the best so far; "latest": the newest candidate
-    final_z: float = 0.0  # > 0: after the rounds the last candidate replaces the kept one if it beats it by this z
+    final_z: float = 1.0  # > 0: after the rounds the last candidate replaces the kept one if it beats it by this z
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
