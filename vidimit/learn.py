@@ -660,8 +660,9 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
     if res.final is not None:
         f = res.final
         out["refine_final"] = f
-        sys.stderr.write(f"vidimit learn: refine: the last candidate (round {f['round']}) against the kept "
-                         f"{f['kept_before']}: z {f['z']:.2f}, needs {cfg.refine.final_z:g}: "
+        sys.stderr.write(f"vidimit learn: refine: the last candidate (round {f['round']}) against the kept one "
+                         f"(round {f['kept_before']}, 0 = the clone): z {f['z']:.2f}, needs {cfg.refine.final_z:g} "
+                         "(refine__final_z): "
                          f"{'promoted' if f['promoted'] else 'not promoted'}\n")
     if res.confirmation is not None:
         c = res.confirmation

@@ -36,7 +36,9 @@ episodes, on seeds of their own (`selection_seeds`: from `seed_base` up, never a
 and the one with the longest mean episode is kept (ties: the higher mean estimated reward; ties again: the
 earlier one, so the clone unless something beat it), but only if its lengths beat the best so far's on the
 same seeds by `promote_z` standard errors of the paired difference: the best of several candidates scored on
-20 noisy episodes is often only the luckiest. Rounds fine-tune the best policy so far. Episode length
+20 noisy episodes is often only the luckiest. After the rounds the last candidate, which no score chose, gets one
+planned comparison with the kept one and replaces it if it beats it by `final_z`. Rounds fine-tune the best
+policy so far (`play_from`). Episode length
 is what a failure-ends-the-episode game rewards and the only outcome refine may see; the estimated reward
 (how expert-like the motion is) ranks candidates that all reach the time limit.
 
