@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vidimit.refine import RefineConfig, Score, paired_z, promotes
+from vidimit.refine import RefineConfig, Score, promotes
 
 
 def score_of(lengths: list[int]) -> Score:
@@ -25,7 +25,6 @@ def kept_round(rows: list[dict], cfg: RefineConfig) -> int:
         if promotes(score(r), score(best), cfg):
             best = r
     last = rows[-1]
-    if cfg.final_z > 0 and last is not best and score(last).key() > score(best).key() \
-            and paired_z(score(last).lengths, score(best).lengths) >= cfg.final_z:
+    if cfg.final_z > 0 and last is not best and promotes(score(last), score(best), cfg, z=cfg.final_z):
         best = last
     return best["round"]

@@ -344,14 +344,12 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     summary["merged_actions"] = [list(g) for g in merged]
     summary["inference_warning"] = drift  # the warning of the last cycle (from the state after a resume)
     summary["inference_cycle"] = inference_cycle  # the cycle whose f and actions the policy learned from
-    summary.update({k: v for k, v in refined.items() if k not in ("refine_candidates", "refine_confirmation",
-                                                                    "refine_final")})
-    if "refine_final" in refined:
-        summary["refine_final_z"] = refined["refine_final"]["z"]
-        summary["refine_final_promoted"] = refined["refine_final"]["promoted"]
-    if "refine_confirmation" in refined:
-        summary["refine_confirm_z"] = refined["refine_confirmation"]["z"]
-        summary["refine_confirm_promoted"] = refined["refine_confirmation"]["promoted"]
+    checks = {"refine_final": "refine_final", "refine_confirmation": "refine_confirm"}  # refine.json key: summary's
+    summary.update({k: v for k, v in refined.items() if k != "refine_candidates" and k not in checks})
+    for key, name in checks.items():  # a check's outcome, not its episode lengths
+        if key in refined:
+            summary[f"{name}_z"] = refined[key]["z"]
+            summary[f"{name}_promoted"] = refined[key]["promoted"]
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
         summary["truth_agreement"] = float(np.mean(agree))

@@ -462,12 +462,14 @@ def paired_z(a: Sequence[float], b: Sequence[float]) -> float:
     return float(d.mean() / se)
 
 
-def promotes(cand: Score, best: Score, cfg: RefineConfig) -> bool:
-    """Whether a candidate replaces the best so far: a better Score.key(), and with cfg.promote_z > 0 also
-    paired episode lengths at least that many standard errors above the best's."""
+def promotes(cand: Score, best: Score, cfg: RefineConfig, z: float | None = None) -> bool:
+    """Whether a candidate replaces the best so far: a better Score.key(), and with a margin z > 0 (default
+    cfg.promote_z; the final check passes cfg.final_z) also paired episode lengths at least that many standard
+    errors above the best's."""
+    need = cfg.promote_z if z is None else z
     if not cand.key() > best.key():
         return False
-    return cfg.promote_z <= 0 or paired_z(cand.lengths, best.lengths) >= cfg.promote_z
+    return need <= 0 or paired_z(cand.lengths, best.lengths) >= need
 
 
 def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
@@ -681,7 +683,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         last = len(cands) - 1
         if cfg.final_z > 0 and last > 0 and best_round != last:
             z = paired_z(scores[last].lengths, best_score.lengths)
-            promoted = bool(scores[last].key() > best_score.key() and z >= cfg.final_z)
+            promoted = promotes(scores[last], best_score, cfg, z=cfg.final_z)
             final = {"round": last, "kept_before": best_round, "z": z, "promoted": promoted}
             if log is not None:
                 log("refine/final_z", steps, z)
