@@ -30,17 +30,19 @@ import vidimit.refine as refine_mod
 from vidimit.cli import main as cli_main
 from vidimit.errors import InputError
 from vidimit.evaluate import evaluate
+from vidimit.explorer import make_env
 from vidimit.learn import apply_settings, config_from_dict, config_to_dict
-from vidimit.policy import load_policy
-from vidimit.refine import paired_z
+from vidimit.policy import average_policies, load_policy
+from vidimit.refine import paired_z, score_policy, selection_seeds
 from vidimit.runs import atomic_write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _stamp import stamp
 
 
-def rerun_refine(run: Path, scratch: Path, sets: list[str]) -> Any:
-    """Refine re-run from `run`'s clone in a copy at `scratch`; returns its RefineResult (every candidate)."""
+def rerun_refine(run: Path, scratch: Path, sets: list[str]) -> tuple[Any, tuple[Any, Any, Any]]:
+    """Refine re-run from `run`'s clone in a copy at `scratch`; returns its RefineResult (every candidate) and the
+    expert samples it was given (frames, actions, valid)."""
     if scratch.exists():
         shutil.rmtree(scratch)
     shutil.copytree(run, scratch)
@@ -48,6 +50,8 @@ def rerun_refine(run: Path, scratch: Path, sets: list[str]) -> Any:
         (scratch / name).unlink(missing_ok=True)
     for rrd in scratch.glob("*.rrd"):
         rrd.unlink()
+    if not (scratch / "policy_bc.pt").is_file():  # a run learned with --refine-steps 0: policy.pt is its clone
+        shutil.copy(scratch / "policy.pt", scratch / "policy_bc.pt")
     shutil.copy(scratch / "policy_bc.pt", scratch / "policy.pt")
     raw = json.loads((scratch / "config.json").read_text())
     for kv in sets:
@@ -63,6 +67,7 @@ def rerun_refine(run: Path, scratch: Path, sets: list[str]) -> Any:
 
     def keeping(*a: Any, **k: Any) -> Any:  # learn imports refine_policy at call time: this one is used
         kept["result"] = original(*a, **k)
+        kept["expert"] = (a[2], a[3], a[4])  # the expert samples (for --average's bias calibration)
         return kept["result"]
 
     refine_mod.refine_policy = keeping
@@ -72,7 +77,7 @@ def rerun_refine(run: Path, scratch: Path, sets: list[str]) -> Any:
         refine_mod.refine_policy = original
     if rc not in (0, None) or "result" not in kept:
         raise SystemExit(f"{run}: the refine re-run failed (exit {rc})")
-    return kept["result"]
+    return kept["result"], kept["expert"]
 
 
 def same_weights(a: Any, b: Any) -> bool:
@@ -99,6 +104,9 @@ def main() -> int:
     ap.add_argument("--set", dest="sets", nargs="*", default=[], help="refine__K=V for the re-run (as learn's --set)")
     ap.add_argument("--eval-rounds", default="all",
                     help="rounds to evaluate, e.g. 4,8,12 (the clone, the kept one and the last are always evaluated)")
+    ap.add_argument("--average", action="store_true",
+                    help="also evaluate weight averages of the candidates (vidimit.policy.average_policies, the "
+                         "bias calibrated on the expert samples): of all of them, of the rounds, of the kept and later")
     ap.add_argument("--json", default="bench/results/refine_candidates.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -107,7 +115,9 @@ def main() -> int:
     for i, run_s in enumerate(args.runs):
         run = Path(run_s)
         cfg = json.loads((run / "config.json").read_text())
-        res = rerun_refine(run, Path(args.scratch) / f"{i}-{run.name}", args.sets)
+        scratch = Path(args.scratch) / f"{i}-{run.name}"
+        res, expert = rerun_refine(run, scratch, args.sets)
+        run_cfg = config_from_dict(json.loads((scratch / "config.json").read_text()))
         original, _ = load_policy(run / "policy.pt")
         reproduced = same_weights(res.policy, original)
         rows = []
@@ -125,10 +135,27 @@ def main() -> int:
                 row.update({"eval_mean_return": float(ev.mean_return), "eval_terminated": int((~ev.truncated).sum()),
                             "eval_returns": [float(x) for x in ev.returns]})
             rows.append(row)
+        if args.average:
+            groups = {"mean of all": list(range(last + 1)), "mean of the rounds": list(range(1, last + 1)),
+                      "mean of the kept and later": list(range(int(res.best_round), last + 1))}
+            seen: list[list[int]] = []
+            for name, idx in groups.items():
+                if len(idx) < 2 or idx in seen:  # (the kept one is the clone: "all" again)
+                    continue
+                seen.append(idx)
+                avg = average_policies([res.candidates[j] for j in idx], *expert)
+                sc = score_policy(avg, make_env(cfg["env_id"], cfg.get("env_kwargs") or {}),
+                                  selection_seeds(run_cfg.refine, run_cfg.seed), res.episode_limit)
+                ev = evaluate(avg, cfg["env_id"], {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
+                rows.append({"round": name, "members": idx, "selection_mean_length": sc.mean_length,
+                             "selection_lengths": list(sc.lengths), "selection_terminated": sc.terminated,
+                             "selection_z": paired_z(sc.lengths, clone_sel),
+                             "eval_mean_return": float(ev.mean_return), "eval_terminated": int((~ev.truncated).sum()),
+                             "eval_returns": [float(x) for x in ev.returns]})
         for r in rows[1:]:
             if "eval_returns" in r:
                 r["eval_z"] = paired_z(r["eval_returns"], rows[0]["eval_returns"])
-        done = [r for r in rows if "eval_returns" in r]
+        done = [r for r in rows if "eval_returns" in r and isinstance(r["round"], int)]
         sel = [r["selection_mean_length"] for r in done]
         evs = [r["eval_mean_return"] for r in done]
         rho = float(np.corrcoef(ranks(sel), ranks(evs))[0, 1]) if len(done) > 2 else float("nan")

@@ -16,6 +16,7 @@ from vidimit.policy import (
     PolicyConfig,
     TrainedPolicy,
     _Samples,
+    average_policies,
     balanced_accuracy,
     calibrate_bias,
     class_weights,
@@ -134,6 +135,34 @@ def test_train_policy_fine_tunes_from_init_and_leaves_it_alone() -> None:
     train_policy(frames, actions, None, 2, still, seed=5, init=base, log=lambda m, s, v: logged.append(m),
                  log_prefix="refine_policy")
     assert logged and all(m.startswith("refine_policy/") for m in logged)
+
+
+def test_average_policies_means_the_weights_and_calibrates_the_bias() -> None:
+    """refine's weight average: the mean of each weight, input standardisation kept, the decision bias calibrated
+    on the given samples so the averaged net picks each action as often as their labels do; ensembles refused."""
+    frames, actions = _square_task(n_videos=2, T=60)
+    cfg = TINY.__class__(**{**TINY.__dict__, "epochs": 1})
+    a = train_policy(frames, actions, None, 2, cfg, seed=3)
+    b = train_policy(frames, actions, None, 2, cfg, seed=3, init=a)  # fine-tuned from a, as refine's rounds are
+    avg = average_policies([a, b], frames, actions, None)
+    sa, sb, sm = a.model.state_dict(), b.model.state_dict(), avg.model.state_dict()
+    moved = [k for k in sa if torch.is_floating_point(sa[k]) and not torch.equal(sa[k], sb[k])]
+    assert moved  # the two nets differ, so the mean is a third net
+    for k in sa:
+        torch.testing.assert_close(sm[k], (sa[k] + sb[k]) / 2, atol=1e-6, rtol=0)
+    x = stack_frames(frames[0])[:60]
+    rate = float(np.mean(np.concatenate(actions)))
+    stacks = np.concatenate([stack_frames(f)[: len(a_)] for f, a_ in zip(frames, actions, strict=True)])
+    assert float(np.mean(avg.act_batch(stacks))) == pytest.approx(rate, abs=0.02)
+    one = average_policies([a], frames, actions, None)  # one member: its own net, calibrated on these samples
+    np.testing.assert_allclose(one.model(torch.from_numpy(x)).detach().numpy(),
+                               a.model(torch.from_numpy(x)).detach().numpy(), atol=1e-6)
+    assert sa["in_mean"].data_ptr() != sm["in_mean"].data_ptr()  # a copy: the members are left alone
+    ens = train_policy(frames, actions, None, 2, TINY.__class__(**{**cfg.__dict__, "ensemble": 2}), seed=3)
+    with pytest.raises(ValueError, match="single nets"):
+        average_policies([ens, ens], frames, actions, None)
+    with pytest.raises(ValueError, match="at least one"):
+        average_policies([], frames, actions, None)
 
 
 def test_bad_training_input() -> None:

@@ -684,6 +684,44 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
         torch.set_num_threads(prev_threads)
 
 
+def average_policies(policies: Sequence[TrainedPolicy], frames80: Sequence[np.ndarray],
+                     actions: Sequence[np.ndarray], valid: Sequence[np.ndarray] | None) -> TrainedPolicy:
+    """One net whose weights are the mean of `policies`' (single nets of one architecture, fine-tuned from one
+    clone, as refine's candidates are), its decision bias calibrated anew on these training samples.
+
+    Why: nets trained on the same labels with different noise play within +-4 of each other (BENCHMARKS.md,
+    "Session 9"), and a strong clone is one lucky draw among them; fine-tuned copies of one net stay in one basin,
+    where the mean of their weights is a net too and averages that noise out (stochastic weight averaging)."""
+    import torch
+
+    if not policies:
+        raise ValueError("average_policies needs at least one policy")
+    if any(_n_members(p.model) != 1 for p in policies):
+        raise ValueError("average_policies averages single nets, not ensembles")
+    n = policies[0].n_actions
+    states = [p.model.state_dict() for p in policies]
+    if any(s.keys() != states[0].keys() or p.n_actions != n for s, p in zip(states, policies, strict=True)):
+        raise ValueError("average_policies needs nets of one architecture")
+    model = copy.deepcopy(policies[0].model)
+    mean = {}
+    for k, v in states[0].items():
+        if torch.is_floating_point(v):
+            mean[k] = torch.stack([s[k].to(torch.float64) for s in states]).mean(0).to(v.dtype)
+        else:
+            mean[k] = v.clone()
+    model.load_state_dict(mean)
+    model.eval()
+    cfg = policies[0].cfg
+    samples = _Samples(frames80, actions, valid, n)
+    sel = np.arange(len(samples.labels))
+    rates = np.bincount(samples.labels, minlength=n) / max(1, len(sel))
+    if cfg.calibrate and len(sel):
+        bias = calibrate_bias(_predict_logits(model, samples, sel), rates)
+    else:
+        bias = np.zeros(n, np.float32)
+    return TrainedPolicy(model, bias, cfg, policies[0].stats)
+
+
 def _prefixed(log: LogFn, prefix: str) -> LogFn:
     """`log` with the metrics' leading "policy/" replaced by `prefix/` (fine-tuning curves of another stage)."""
     def out(metric: str, step: int, value: float) -> None:
