@@ -25,7 +25,7 @@ def fitted():
 
 def test_fits_flappy_physics_to_subpixel(fitted):
     dyn, _tr, logs = fitted
-    assert dyn.net[0].out_features == 16  # the paper's one hidden layer of 16 units
+    assert dyn.net[0].out_features == 64  # one hidden layer of 64 units (the paper: 16; DynamicsConfig says why)
     rng = np.random.default_rng(5)
     test = explorer_transitions(10, rng)
     err = np.abs(dyn.predict(test.phi, test.actions) - test.next_phi)

@@ -96,7 +96,8 @@ def test_videos_at_another_resolution_are_seen_at_the_envs_scale(one_video, tmp_
         summary = learn([small], cfg, tmp_path / "run", progress=False)
     note = [ln for ln in err.getvalue().splitlines() if "rescaled" in ln]
     assert len(note) == 1 and "216x384" in note[0] and "x1.333" in note[0], err.getvalue()[-2000:]
-    assert "warning" not in err.getvalue()
+    # no warning about the video or its track (this micro learn's f is too short to pin every action: that one may)
+    assert not [ln for ln in err.getvalue().splitlines() if "warning" in ln and "tell the actions apart" not in ln]
     assert summary["detector_found_fraction"] > 0.99 and summary["replay_size"] > 100
     from vidimit.detectors import load_track
 
@@ -147,3 +148,35 @@ def test_learn_goes_back_to_the_surest_cycle_when_the_last_one_is_unsure(one_vid
     assert (run / "surest" / "dynamics.pt").is_file()
     state = json.loads((run / "state.json").read_text())
     assert state["surest"]["cycle"] == 1 and state["inference_cycle"] == s["inference_cycle"]
+
+
+@pytest.mark.parametrize("unsure", [0.0, 0.1])
+def test_learn_says_so_when_f_cannot_tell_the_actions_apart_on_many_expert_steps(one_video, tmp_path, monkeypatch,
+                                                                                   capsys, unsure):
+    """Every cycle's margins made up: under 1 on a tenth of the expert's steps (an f that cannot pin the actions
+    there, as a 16-unit f on Flapper seed 0 did with 8.8%) -> one warning line that says how many and what to try;
+    none when every margin is large."""
+    import vidimit.learn as learn_mod
+    from vidimit.refine import RefineConfig
+
+    real = learn_mod.infer_expert_actions
+
+    def infer(experts, dynamics, cfg, merged_before):
+        inferred, merged = real(experts, dynamics, cfg, merged_before)
+        out = []
+        for inf in inferred:
+            conf = np.full_like(inf.confidence, 5.0)
+            conf[: round(unsure * len(conf))] = 0.5
+            out.append(dataclasses.replace(inf, confidence=conf))
+        return out, merged
+
+    monkeypatch.setattr(learn_mod, "infer_expert_actions", infer)
+    s = learn([one_video], dataclasses.replace(_micro(seed=6), refine=RefineConfig(env_steps=0)), tmp_path / "run",
+              progress=False, out=io.StringIO())
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if "cannot tell the actions apart" in ln]
+    assert s["inferred_low_confidence_fraction"] == pytest.approx(unsure, abs=0.01)
+    if unsure:
+        assert len(lines) == 1 and "10.0% of the expert's steps" in lines[0] and "--steps" in lines[0], err
+    else:
+        assert not lines, err

@@ -1,9 +1,10 @@
-"""The dynamics model f(phi_t, a_t) -> phi_{t+1} (paper 2.2.1 and 3.3): an MLP with one hidden layer of 16 units.
+"""The dynamics model f(phi_t, a_t) -> phi_{t+1} (paper 2.2.1 and 3.3): an MLP with one hidden layer (64 units; the
+paper's 16 fit Flapper only for some initialisations: `DynamicsConfig.hidden`).
 
 Fit by MSE on the explorer's transitions (minibatches drawn with the replay buffer's reward priorities, see
 vidimit.replay). Inputs are standardised and the model predicts the standardised DELTA phi_{t+1} - phi_t: the
 delta is small and nearly action-determined (a flap sets vy), where the absolute next phi is dominated by
-phi_t, so an MLP of 16 units fits it to a fraction of a pixel.
+phi_t, so a small MLP fits it to a fraction of a pixel.
 
 Actions: discrete ([N] int, one-hot inside) or continuous ([N, A] float, standardised inside). `torch_forward`
 is differentiable in both phi and the actions, for gradient-based action inference (engineer E).
@@ -33,10 +34,15 @@ DYNAMICS_FORMAT = 1
 
 @dataclass(frozen=True)
 class DynamicsConfig:
-    """hidden: units of the one hidden layer (paper: 16). steps/batch/lr: Adam with a cosine decay; 4000 steps of
-    512 take ~3 s on one core. val_fraction: held-out transitions for the reported error (not used to fit)."""
+    """hidden: units of the one hidden layer. 64, not the paper's 16 (BENCHMARKS.md, "Session 12"): with 16 the fit
+    depends on the initialisation; on one Flapper learn's replay (seed 0) refits from three seeds inferred 99.13-
+    100.00% of the expert's actions and the learn's own warm-started f 98.55%, with 4-9% of the expert's steps
+    unsure, and the clone played 90.88 of 125; with 64 the three refits inferred 100.00% and that learn converged
+    in 3 cycles (15,000 env steps, not 30,000) at 100.00%, its clone 115.31. Catcher: 99.95% either way.
+    steps/batch/lr: Adam with a cosine decay; 4000 steps of 512 take a few seconds on one core. val_fraction:
+    held-out transitions for the reported error (not used to fit)."""
 
-    hidden: int = 16
+    hidden: int = 64
     activation: str = "relu"  # relu fits the piecewise-linear flap physics exactly; tanh is smoother
     steps: int = 4000
     batch: int = 512

@@ -343,6 +343,9 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     summary["dynamics_history"] = int(getattr(dynamics, "history", 0))
     summary["merged_actions"] = [list(g) for g in merged]
     summary["inference_warning"] = drift  # the warning of the last cycle (from the state after a resume)
+    unsure = unsure_warning(summary["inferred_low_confidence_fraction"])
+    if unsure is not None:
+        sys.stderr.write(f"vidimit learn: warning: {unsure}\n")
     summary["inference_cycle"] = inference_cycle  # the cycle whose f and actions the policy learned from
     checks = {"refine_final": "refine_final", "refine_confirmation": "refine_confirm"}  # refine.json key: summary's
     summary.update({k: v for k, v in refined.items() if k != "refine_candidates" and k not in checks})
@@ -595,6 +598,20 @@ def load_cycle(folder: Path, experts: Sequence[ExpertVideo], names: tuple[str, .
         d = load_npz(folder / "inferred" / f"{e.stem}.npz", required=("actions", "confidence", "valid"))
         out.append(InferredActions(d["actions"], d["confidence"].astype(np.float32), d["valid"].astype(bool)))
     return load_dynamics(folder / "dynamics.pt", names=names), out
+
+
+UNSURE_WARN = 0.02  # the fraction of unsure expert steps (margin under 1) above which learn says so
+
+
+def unsure_warning(fraction: float) -> str | None:
+    """One line when f could not tell the actions apart on many of the expert's steps, else None. Why: those steps
+    are left out of the cloning and the rest may be wrong (Flapper seed 0 with a 16-unit f: 8.8% unsure, 98.55% of
+    the actions right, the clone 0.73 of the expert, and learn said nothing); a run that infers well has under 1%."""
+    if fraction < UNSURE_WARN:
+        return None
+    return (f"f cannot tell the actions apart on {100 * fraction:.1f}% of the expert's steps (margin under 1), so "
+            "the actions there are left out or may be wrong; more exploration (--steps N) or a larger f "
+            "(--set dynamics__hidden=128) may help")
 
 
 def low_confidence_fraction(inferred: Sequence[Any]) -> float:
