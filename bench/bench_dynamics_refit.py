@@ -25,8 +25,8 @@ import torch
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.dynamics import load_dynamics, train_dynamics, with_known_history
 from vidimit.expert_data import load_experts
-from vidimit.inference import infer_all
-from vidimit.learn import config_from_dict
+from vidimit.inference import agreement, infer_all
+from vidimit.learn import config_from_dict, low_confidence_fraction
 from vidimit.replay import ReplayBuffer
 from vidimit.runs import atomic_write_json
 
@@ -58,8 +58,7 @@ def main() -> int:
         inf, _ = infer_all([e.phi for e in experts], f, cfg.inference)
         a = np.concatenate([i.actions for i in inf])
         t = np.concatenate([tt[: len(i.actions)] for i, tt in zip(inf, truth, strict=True)])
-        c = np.concatenate([i.confidence for i in inf])
-        return {"agreement": float(np.mean(a == t)), "unsure": float(np.mean(c < 1.0)),
+        return {"agreement": agreement(a, t), "unsure": low_confidence_fraction(inf),
                 "val_std_rmse": float(f.val_std_rmse)}
 
     rows = [{"f": "the run's own", "hidden": int(own.net[0].out_features), "seed": None, **judge(own)}]

@@ -139,13 +139,14 @@ def main() -> int:
             groups = {"mean of all": list(range(last + 1)), "mean of the rounds": list(range(1, last + 1)),
                       "mean of the kept and later": list(range(int(res.best_round), last + 1))}
             seen: list[list[int]] = []
+            env = make_env(cfg["env_id"], cfg.get("env_kwargs") or {})
+            sel_seeds = selection_seeds(run_cfg.refine, run_cfg.seed)
             for name, idx in groups.items():
                 if len(idx) < 2 or idx in seen:  # (the kept one is the clone: "all" again)
                     continue
                 seen.append(idx)
                 avg = average_policies([res.candidates[j] for j in idx], *expert)
-                sc = score_policy(avg, make_env(cfg["env_id"], cfg.get("env_kwargs") or {}),
-                                  selection_seeds(run_cfg.refine, run_cfg.seed), res.episode_limit)
+                sc = score_policy(avg, env, sel_seeds, res.episode_limit)
                 ev = evaluate(avg, cfg["env_id"], {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
                 rows.append({"round": name, "members": idx, "selection_mean_length": sc.mean_length,
                              "selection_lengths": list(sc.lengths), "selection_terminated": sc.terminated,
