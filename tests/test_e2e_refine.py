@@ -63,7 +63,10 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
         assert (run / name).is_file(), name
     s = json.loads((run / "summary.json").read_text())
     cfg = json.loads((run / "config.json").read_text())
-    assert 0 < s["refine_env_steps"] <= cfg["refine"]["env_steps"]
+    assert 0 < s["refine_env_steps"] <= s["refine_budget"]
+    # the budget is --refine-steps, or grew to extend_to x that while the kept policy failed often (one record of it)
+    base, grown = cfg["refine"]["env_steps"], int(cfg["refine"]["env_steps"] * cfg["refine"]["extend_to"])
+    assert s["refine_budget"] == (grown if "refine_extended" in s else base)
     rows = _refine_rows(run)
     lengths = [r for r in rows if r["metric"] == "refine/mean_length"]
     assert len(lengths) == 1 + s["refine_rounds"] >= 2  # the clone's score, then one per round

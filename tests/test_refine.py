@@ -28,8 +28,9 @@ from vidimit.refine import (
 
 FLAPPER = "vidimit/Flapper-v0"
 TINY_POLICY = PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2, evals_per_epoch=1, ensemble=1)
+# extend_to 1: the tests of the budget mean env_steps (the budget's growth has a test of its own)
 TINY = RefineConfig(env_steps=3_000, rounds=2, play_episodes=2, select_episodes=2, max_episode_steps=120,
-                    epochs=1.0, explore=0.05, horizon=10)
+                    epochs=1.0, explore=0.05, horizon=10, extend_to=1.0)
 
 
 
@@ -250,6 +251,37 @@ def test_refine_budget_is_never_exceeded_and_zero_is_off(clone):
     assert off.policy is policy and off.env_steps == 0 and off.rounds == []
 
 
+@pytest.mark.parametrize("failures, extend_to, rounds", [(3, 3.0, [0, 1, 2]), (1, 3.0, [0, 1]), (3, 1.0, [0, 1])])
+def test_the_budget_grows_only_while_the_kept_policy_fails_often(clone, monkeypatch, failures, extend_to, rounds):
+    """1,200 env steps fit the clone's score and one round (worst case 6 x 120), not a second. The clone, kept
+    throughout (scripted selection: round 1 is shorter), ends `failures` of its 4 selection episodes in the env's
+    termination: with 3 (>= extend_failures 0.5) the budget grows to extend_to x 1,200 and round 2 runs, said once;
+    with 1, or with extend_to 1 (off), refine stops at 1,200."""
+    import vidimit.refine as refine_mod
+    from vidimit.refine import Score
+
+    policy, frames, actions = clone
+    scripted = iter([([100, 100, 100, 100], failures), ([90, 80, 100, 70], 4), ([95, 90, 100, 80], 4)])
+
+    def fake(*args, **kwargs):
+        lengths, term = next(scripted)
+        return Score(float(np.mean(lengths)), term, float("nan"), int(sum(lengths)), tuple(lengths))
+
+    monkeypatch.setattr(refine_mod, "score_policy", fake)
+    said: list[str] = []
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1_200, "select_episodes": 4, "extend_to": extend_to})
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False,
+                        say=said.append)
+    assert [r["round"] for r in res.rounds] == rounds and res.best_round == 0
+    grew = len(rounds) == 3
+    assert res.budget == (3_600 if grew else 1_200) and res.env_steps <= res.budget
+    assert (res.extended is not None) == grew and len(said) == int(grew)
+    if grew:
+        assert res.extended["round"] == 2 and res.extended["terminated"] == failures
+        assert res.rounds[1]["env_steps"] + 6 * 120 > 1_200  # round 2 did not fit the base budget
+        assert "3 of its 4 selection episodes" in said[0] and "3,600" in said[0]
+
+
 def test_selection_seeds_are_refines_own():
     seeds = selection_seeds(RefineConfig(), 0) + selection_seeds(RefineConfig(), 2)
     assert min(seeds) >= 100_000 and len(set(seeds)) == len(seeds)
@@ -267,6 +299,7 @@ def test_selection_play_and_confirmation_seeds_never_meet():
 
 
 @pytest.mark.parametrize("kw", [{"env_steps": -1}, {"method": "gail"}, {"explore": 1.0}, {"play_episodes": 0},
+                                {"extend_to": 0.5}, {"extend_failures": 0.0}, {"extend_failures": 1.5},
                                 {"max_episode_steps": 0}, {"confirm_episodes": -1}, {"select_episodes": 1001},
                                 {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
                                 {"branch_stride": 0}, {"branch_weight": 0},

@@ -668,10 +668,13 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
     t0 = time.perf_counter()
     res = refine_policy(clone, env, [e.frames80 for e in experts], [d["actions"].astype(np.int64) for d in data],
                         valid, cfg.refine, cfg.seed, signals=signals, log=log, on_best=on_best, progress=progress,
-                        device=cfg.device)
+                        device=cfg.device, say=lambda line: sys.stderr.write(f"vidimit learn: refine: {line}\n"))
     out = {"refine_env_steps": int(res.env_steps), "refine_best_round": int(res.best_round),
+           "refine_budget": int(res.budget),
            "refine_rounds": max(0, len(res.rounds) - 1), "refine_seconds": time.perf_counter() - t0,
            "refine_method": cfg.refine.method, "refine_candidates": res.rounds}
+    if res.extended is not None:
+        out["refine_extended"] = res.extended
     if res.final is not None:
         f = res.final
         out["refine_final"] = f
@@ -821,7 +824,9 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     if "policy_train_balanced_accuracy" in s:
         rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
     if s.get("refine_env_steps"):
-        rows.append(("refine", f"{s['refine_env_steps']} env steps, {s['refine_rounds']} rounds "
+        grew = (f" (budget grown to {s['refine_extended']['budget']}: the kept policy still failed often)"
+                if s.get("refine_extended") else "")
+        rows.append(("refine", f"{s['refine_env_steps']} env steps{grew}, {s['refine_rounds']} rounds "
                                f"({s['refine_method']}), kept round {s['refine_best_round']} (0 = the clone): "
                                f"mean episode length {s['refine_clone_mean_length']:.0f} -> "
                                f"{s['refine_best_mean_length']:.0f} on refine's episodes, {s['refine_seconds']:.0f} s"))

@@ -51,7 +51,8 @@ every round out); only one comparison is made, so no threshold has to cover five
 remaining budget allows (worst case), and is skipped below 5.
 
 Budget: `env_steps` counts every env step refine takes (play and selection). A round starts only if its
-worst case (all its episodes to the limit) still fits, so refine never exceeds it.
+worst case (all its episodes to the limit) still fits, so refine never exceeds it, except that while the kept
+policy still fails in most of its selection episodes the budget grows, up to `extend_to` x env_steps (RefineConfig).
 """
 
 from __future__ import annotations
@@ -119,6 +120,13 @@ class RefineConfig:
     episodes) it keeps Catcher's round 4 at seeds 1 / 2 (24.02 / 23.24 against the clones' 18.78 / 16.90; selection
     z +1.70 / +1.40, under promote_z), changes nothing at Catcher seed 0 and Flapper seeds 0 / 2, and at Flapper
     seed 1 keeps round 3 (119.30 against the clone's 122.99, z +1.64).
+    extend_to / extend_failures: when a round no longer fits env_steps but the kept policy still ends at least
+    extend_failures of its selection episodes in the env's termination, refine goes on, up to extend_to x env_steps,
+    for as long as that stays true; a policy that rarely fails stops at env_steps. A clone that fails in most
+    episodes has the most left to learn from play, and a budget sized for one that rarely fails stops it early:
+    Catcher's clones end 16-18 of 20 selection episodes in failure and its rounds were still climbing at 400,000
+    steps (BENCHMARKS.md, "Session 11"), where Flapper's clones fail in 2-4 of 20 and its rounds do not beat them
+    (sessions 8-12), so Flapper keeps its <= 200,000 env steps. 3 and 0.5: BENCHMARKS.md, "Session 13".
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -150,6 +158,8 @@ class RefineConfig:
     threads: int = 1
     play_from: str = "best"  # "best": each round plays and fine-tunes the best so far; "latest": the newest candidate
     final_z: float = 1.0  # > 0: after the rounds the last candidate replaces the kept one if it beats it by this z
+    extend_to: float = 3.0  # the budget may grow to this x env_steps while the kept policy fails often; 1 = off
+    extend_failures: float = 0.5  # "often": at least this fraction of its selection episodes end in termination
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -166,6 +176,10 @@ class RefineConfig:
             raise InputError("refine needs horizon >= 0, epochs > 0 and lr > 0")
         if self.final_z < 0:
             raise InputError(f"refine final_z must be >= 0 (0 = off), got {self.final_z}")
+        if self.extend_to < 1:
+            raise InputError(f"refine extend_to must be >= 1 (1 = off), got {self.extend_to}")
+        if not 0 < self.extend_failures <= 1:
+            raise InputError(f"refine extend_failures must be in (0, 1], got {self.extend_failures}")
         if self.promote_z < 0:
             raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
         if self.branch_stride < 1 or self.branch_weight < 1:
@@ -501,6 +515,8 @@ class RefineResult:
     candidates: list[TrainedPolicy] = field(default_factory=list)  # every scored candidate, rounds' order
     confirmation: dict[str, Any] | None = None  # the runner-up against the kept one on fresh seeds, if it ran
     final: dict[str, Any] | None = None  # the last candidate against the kept one (final_z > 0), if it ran
+    budget: int = 0  # the env-step budget refine ended with: env_steps, or more if it was extended
+    extended: dict[str, Any] | None = None  # when the budget grew: the round, the kept one's failures, the new budget
 
     @property
     def improved(self) -> bool:
@@ -521,7 +537,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                   expert_actions: Sequence[np.ndarray], expert_valid: Sequence[np.ndarray] | None,
                   cfg: RefineConfig = RefineConfig(), seed: int = 0, *, signals: Signals | None = None,
                   log: LogFn | None = None, on_best: Callable[[TrainedPolicy, dict[str, Any]], None] | None = None,
-                  progress: bool = True, device: str = "cpu") -> RefineResult:
+                  progress: bool = True, device: str = "cpu", say: Callable[[str], None] | None = None
+                  ) -> RefineResult:
     """Improve the cloned `policy` by playing `env` (module docstring); returns the best candidate.
     device: where the fine-tuning trains (vidimit.policy.train_policy); play is on the CPU.
 
@@ -530,7 +547,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     signals: the detector / predictor chain (needed by "dagger"; else only for the estimated-reward signal).
     log(metric, env_steps, value): the refine curve (`refine/...`) against refine's env steps.
     on_best(policy, row): called whenever a candidate becomes the best (the clone first), so a caller can save it
-    at once and a Ctrl-C leaves the best so far. Same seed, same machine -> the same result.
+    at once and a Ctrl-C leaves the best so far. say(line): told when the budget grows (extend_to), as it happens.
+    Same seed, same machine -> the same result.
     """
     import torch
     from tqdm import tqdm
@@ -572,9 +590,16 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 log("refine/estimated_reward", steps, sc.est_reward)
         return sc, row
 
+    budget = int(cfg.env_steps)
+    ceiling = max(budget, int(cfg.env_steps * cfg.extend_to))
+    extended: dict[str, Any] | None = None
+
+    def failing(sc: Score) -> bool:  # the kept policy still ends most of its selection episodes in failure
+        return sc.terminated >= cfg.extend_failures * len(sel)
+
     try:
         if cfg.env_steps < len(sel) * limit:  # not even the clone's score fits: refine is off
-            return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit)
+            return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit, budget=budget)
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
         cands = [policy]
@@ -589,7 +614,21 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         kept_valid: list[np.ndarray] = []
         for r in range(1, cfg.rounds + 1):
             worst_case = (cfg.play_episodes + len(sel)) * limit
-            if steps + worst_case > cfg.env_steps:
+            if steps + worst_case > cfg.env_steps:  # past the base budget: only while the kept policy fails often
+                if not failing(best_score):
+                    break
+                if extended is None and steps + worst_case <= ceiling:
+                    budget = ceiling
+                    extended = {"round": r, "env_steps": steps, "terminated": best_score.terminated,
+                                "episodes": len(sel), "budget": budget}
+                    bar.total = budget
+                    bar.refresh()
+                    if say is not None:
+                        say(f"the kept policy (round {best_round}, 0 = the clone) still ends {best_score.terminated} "
+                            f"of its {len(sel)} selection episodes in failure, so refine goes on past "
+                            f"{cfg.env_steps:,} env steps, up to {budget:,} while that lasts (refine__extend_to=1 "
+                            "turns this off)")
+            if steps + worst_case > budget:
                 break
             # Play for data: the best policy so far (or the newest candidate), a little exploration, this round's seeds.
             player = cands[-1] if cfg.play_from == "latest" else best
@@ -615,7 +654,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 reserve = len(sel) * limit  # the round's candidate must still be scored
                 for e in eps:
                     labs, spent, counts = branch_labels(player, env, e, limit, cfg.horizon, cfg.branch_stride,
-                                                        max(0, cfg.env_steps - steps - reserve))
+                                                        max(0, budget - steps - reserve))
                     steps += spent
                     bar.update(spent)
                     tally.update(counts)
@@ -695,7 +734,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 if log is not None:
                     log("refine/best_mean_length", steps, best_score.mean_length)
         confirmation = None
-        n_pairs = min(cfg.confirm_episodes, (cfg.env_steps - steps) // (2 * limit))
+        n_pairs = min(cfg.confirm_episodes, max(0, budget - steps) // (2 * limit))
         if cfg.confirm_episodes > 0 and len(cands) > 1 and n_pairs >= CONFIRM_MIN:
             others = [i for i in range(len(cands)) if i != best_round]
             ru = max(others, key=lambda i: (scores[i].key(), -i))  # ties: the earlier one
@@ -725,5 +764,5 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         bar.close()
         torch.set_num_threads(prev_threads)
     return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit, cands,
-                        confirmation, final)
+                        confirmation, final, budget, extended)
 
