@@ -38,6 +38,9 @@ def run(rec, tmp_path_factory) -> Path:
     r = cli("learn", str(rec), "--preset", "tiny", "--out", str(run_dir), "--seed", "0", "--quiet")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "refine" in r.stdout  # the summary table has a refine row
+    # refine's outcome is said once: the final check's line carries "the clone is kept" when nothing beat it
+    assert r.stderr.count("policy.pt is the clone") <= 1, r.stderr[-3000:]
+    (run_dir.parent / "tiny.stderr").write_text(r.stderr)  # beside the run, not in it
     return run_dir
 
 
@@ -81,6 +84,8 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     from vidimit.refine import RefineConfig
 
     best = kept_round(cands, RefineConfig(**cfg["refine"]))
+    said = (run.parent / "tiny.stderr").read_text()
+    assert ("policy.pt is the clone" in said) == (best == 0), said[-3000:]
     assert s["refine_best_round"] == best
     assert _same(run / "policy.pt", run / "policy_bc.pt") == (best == 0)
     from vidimit.viewer import read_rrd_summary

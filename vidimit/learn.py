@@ -678,10 +678,13 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
     if res.final is not None:
         f = res.final
         out["refine_final"] = f
+        outcome = "promoted" if f["promoted"] else "not promoted"
+        if not res.improved:  # one line says both: the last round lost, and nothing else won either
+            outcome += ("; no round beat the clone clearly on refine's own episodes either, so policy.pt is the "
+                        "clone")
         sys.stderr.write(f"vidimit learn: refine: the last candidate (round {f['round']}) against the kept one "
                          f"(round {f['kept_before']}, 0 = the clone): z {f['z']:.2f}, needs {cfg.refine.final_z:g} "
-                         "(refine__final_z): "
-                         f"{'promoted' if f['promoted'] else 'not promoted'}\n")
+                         f"(refine__final_z): {outcome}\n")
     if res.confirmation is not None:
         c = res.confirmation
         out["refine_confirmation"] = c
@@ -702,7 +705,7 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
         sys.stderr.write(f"vidimit learn: refine: {cfg.refine.env_steps} env steps cannot score even the clone "
                          f"({cfg.refine.select_episodes} episodes of up to {res.episode_limit} steps); refine "
                          "skipped, policy.pt is the clone\n")
-    elif not res.improved:
+    elif not res.improved and res.final is None:
         clearly = (f" clearly (by {cfg.refine.promote_z:g} standard errors, refine__promote_z)"
                    if cfg.refine.promote_z > 0 else "")
         sys.stderr.write(f"vidimit learn: refine: no refined policy played longer{clearly} than the clone on refine's "
