@@ -117,17 +117,20 @@ def main() -> int:
             res = evaluate(str(run), env_id, {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
             row["vidimit_return"] = res.mean_return
             row["vidimit_std"] = res.std_return
+            row["vidimit_returns"] = [float(x) for x in res.returns]  # per episode: any first-N figure, paired z
             row["refine_best_round"] = s.get("refine_best_round")
             if (run / "policy_bc.pt").is_file():  # the clone before refine, on the same episodes (issue 10)
                 res_c = evaluate(str(run / "policy_bc.pt"), env_id, {}, episodes=args.episodes, seed=args.eval_seed,
                                  progress=False)
                 row["clone_return"] = res_c.mean_return
                 row["clone_std"] = res_c.std_return
+                row["clone_returns"] = [float(x) for x in res_c.returns]
         t1 = time.perf_counter()
         bc = bc_from_true_actions([videos], n_actions, cfg=bc_cfg, seed=seed, frames80=frames80)
         res_bc = evaluate(bc, env_id, {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
         row["bc_true_return"] = res_bc.mean_return
         row["bc_true_std"] = res_bc.std_return
+        row["bc_true_returns"] = [float(x) for x in res_bc.returns]
         row["bc_seconds"] = round(time.perf_counter() - t1, 1)
         if "vidimit_return" in row:
             row["vs_expert"] = row["vidimit_return"] / expert.mean_return
