@@ -160,3 +160,34 @@ def test_refine_branch_rounds_report_their_labels_within_the_budget_with_or_with
         assert b["branch_replayed"] == b["branch_failures"] == a["branch_failures"]
         assert b["branch_labels"] == a["branch_labels"] and b["lengths"] == a["lengths"]
     assert rep.env_steps > res.env_steps
+
+
+@pytest.mark.parametrize("env_id", ["vidimit/Flapper-v0", "vidimit/Catcher-v0"])
+@pytest.mark.parametrize("fails", [True, False])
+def test_the_budget_grows_on_either_game_only_for_a_policy_that_fails_often(env_id, fails, monkeypatch):
+    """Real play on both games, fine-tuning stubbed (each candidate is its player): a policy that stands still
+    ends every episode in the env's termination (Flapper falls, Catcher misses three objects), so once a round no
+    longer fits the base budget refine goes on into 3x it; the scripted expert never fails in 200 steps, so refine
+    stops at the base budget."""
+    import vidimit.refine as refine_mod
+    from vidimit.policy import PolicyConfig
+
+    env = _Tracked(make_env(env_id))
+    n = int(env.action_space.n)
+    pol = _LateExpert(env_id, n, 10**9 if fails else 0)
+    pol.cfg = PolicyConfig()
+    monkeypatch.setattr(refine_mod, "train_policy", lambda *args, **kwargs: kwargs["init"])
+    limit, sel, play = 200, 4, 2
+    worst = (sel + play) * limit
+    cfg = RefineConfig(env_steps=sel * limit + worst, rounds=3, play_episodes=play, select_episodes=sel,
+                       max_episode_steps=limit, horizon=10, extend_to=3.0)
+    frames = [np.zeros((limit + 1, 80, 80), np.uint8)]
+    res = refine_policy(pol, env, frames, [np.zeros(limit, np.int64)], None, cfg, seed=0, progress=False)
+    assert res.rounds[0]["terminated"] == (sel if fails else 0)
+    assert (res.extended is not None) == fails and res.env_steps <= res.budget
+    if fails:
+        r = res.extended["round"]
+        assert res.budget == 3 * cfg.env_steps and r in [row["round"] for row in res.rounds]
+        assert res.rounds[r - 1]["env_steps"] + worst > cfg.env_steps  # that round ran only on the grown budget
+    else:
+        assert res.budget == cfg.env_steps and res.env_steps <= cfg.env_steps and len(res.rounds) == 2
