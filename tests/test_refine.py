@@ -251,17 +251,17 @@ def test_refine_budget_is_never_exceeded_and_zero_is_off(clone):
     assert off.policy is policy and off.env_steps == 0 and off.rounds == []
 
 
-@pytest.mark.parametrize("failures, extend_to, rounds", [(3, 3.0, [0, 1, 2]), (1, 3.0, [0, 1]), (3, 1.0, [0, 1])])
+@pytest.mark.parametrize("failures, extend_to, rounds", [(3, 3.0, [0, 1]), (1, 3.0, [0]), (3, 1.0, [0])])
 def test_the_budget_grows_only_while_the_kept_policy_fails_often(clone, monkeypatch, failures, extend_to, rounds):
-    """1,200 env steps fit the clone's score and one round (worst case 6 x 120), not a second. The clone, kept
-    throughout (scripted selection: round 1 is shorter), ends `failures` of its 4 selection episodes in the env's
-    termination: with 3 (>= extend_failures 0.5) the budget grows to extend_to x 1,200 and round 2 runs, said once;
-    with 1, or with extend_to 1 (off), refine stops at 1,200."""
+    """1,000 env steps fit the clone's score (scripted: 4 x 100) but not a round after it (worst case 6 x 120).
+    The clone ends `failures` of its 4 selection episodes in the env's termination: with 3 (>= extend_failures
+    0.5) the budget grows to extend_to x 1,000 and round 1 runs, said once; with 1, or with extend_to 1 (off),
+    refine stops at 1,000. (Later rounds judge by the play episodes instead: tests/test_refine_branch.py.)"""
     import vidimit.refine as refine_mod
     from vidimit.refine import Score
 
     policy, frames, actions = clone
-    scripted = iter([([100, 100, 100, 100], failures), ([90, 80, 100, 70], 4), ([95, 90, 100, 80], 4)])
+    scripted = iter([([100, 100, 100, 100], failures), ([90, 80, 100, 70], 4)])
 
     def fake(*args, **kwargs):
         lengths, term = next(scripted)
@@ -269,17 +269,46 @@ def test_the_budget_grows_only_while_the_kept_policy_fails_often(clone, monkeypa
 
     monkeypatch.setattr(refine_mod, "score_policy", fake)
     said: list[str] = []
-    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1_200, "select_episodes": 4, "extend_to": extend_to})
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1_000, "rounds": 1, "select_episodes": 4,
+                          "extend_to": extend_to})
     res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False,
                         say=said.append)
+    assert res.rounds[0]["env_steps"] + 6 * 120 > 1_000  # round 1 does not fit the base budget
     assert [r["round"] for r in res.rounds] == rounds and res.best_round == 0
-    grew = len(rounds) == 3
-    assert res.budget == (3_600 if grew else 1_200) and res.env_steps <= res.budget
+    grew = len(rounds) == 2
+    assert res.budget == (3_000 if grew else 1_000) and res.env_steps <= res.budget
     assert (res.extended is not None) == grew and len(said) == int(grew)
     if grew:
-        assert res.extended["round"] == 2 and res.extended["terminated"] == failures
-        assert res.rounds[1]["env_steps"] + 6 * 120 > 1_200  # round 2 did not fit the base budget
-        assert "3 of its 4 selection episodes" in said[0] and "3,600" in said[0]
+        assert res.extended["round"] == 1 and res.extended["terminated"] == failures
+        assert "3 of its 4 selection episodes" in said[0] and "3,000" in said[0]
+
+
+@pytest.mark.parametrize("play_fails", [True, False])
+def test_past_round_1_the_budget_follows_the_play_not_the_promoted_ones_selection(clone, monkeypatch, play_fails):
+    """Round 1 runs on the grown budget (the clone failed 3 of 4) and is promoted with no failure on the selection
+    seeds: those chose it, so they do not say how often it fails. Round 2 goes ahead or not by round 1's play
+    episodes (fresh seeds, the clone playing; here forced to end in termination or not)."""
+    import dataclasses
+
+    import vidimit.refine as refine_mod
+    from vidimit.refine import Score
+
+    policy, frames, actions = clone
+    scripted = iter([([100, 100, 100, 100], 3), ([120, 120, 120, 120], 0), ([110, 110, 110, 110], 0)])
+
+    def fake(*args, **kwargs):
+        lengths, term = next(scripted)
+        return Score(float(np.mean(lengths)), term, float("nan"), int(sum(lengths)), tuple(lengths))
+
+    real_play = refine_mod.play_episode
+    monkeypatch.setattr(refine_mod, "score_policy", fake)
+    monkeypatch.setattr(refine_mod, "play_episode",
+                        lambda *a, **k: dataclasses.replace(real_play(*a, **k), terminated=play_fails))
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1_000, "rounds": 2, "select_episodes": 4, "extend_to": 3.0})
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
+    assert res.extended is not None and res.extended["round"] == 1 and res.rounds[1].get("best")
+    assert res.rounds[1]["env_steps"] + 6 * 120 <= res.budget  # round 2 fits the grown budget
+    assert [r["round"] for r in res.rounds] == ([0, 1, 2] if play_fails else [0, 1])
 
 
 def test_selection_seeds_are_refines_own():

@@ -168,7 +168,9 @@ def test_the_budget_grows_on_either_game_only_for_a_policy_that_fails_often(env_
     """Real play on both games, fine-tuning stubbed (each candidate is its player): a policy that stands still
     ends every episode in the env's termination (Flapper falls, Catcher misses three objects), so once a round no
     longer fits the base budget refine goes on into 3x it; the scripted expert never fails in 200 steps, so refine
-    stops at the base budget."""
+    stops at the base budget. Past round 1 the decision reads the latest play episodes (fresh seeds), and the
+    stand-still policy fails in all of them too, so refine runs its rounds until the grown budget or the count ends
+    it."""
     import vidimit.refine as refine_mod
     from vidimit.policy import PolicyConfig
 
@@ -189,5 +191,6 @@ def test_the_budget_grows_on_either_game_only_for_a_policy_that_fails_often(env_
         r = res.extended["round"]
         assert res.budget == 3 * cfg.env_steps and r in [row["round"] for row in res.rounds]
         assert res.rounds[r - 1]["env_steps"] + worst > cfg.env_steps  # that round ran only on the grown budget
+        assert len(res.rounds) == 1 + cfg.rounds or res.env_steps + worst > res.budget
     else:
         assert res.budget == cfg.env_steps and res.env_steps <= cfg.env_steps and len(res.rounds) == 2

@@ -121,9 +121,12 @@ class RefineConfig:
     z +1.70 / +1.40, under promote_z), changes nothing at Catcher seed 0 and Flapper seeds 0 / 2, and at Flapper
     seed 1 keeps round 3 (119.30 against the clone's 122.99, z +1.64).
     extend_to / extend_failures: when a round no longer fits env_steps but the kept policy still ends at least
-    extend_failures of its selection episodes in the env's termination, refine goes on, up to extend_to x env_steps,
-    for as long as that stays true; a policy that rarely fails stops at env_steps. A clone that fails in most
-    episodes has the most left to learn from play, and a budget sized for one that rarely fails stops it early:
+    extend_failures of its latest episodes in the env's termination, refine goes on, up to extend_to x env_steps,
+    for as long as that stays true; a policy that rarely fails stops at env_steps. "Its latest episodes" are ones
+    that did not choose it: the clone's selection episodes, then each round's play by the best so far (fresh
+    seeds); a promoted candidate's selection lengths are the luckiest of several and flatter it. A clone that
+    fails in most episodes has the most left to learn from play, and a budget sized for one that rarely fails
+    stops it early:
     Catcher's clones end 16-18 of 20 selection episodes in failure and its rounds were still climbing at 400,000
     steps (BENCHMARKS.md, "Session 11"), where Flapper's clones fail in 2-4 of 20 and its rounds do not beat them
     (sessions 8-12), so Flapper keeps its <= 200,000 env steps. 3 and 0.5: BENCHMARKS.md, "Session 13".
@@ -594,14 +597,17 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     ceiling = max(budget, int(cfg.env_steps * cfg.extend_to))
     extended: dict[str, Any] | None = None
 
-    def failing(sc: Score) -> bool:  # the kept policy still ends most of its selection episodes in failure
-        return sc.terminated >= cfg.extend_failures * len(sel)
+    # How often the kept policy fails, from episodes that did not choose it: first the clone's selection episodes,
+    # then each round's play by the best so far (fresh seeds). A promoted candidate's own selection episodes are
+    # what chose it, so they flatter it (Catcher seed 0: 6 of 20 there, 26 of 50 in the evaluation).
+    fails = (0, 1)  # (terminated, episodes)
 
     try:
         if cfg.env_steps < len(sel) * limit:  # not even the clone's score fits: refine is off
             return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit, budget=budget)
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
+        fails = (best_score.terminated, len(sel))
         cands = [policy]
         scores = [best_score]
         row["best"] = True
@@ -615,19 +621,19 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         for r in range(1, cfg.rounds + 1):
             worst_case = (cfg.play_episodes + len(sel)) * limit
             if steps + worst_case > cfg.env_steps:  # past the base budget: only while the kept policy fails often
-                if not failing(best_score):
+                if fails[0] < cfg.extend_failures * fails[1]:
                     break
                 if extended is None and steps + worst_case <= ceiling:
                     budget = ceiling
-                    extended = {"round": r, "env_steps": steps, "terminated": best_score.terminated,
-                                "episodes": len(sel), "budget": budget}
+                    extended = {"round": r, "env_steps": steps, "terminated": fails[0], "episodes": fails[1],
+                                "budget": budget}
                     bar.total = budget
                     bar.refresh()
                     if say is not None:
-                        say(f"the kept policy (round {best_round}, 0 = the clone) still ends {best_score.terminated} "
-                            f"of its {len(sel)} selection episodes in failure, so refine goes on past "
-                            f"{cfg.env_steps:,} env steps, up to {budget:,} while that lasts (refine__extend_to=1 "
-                            "turns this off)")
+                        which = "selection episodes" if r == 1 else "latest play episodes"
+                        say(f"the kept policy (round {best_round}, 0 = the clone) still ends {fails[0]} of its "
+                            f"{fails[1]} {which} in failure, so refine goes on past {cfg.env_steps:,} env steps, "
+                            f"up to {budget:,} while that lasts (refine__extend_to=1 turns this off)")
             if steps + worst_case > budget:
                 break
             # Play for data: the best policy so far (or the newest candidate), a little exploration, this round's seeds.
@@ -669,6 +675,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 if log is not None:
                     log("refine/branch_labels", steps, n_labels)
             play_s += time.perf_counter() - tp
+            if player is best:  # fresh seeds that chose nothing: how often the kept policy fails
+                fails = (sum(e.terminated for e in eps), len(eps))
             play_len = float(np.mean([e.length for e in eps]))
             new_frames = [e.frames80 for e in eps]
             if branching:  # self-imitation of the greedy play, plus the branch labels at its failures
