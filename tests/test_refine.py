@@ -255,7 +255,7 @@ def test_refine_budget_is_never_exceeded_and_zero_is_off(clone):
 def test_the_budget_grows_only_while_the_kept_policy_fails_often(clone, monkeypatch, failures, extend_to, rounds):
     """1,000 env steps fit the clone's score (scripted: 4 x 100) but not a round after it (worst case 6 x 120).
     The clone ends `failures` of its 4 selection episodes in the env's termination: with 3 (>= extend_failures
-    0.5) the budget grows to extend_to x 1,000 and round 1 runs, said once; with 1, or with extend_to 1 (off),
+    1/3) the budget grows to extend_to x 1,000 and round 1 runs, said once; with 1, or with extend_to 1 (off),
     refine stops at 1,000. (Later rounds judge by the play episodes instead: tests/test_refine_branch.py.)"""
     import vidimit.refine as refine_mod
     from vidimit.refine import Score
@@ -280,21 +280,22 @@ def test_the_budget_grows_only_while_the_kept_policy_fails_often(clone, monkeypa
     assert (res.extended is not None) == grew and len(said) == int(grew)
     if grew:
         assert res.extended["round"] == 1 and res.extended["terminated"] == failures
-        assert "3 of its 4 selection episodes" in said[0] and "3,000" in said[0]
+        assert "3 of 4 episodes" in said[0] and "3,000" in said[0]
 
 
 @pytest.mark.parametrize("play_fails", [True, False])
 def test_past_round_1_the_budget_follows_the_play_not_the_promoted_ones_selection(clone, monkeypatch, play_fails):
-    """Round 1 runs on the grown budget (the clone failed 3 of 4) and is promoted with no failure on the selection
-    seeds: those chose it, so they do not say how often it fails. Round 2 goes ahead or not by round 1's play
-    episodes (fresh seeds, the clone playing; here forced to end in termination or not)."""
+    """Round 1 runs on the grown budget (the clone failed 2 of 4 selection episodes) and is promoted with no
+    failure on the selection seeds: those chose it, so they do not say how often it fails, and it has not played
+    yet. Round 2 goes ahead or not by the episodes that chose nothing: the clone's 4 selection and 4 play episodes
+    (the play forced to end in termination or not): 6 of 8, or 2 of 8 (under 1/3)."""
     import dataclasses
 
     import vidimit.refine as refine_mod
     from vidimit.refine import Score
 
     policy, frames, actions = clone
-    scripted = iter([([100, 100, 100, 100], 3), ([120, 120, 120, 120], 0), ([110, 110, 110, 110], 0)])
+    scripted = iter([([100, 100, 100, 100], 2), ([120, 120, 120, 120], 0), ([110, 110, 110, 110], 0)])
 
     def fake(*args, **kwargs):
         lengths, term = next(scripted)
@@ -304,10 +305,11 @@ def test_past_round_1_the_budget_follows_the_play_not_the_promoted_ones_selectio
     monkeypatch.setattr(refine_mod, "score_policy", fake)
     monkeypatch.setattr(refine_mod, "play_episode",
                         lambda *a, **k: dataclasses.replace(real_play(*a, **k), terminated=play_fails))
-    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1_000, "rounds": 2, "select_episodes": 4, "extend_to": 3.0})
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1_000, "rounds": 2, "play_episodes": 4,
+                          "select_episodes": 4, "extend_to": 3.0})
     res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
     assert res.extended is not None and res.extended["round"] == 1 and res.rounds[1].get("best")
-    assert res.rounds[1]["env_steps"] + 6 * 120 <= res.budget  # round 2 fits the grown budget
+    assert res.rounds[1]["env_steps"] + 8 * 120 <= res.budget  # round 2 fits the grown budget
     assert [r["round"] for r in res.rounds] == ([0, 1, 2] if play_fails else [0, 1])
 
 

@@ -121,15 +121,16 @@ class RefineConfig:
     z +1.70 / +1.40, under promote_z), changes nothing at Catcher seed 0 and Flapper seeds 0 / 2, and at Flapper
     seed 1 keeps round 3 (119.30 against the clone's 122.99, z +1.64).
     extend_to / extend_failures: when a round no longer fits env_steps but the kept policy still ends at least
-    extend_failures of its latest episodes in the env's termination, refine goes on, up to extend_to x env_steps,
-    for as long as that stays true; a policy that rarely fails stops at env_steps. "Its latest episodes" are ones
-    that did not choose it: the clone's selection episodes, then each round's play by the best so far (fresh
-    seeds); a promoted candidate's selection lengths are the luckiest of several and flatter it. A clone that
-    fails in most episodes has the most left to learn from play, and a budget sized for one that rarely fails
-    stops it early:
-    Catcher's clones end 16-18 of 20 selection episodes in failure and its rounds were still climbing at 400,000
-    steps (BENCHMARKS.md, "Session 11"), where Flapper's clones fail in 2-4 of 20 and its rounds do not beat them
-    (sessions 8-12), so Flapper keeps its <= 200,000 env steps. 3 and 0.5: BENCHMARKS.md, "Session 13".
+    extend_failures of its episodes in the env's termination, refine goes on, up to extend_to x env_steps, for as
+    long as that stays true; a policy that rarely fails stops at env_steps. "Its episodes" are every one it played
+    that did not choose it: the clone's selection and play episodes, a promoted candidate's play on fresh seeds
+    (until it has played, the estimate before it stands); its own selection lengths are the luckiest of several
+    and flatter it. A clone that fails often has the most left to learn from play, and a budget sized for one
+    that rarely fails stops it early: Catcher's clones end 16-18 of 20 selection episodes in failure and its rounds
+    were still climbing at 400,000 steps (BENCHMARKS.md, "Session 11"), where Flapper's clones fail in 10-15% of
+    their episodes and its rounds do not beat them (sessions 8-12), so Flapper keeps its <= 200,000 env steps.
+    1/3, not 1/2: Catcher's refined policies fail in 40-70% of their episodes, so 20 of them can dip under 1/2 by
+    chance and stop refine (seed 2's round 7 play: 9 of 20). BENCHMARKS.md, "Session 13".
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -162,7 +163,7 @@ class RefineConfig:
     play_from: str = "best"  # "best": each round plays and fine-tunes the best so far; "latest": the newest candidate
     final_z: float = 1.0  # > 0: after the rounds the last candidate replaces the kept one if it beats it by this z
     extend_to: float = 3.0  # the budget may grow to this x env_steps while the kept policy fails often; 1 = off
-    extend_failures: float = 0.5  # "often": at least this fraction of its selection episodes end in termination
+    extend_failures: float = 1 / 3  # "often": at least this fraction of its episodes end in termination
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -597,10 +598,11 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     ceiling = max(budget, int(cfg.env_steps * cfg.extend_to))
     extended: dict[str, Any] | None = None
 
-    # How often the kept policy fails, from episodes that did not choose it: first the clone's selection episodes,
-    # then each round's play by the best so far (fresh seeds). A promoted candidate's own selection episodes are
-    # what chose it, so they flatter it (Catcher seed 0: 6 of 20 there, 26 of 50 in the evaluation).
+    # How often the kept policy fails, from every episode it played that did not choose it: the clone's selection
+    # and play episodes; a promoted candidate's play (fresh seeds), and until it has played, the estimate before it.
+    # Its own selection episodes chose it and flatter it (Catcher seed 0: 6 of 20 there, 26 of 50 in the evaluation).
     fails = (0, 1)  # (terminated, episodes)
+    fails_of = 0  # the round of the policy whose episodes `fails` counts
 
     try:
         if cfg.env_steps < len(sel) * limit:  # not even the clone's score fits: refine is off
@@ -630,10 +632,10 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                     bar.total = budget
                     bar.refresh()
                     if say is not None:
-                        which = "selection episodes" if r == 1 else "latest play episodes"
-                        say(f"the kept policy (round {best_round}, 0 = the clone) still ends {fails[0]} of its "
-                            f"{fails[1]} {which} in failure, so refine goes on past {cfg.env_steps:,} env steps, "
-                            f"up to {budget:,} while that lasts (refine__extend_to=1 turns this off)")
+                        say(f"the kept policy (round {best_round}, 0 = the clone) still ends {fails[0]} of "
+                            f"{fails[1]} episodes in failure (those that did not choose it), so refine goes on past "
+                            f"{cfg.env_steps:,} env steps, up to {budget:,} while that lasts (refine__extend_to=1 "
+                            "turns this off)")
             if steps + worst_case > budget:
                 break
             # Play for data: the best policy so far (or the newest candidate), a little exploration, this round's seeds.
@@ -676,7 +678,9 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                     log("refine/branch_labels", steps, n_labels)
             play_s += time.perf_counter() - tp
             if player is best:  # fresh seeds that chose nothing: how often the kept policy fails
-                fails = (sum(e.terminated for e in eps), len(eps))
+                new = (sum(e.terminated for e in eps), len(eps))
+                fails = (fails[0] + new[0], fails[1] + new[1]) if fails_of == best_round else new
+                fails_of = best_round
             play_len = float(np.mean([e.length for e in eps]))
             new_frames = [e.frames80 for e in eps]
             if branching:  # self-imitation of the greedy play, plus the branch labels at its failures
