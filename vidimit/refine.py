@@ -52,7 +52,8 @@ remaining budget allows (worst case), and is skipped below 5.
 
 Budget: `env_steps` counts every env step refine takes (play and selection). A round starts only if its
 worst case (all its episodes to the limit) still fits, so refine never exceeds it, except that while the kept
-policy still fails in most of its selection episodes the budget grows, up to `extend_to` x env_steps (RefineConfig).
+policy still fails often (in `extend_failures` of the episodes that did not choose it) the budget grows, up to
+`extend_to` x env_steps (RefineConfig).
 """
 
 from __future__ import annotations
