@@ -10,9 +10,10 @@ import numpy as np
 from vidimit.refine import RefineConfig, Score, promotes
 
 
-def score_of(lengths: list[int]) -> Score:
-    """A Score from selection lengths alone (no estimated reward, no terminations), as the rule tests need."""
-    return Score(float(np.mean(lengths)), 0, float("nan"), int(sum(lengths)), tuple(lengths))
+def score_of(lengths: list[int], terminated: int = 0) -> Score:
+    """A Score from selection lengths (and how many of them ended in termination; no estimated reward), as the
+    rule tests need."""
+    return Score(float(np.mean(lengths)), terminated, float("nan"), int(sum(lengths)), tuple(lengths))
 
 
 def kept_round(rows: list[dict], cfg: RefineConfig) -> int:

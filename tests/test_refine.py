@@ -258,16 +258,11 @@ def test_the_budget_grows_only_while_the_kept_policy_fails_often(clone, monkeypa
     1/3) the budget grows to extend_to x 1,000 and round 1 runs, said once; with 1, or with extend_to 1 (off),
     refine stops at 1,000. (Later rounds judge by the play episodes instead: tests/test_refine_branch.py.)"""
     import vidimit.refine as refine_mod
-    from vidimit.refine import Score
 
     policy, frames, actions = clone
     scripted = iter([([100, 100, 100, 100], failures), ([90, 80, 100, 70], 4)])
 
-    def fake(*args, **kwargs):
-        lengths, term = next(scripted)
-        return Score(float(np.mean(lengths)), term, float("nan"), int(sum(lengths)), tuple(lengths))
-
-    monkeypatch.setattr(refine_mod, "score_policy", fake)
+    monkeypatch.setattr(refine_mod, "score_policy", lambda *args, **kwargs: score_of(*next(scripted)))
     said: list[str] = []
     cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1_000, "rounds": 1, "select_episodes": 4,
                           "extend_to": extend_to})
@@ -292,17 +287,12 @@ def test_past_round_1_the_budget_follows_the_play_not_the_promoted_ones_selectio
     import dataclasses
 
     import vidimit.refine as refine_mod
-    from vidimit.refine import Score
 
     policy, frames, actions = clone
     scripted = iter([([100, 100, 100, 100], 2), ([120, 120, 120, 120], 0), ([110, 110, 110, 110], 0)])
 
-    def fake(*args, **kwargs):
-        lengths, term = next(scripted)
-        return Score(float(np.mean(lengths)), term, float("nan"), int(sum(lengths)), tuple(lengths))
-
     real_play = refine_mod.play_episode
-    monkeypatch.setattr(refine_mod, "score_policy", fake)
+    monkeypatch.setattr(refine_mod, "score_policy", lambda *args, **kwargs: score_of(*next(scripted)))
     monkeypatch.setattr(refine_mod, "play_episode",
                         lambda *a, **k: dataclasses.replace(real_play(*a, **k), terminated=play_fails))
     cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1_000, "rounds": 2, "play_episodes": 4,

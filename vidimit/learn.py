@@ -827,7 +827,7 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     if "policy_train_balanced_accuracy" in s:
         rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
     if s.get("refine_env_steps"):
-        grew = (f" (budget grown to {s['refine_extended']['budget']}: the kept policy still failed often)"
+        grew = (f" (budget grown to {s['refine_budget']}: the kept policy still failed often)"
                 if s.get("refine_extended") else "")
         rows.append(("refine", f"{s['refine_env_steps']} env steps{grew}, {s['refine_rounds']} rounds "
                                f"({s['refine_method']}), kept round {s['refine_best_round']} (0 = the clone): "

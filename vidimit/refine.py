@@ -521,7 +521,7 @@ class RefineResult:
     confirmation: dict[str, Any] | None = None  # the runner-up against the kept one on fresh seeds, if it ran
     final: dict[str, Any] | None = None  # the last candidate against the kept one (final_z > 0), if it ran
     budget: int = 0  # the env-step budget refine ended with: env_steps, or more if it was extended
-    extended: dict[str, Any] | None = None  # when the budget grew: the round, the kept one's failures, the new budget
+    extended: dict[str, Any] | None = None  # when the budget grew (to `budget`): the round, the kept one's failures
 
     @property
     def improved(self) -> bool:
@@ -599,18 +599,18 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     ceiling = max(budget, int(cfg.env_steps * cfg.extend_to))
     extended: dict[str, Any] | None = None
 
-    # How often the kept policy fails, from every episode it played that did not choose it: the clone's selection
-    # and play episodes; a promoted candidate's play (fresh seeds), and until it has played, the estimate before it.
-    # Its own selection episodes chose it and flatter it (Catcher seed 0: 6 of 20 there, 26 of 50 in the evaluation).
-    fails = (0, 1)  # (terminated, episodes)
-    fails_of = 0  # the round of the policy whose episodes `fails` counts
 
     try:
         if cfg.env_steps < len(sel) * limit:  # not even the clone's score fits: refine is off
             return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit, budget=budget)
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
-        fails = (best_score.terminated, len(sel))
+        # How often the kept policy fails, from every episode it played that did not choose it: the clone's
+        # selection and play episodes; a promoted candidate's play (fresh seeds), and until it has played, the
+        # estimate before it. Its own selection episodes chose it and flatter it (Catcher seed 0: 6 of 20 there,
+        # 26 of 50 in the evaluation).
+        fails = (best_score.terminated, len(sel))  # (terminated, episodes)
+        fails_of = 0  # the round of the policy whose episodes `fails` counts
         cands = [policy]
         scores = [best_score]
         row["best"] = True
@@ -628,8 +628,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                     break
                 if extended is None and steps + worst_case <= ceiling:
                     budget = ceiling
-                    extended = {"round": r, "env_steps": steps, "terminated": fails[0], "episodes": fails[1],
-                                "budget": budget}
+                    extended = {"round": r, "env_steps": steps, "terminated": fails[0], "episodes": fails[1]}
                     bar.total = budget
                     bar.refresh()
                     if say is not None:

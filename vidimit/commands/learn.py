@@ -30,8 +30,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="explorer env-step budget (default: the preset's, 30000)")
     p.add_argument("--refine-steps", type=int, default=None, metavar="N",
                    help="env steps for refining the cloned policy by playing (vidimit.refine; default: the "
-                        "preset's, 170000; while the kept policy still fails in most of refine's episodes it goes on "
-                        "to 3 x N, --set refine__extend_to=1 stops it at N); 0 = off, policy.pt is then the clone")
+                        "preset's, 170000; while the kept policy still fails in a third or more of its episodes it "
+                        "goes on to 3 x N, --set refine__extend_to=1 stops it at N); 0 = off, policy.pt is then the "
+                        "clone")
     p.add_argument("--device", default=None, choices=("cpu", "cuda"),
                    help="torch device the predictor, the dynamics fit, the DQN explorer, the policy and refine's "
                         "fine-tuning train on (each model comes back to the CPU for step-by-step use); never required")
