@@ -675,6 +675,8 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
            "refine_method": cfg.refine.method, "refine_candidates": res.rounds}
     if res.extended is not None:
         out["refine_extended"] = res.extended
+    if res.band is not None:  # the lives counter refine found in the frames (vidimit.marks)
+        out["refine_lives_band"] = {"rows": [res.band.top, res.band.bottom], "marks": res.band.marks}
     if res.final is not None:
         f = res.final
         out["refine_final"] = f

@@ -70,6 +70,7 @@ import numpy as np
 
 from vidimit.errors import InputError
 from vidimit.frames import STACK, FrameStacker, preprocess
+from vidimit.marks import Band, episode_marks, find_band
 from vidimit.policy import TrainedPolicy, train_policy
 from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
 
@@ -165,6 +166,7 @@ class RefineConfig:
     final_z: float = 1.0  # > 0: after the rounds the last candidate replaces the kept one if it beats it by this z
     extend_to: float = 3.0  # the budget may grow to this x env_steps while the kept policy fails often; 1 = off
     extend_failures: float = 1 / 3  # "often": at least this fraction of its episodes end in termination
+    marks: bool = False  # find a lives counter in the frames (vidimit.marks); treat each lost life as a failure
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -278,16 +280,20 @@ class Episode:
     labels: np.ndarray | None = None
     margins: np.ndarray | None = None
     snapshots: tuple[tuple[int, Any], ...] = ()  # (t, a copy of the env before action t), the latest ones
+    marks: tuple[int, ...] = ()  # frames where a life went out before the end (vidimit.marks): failures too
+    mark_snapshots: tuple[tuple[int, tuple[tuple[int, Any], ...]], ...] = ()  # (mark, the snapshots before it)
 
     @property
     def length(self) -> int:
         return len(self.actions)
 
     def kept(self, horizon: int) -> np.ndarray:
-        """[T] bool: the steps not followed by the episode's termination within `horizon` steps."""
+        """[T] bool: the steps not followed by a failure (the termination, or a mark) within `horizon` steps."""
         keep = np.ones(self.length, bool)
         if self.terminated:
             keep[max(0, self.length - horizon):] = False
+        for m in self.marks:  # frame m shows the loss: actions m - horizon .. m - 1 led to it
+            keep[max(0, m - horizon):m] = False
         return keep
 
 
@@ -301,13 +307,14 @@ def render_frame(env: Any) -> np.ndarray:
 def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, explore: float = 0.0,
                  rng: np.random.Generator | None = None, signals: Signals | None = None, dagger: bool = False,
                  keep_frames: bool = True, budget: int | None = None, snapshot_every: int = 0,
-                 snapshot_keep: int = 0) -> Episode:
+                 snapshot_keep: int = 0, band: Band | None = None) -> Episode:
     """One episode from `env.reset(seed=seed)`: greedy on the policy's calibrated logits, except that with
     probability `explore` a step takes a uniformly random other action. Reads only the rendered frames and the
     env's terminated / truncated flags (its reward and info are discarded). `budget`: stop after this many steps
     even if the episode goes on (it then counts as not terminated). snapshot_every > 0: keep a copy of the env
     (before the step's action) every that many steps, the latest `snapshot_keep` of them ("branch"); none where
-    the env cannot be deep-copied."""
+    the env cannot be deep-copied. band: a lives counter (vidimit.marks): the episode's marks are found, and with
+    snapshots, the snapshots before each mark are kept too (needs keep_frames)."""
     n = int(policy.n_actions)
     env.reset(seed=int(seed))
     frame = render_frame(env)
@@ -321,6 +328,7 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
     limit = max_steps if budget is None else min(max_steps, budget)
     snaps: deque[tuple[int, Any]] = deque(maxlen=max(1, snapshot_keep))
     copyable = snapshot_every > 0
+    at_change: dict[int, tuple[tuple[int, Any], ...]] = {}  # the snapshots when the band changed (a mark, maybe)
     while len(actions) < limit:
         if copyable and len(actions) % snapshot_every == 0:
             snap = env_copy(env)
@@ -340,17 +348,22 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
         stack = stacker.push(frame)
         if frames is not None:
             frames.append(stack[-1])
+            if band is not None and copyable and band.changed(frames[-2], frames[-1]):
+                at_change[len(actions)] = tuple(snaps)
         if signals is not None:
             rewards.append(signals.step(frame, stack[-1]))
         if term or trunc:
             terminated = bool(term)
             break
+    f80 = None if frames is None else np.stack(frames)
+    marks = episode_marks(f80, terminated, band) if f80 is not None else ()
     return Episode(
-        seed=int(seed), frames80=None if frames is None else np.stack(frames), actions=np.asarray(actions, np.int64),
+        seed=int(seed), frames80=f80, actions=np.asarray(actions, np.int64),
         terminated=terminated, est_reward=np.asarray(rewards, np.float32) if signals is not None else None,
         labels=np.asarray(labels, np.int64) if dagger and signals is not None else None,
         margins=np.asarray(margins, np.float32) if dagger and signals is not None else None,
-        snapshots=tuple(snaps) if copyable else (),
+        snapshots=tuple(snaps) if copyable else (), marks=marks,
+        mark_snapshots=tuple((m, at_change[m]) for m in marks if m in at_change and copyable),
     )
 
 
@@ -369,64 +382,78 @@ def stack_at(frames80: np.ndarray, t: int) -> np.ndarray:
     return np.ascontiguousarray(frames80[idx])
 
 
-def _play_on(policy: TrainedPolicy, env: Any, stack: np.ndarray, first: int, steps: int) -> tuple[bool, int]:
+def _play_on(policy: TrainedPolicy, env: Any, stack: np.ndarray, first: int, steps: int,
+             band: Band | None = None) -> tuple[bool, int]:
     """From the env's current state (the policy's input `stack`): take `first`, then greedy play for at most
-    `steps` steps in all. -> (it did not end in the env's termination, steps taken)."""
+    `steps` steps in all. -> (it did not end in the env's termination, nor lose a life where `band` is given (its
+    band changed from the stack's last frame), steps taken)."""
     stacker = FrameStacker.from_stack(stack)
+    ref = stack[-1]
     a = int(first)
     for k in range(steps):
         _, _reward, term, trunc, _info = env.step(a)  # the env's reward and info are never used
         if term:
             return False, k + 1
+        st = stacker.push(render_frame(env))
+        if band is not None and band.changed(ref, st[-1]):
+            return False, k + 1
         if trunc:
             return True, k + 1
-        st = stacker.push(render_frame(env))
         a = int(policy.act_batch(st[None])[0])
     return True, steps
 
 
 def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int, horizon: int, stride: int,
-                  budget: int) -> tuple[list[tuple[int, int]], int, dict[str, int]]:
+                  budget: int, band: Band | None = None) -> tuple[list[tuple[int, int]], int, dict[str, int]]:
     """The "branch" labels of one played episode (module docstring): [(t, the action that survived)], the env
     steps spent (never more than `budget`), and counts (branched steps, tries, skipped for a replay that did not
-    match). Nothing for an episode that did not end in its termination. Works from `episode.snapshots`, else by
-    replaying `env` from the episode's seed with the actions it took."""
-    counts = {"points": 0, "tries": 0, "skipped": 0}
-    T = episode.length
-    if not episode.terminated or episode.frames80 is None:
-        return [], 0, counts
-    end = min(limit, T + horizon)
-    snaps = dict(episode.snapshots)
-    first = max(0, T - horizon)
-    points = [t for t in range(first, T) if t % stride == 0]
+    match, marks branched). At the episode's termination, works from `episode.snapshots`, else by replaying `env`
+    from the episode's seed with the actions it took. With a `band`, each of the episode's marks (a life lost,
+    vidimit.marks) is branched as well, from the snapshots kept before it (never replayed: a mark lies mid-episode),
+    an action surviving if the band does not change again within `horizon` steps past the mark."""
+    counts = {"points": 0, "tries": 0, "skipped": 0, "marks": 0}
     labels: list[tuple[int, int]] = []
     spent = 0
-    for t in reversed(points):  # from the last chance back
-        stack = stack_at(episode.frames80, t)
-        order = np.argsort(-policy.logits(stack[None])[0], kind="stable")
-        alts = [int(a) for a in order if int(a) != int(episode.actions[t])]
-        counts["points"] += 1
-        for alt in alts:
-            replay = 0 if t in snaps else t
-            if spent + replay + (end - t) > budget:
-                return labels, spent, counts
-            if t in snaps:
-                branch = copy.deepcopy(snaps[t])
-            else:
-                branch = env
-                branch.reset(seed=int(episode.seed))
-                for a in episode.actions[:t]:
-                    branch.step(int(a))
-                spent += t
-                if not np.array_equal(preprocess(render_frame(branch)), episode.frames80[t]):
-                    counts["skipped"] += 1  # the env does not replay: no branch can be trusted
+    if episode.frames80 is None:
+        return labels, spent, counts
+    T = episode.length
+    events: list[tuple[int, dict[int, Any], Band | None]] = []  # (the failure's frame, snapshots, band to watch)
+    if episode.terminated:
+        events.append((T, dict(episode.snapshots), None))
+    if band is not None:
+        events += [(m, dict(sn), band) for m, sn in sorted(episode.mark_snapshots, reverse=True)]
+    for fail_t, snaps, watch in events:
+        end = min(limit, fail_t + horizon)
+        points = [t for t in range(max(0, fail_t - horizon), fail_t) if t % stride == 0]
+        if watch is not None:
+            points = [t for t in points if t in snaps]
+            counts["marks"] += 1
+        for t in reversed(points):  # from the last chance back
+            stack = stack_at(episode.frames80, t)
+            order = np.argsort(-policy.logits(stack[None])[0], kind="stable")
+            alts = [int(a) for a in order if int(a) != int(episode.actions[t])]
+            counts["points"] += 1
+            for alt in alts:
+                replay = 0 if t in snaps else t
+                if spent + replay + (end - t) > budget:
                     return labels, spent, counts
-            counts["tries"] += 1
-            survived, n = _play_on(policy, branch, stack, alt, end - t)
-            spent += n
-            if survived:
-                labels.append((t, alt))
-                break
+                if t in snaps:
+                    branch = copy.deepcopy(snaps[t])
+                else:
+                    branch = env
+                    branch.reset(seed=int(episode.seed))
+                    for a in episode.actions[:t]:
+                        branch.step(int(a))
+                    spent += t
+                    if not np.array_equal(preprocess(render_frame(branch)), episode.frames80[t]):
+                        counts["skipped"] += 1  # the env does not replay: no branch can be trusted
+                        return labels, spent, counts
+                counts["tries"] += 1
+                survived, n = _play_on(policy, branch, stack, alt, end - t, watch)
+                spent += n
+                if survived:
+                    labels.append((t, alt))
+                    break
     return labels, spent, counts
 
 
@@ -492,11 +519,15 @@ def promotes(cand: Score, best: Score, cfg: RefineConfig, z: float | None = None
 
 
 def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
-                 signals: Signals | None = None, signal_episodes: int | None = None) -> Score:
-    """Greedy play on `seeds` -> Score; the estimated reward over the first `signal_episodes` (None: all)."""
+                 signals: Signals | None = None, signal_episodes: int | None = None,
+                 played: list[tuple[np.ndarray, bool]] | None = None) -> Score:
+    """Greedy play on `seeds` -> Score; the estimated reward over the first `signal_episodes` (None: all).
+    played: where given, each episode's (frames80, terminated) is appended to it (to find a lives counter)."""
     n_sig = len(seeds) if signal_episodes is None else signal_episodes
-    eps = [play_episode(policy, env, s, max_steps, signals=signals if i < n_sig else None, keep_frames=False)
-           for i, s in enumerate(seeds)]
+    eps = [play_episode(policy, env, s, max_steps, signals=signals if i < n_sig else None,
+                        keep_frames=played is not None) for i, s in enumerate(seeds)]
+    if played is not None:
+        played += [(e.frames80, e.terminated) for e in eps]
     rewards = [e.est_reward for e in eps if e.est_reward is not None and len(e.est_reward)]
     est = float(np.mean(np.concatenate(rewards))) if rewards else float("nan")
     lengths = tuple(int(e.length) for e in eps)
@@ -522,6 +553,7 @@ class RefineResult:
     final: dict[str, Any] | None = None  # the last candidate against the kept one (final_z > 0), if it ran
     budget: int = 0  # the env-step budget refine ended with: env_steps, or more if it was extended
     extended: dict[str, Any] | None = None  # when the budget grew (to `budget`): the round, the kept one's failures
+    band: Band | None = None  # the lives counter refine found in the frames (cfg.marks), if any
 
     @property
     def improved(self) -> bool:
@@ -552,7 +584,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     signals: the detector / predictor chain (needed by "dagger"; else only for the estimated-reward signal).
     log(metric, env_steps, value): the refine curve (`refine/...`) against refine's env steps.
     on_best(policy, row): called whenever a candidate becomes the best (the clone first), so a caller can save it
-    at once and a Ctrl-C leaves the best so far. say(line): told when the budget grows (extend_to), as it happens.
+    at once and a Ctrl-C leaves the best so far. say(line): told when the budget grows (extend_to) and when a lives
+    counter is found (marks), as it happens.
     Same seed, same machine -> the same result.
     """
     import torch
@@ -577,10 +610,23 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     play_s = 0.0
     bar = tqdm(total=cfg.env_steps, desc="refine", unit="step", disable=not progress, leave=False, mininterval=0.5)
 
+    band: Band | None = None
+
+    def look_for_band(played: Sequence[tuple[np.ndarray, bool]], where: str) -> None:
+        nonlocal band
+        band = find_band(played)
+        if band is not None and say is not None:
+            say(f"the frames count lives: rows {band.top}-{band.bottom - 1} of the policy's 80x80 input change at the "
+                f"end of every failed episode and {band.marks} time(s) before it ({where}), so refine treats each "
+                "life lost as a failure (refine__marks=False turns this off)")
+
     def scored(cand: TrainedPolicy, round_: int, extra: dict[str, Any]) -> tuple[Score, dict[str, Any]]:
         nonlocal steps, play_s
         tp = time.perf_counter()
-        sc = score_policy(cand, env, sel, limit, signals, cfg.signal_episodes)
+        played: list[tuple[np.ndarray, bool]] | None = [] if cfg.marks and band is None and round_ == 0 else None
+        sc = score_policy(cand, env, sel, limit, signals, cfg.signal_episodes, played)
+        if played:
+            look_for_band(played, "the clone's selection episodes")
         play_s += time.perf_counter() - tp
         steps += sc.env_steps
         bar.update(sc.env_steps)
@@ -649,20 +695,24 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 rng = np.random.default_rng([int(seed) % (2**32), r, i])
                 if branching:  # greedy: the failures to branch from are the policy's own
                     e = play_episode(player, env, s, limit, 0.0, None, snapshot_every=cfg.branch_stride,
-                                     snapshot_keep=cfg.horizon // cfg.branch_stride + 1)
+                                     snapshot_keep=cfg.horizon // cfg.branch_stride + 1, band=band)
                 else:
                     e = play_episode(player, env, s, limit, cfg.explore, rng, signals if dagger else None,
-                                     dagger=dagger)
+                                     dagger=dagger, band=band)
                 eps.append(e)
                 steps += e.length
                 bar.update(e.length)
+            if cfg.marks and band is None:  # none found yet: this round's play may show one (its marks, no branches)
+                look_for_band([(e.frames80, e.terminated) for e in eps], f"round {r}'s play")
+                if band is not None:
+                    eps = [dataclasses.replace(e, marks=episode_marks(e.frames80, e.terminated, band)) for e in eps]
             if branching:
                 b_frames, b_actions, b_valid = [], [], []
                 tally: Counter[str] = Counter()
                 reserve = len(sel) * limit  # the round's candidate must still be scored
                 for e in eps:
                     labs, spent, counts = branch_labels(player, env, e, limit, cfg.horizon, cfg.branch_stride,
-                                                        max(0, budget - steps - reserve))
+                                                        max(0, budget - steps - reserve), band)
                     steps += spent
                     bar.update(spent)
                     tally.update(counts)
@@ -674,8 +724,12 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 extra = {"branch_failures": sum(e.terminated for e in eps), "branch_points": tally["points"],
                          "branch_tries": tally["tries"], "branch_labels": n_labels, "branch_skipped": tally["skipped"],
                          "branch_replayed": sum(e.terminated and not e.snapshots for e in eps)}
+                if band is not None:
+                    extra["branch_marks"] = tally["marks"]
                 if log is not None:
                     log("refine/branch_labels", steps, n_labels)
+            if band is not None:
+                extra["marks"] = sum(len(e.marks) for e in eps)
             play_s += time.perf_counter() - tp
             if player is best:  # fresh seeds that chose nothing: how often the kept policy fails
                 new = (sum(e.terminated for e in eps), len(eps))
@@ -776,5 +830,5 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         bar.close()
         torch.set_num_threads(prev_threads)
     return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit, cands,
-                        confirmation, final, budget, extended)
+                        confirmation, final, budget, extended, band)
 
