@@ -129,7 +129,8 @@ def main() -> int:
             row = {"round": int(r["round"]), "selection_mean_length": float(r["mean_length"]),
                    "selection_lengths": list(r["lengths"]), "selection_terminated": int(r["terminated"]),
                    "selection_z": None if not rows else paired_z(r["lengths"], clone_sel),
-                   "play_mean_length": r.get("play_mean_length"), "branch_labels": r.get("branch_labels")}
+                   "play_mean_length": r.get("play_mean_length"), "branch_labels": r.get("branch_labels"),
+                   "marks": r.get("marks"), "branch_marks": r.get("branch_marks")}
             if row["round"] in wanted:
                 ev = evaluate(cand, cfg["env_id"], {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
                 row.update({"eval_mean_return": float(ev.mean_return), "eval_terminated": int((~ev.truncated).sum()),
@@ -165,7 +166,12 @@ def main() -> int:
         out["runs"][str(run)] = {"env": cfg["env_id"], "seed": cfg["seed"], "kept_round": int(res.best_round),
                                  "reproduced_policy": reproduced if not args.sets else None,
                                  "selection_eval_rank_correlation": rho, "best_eval_round": best_eval,
-                                 "confirmation": res.confirmation, "final": res.final, "candidates": rows}
+                                 "confirmation": res.confirmation, "final": res.final,
+                                 "refine_env_steps": int(res.env_steps), "refine_budget": int(res.budget),
+                                 "refine_seconds": float(res.seconds),
+                                 "lives_band": None if res.band is None else [res.band.top, res.band.bottom,
+                                                                               res.band.marks],
+                                 "candidates": rows}
         print(f"\n{run} ({cfg['env_id']}, seed {cfg['seed']}): kept round {res.best_round}"
               + ("" if args.sets else f", policy.pt reproduced bit for bit: {'yes' if reproduced else 'NO'}"))
         print(f"| round | selection mean length (terminated / {len(clone_sel)}) | selection z vs clone | "

@@ -831,6 +831,8 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     if s.get("refine_env_steps"):
         grew = (f" (budget grown to {s['refine_budget']}: the kept policy still failed often)"
                 if s.get("refine_extended") else "")
+        if s.get("refine_lives_band"):
+            grew += f", each of {s['refine_lives_band']['marks'] + 1} lives a failure"
         rows.append(("refine", f"{s['refine_env_steps']} env steps{grew}, {s['refine_rounds']} rounds "
                                f"({s['refine_method']}), kept round {s['refine_best_round']} (0 = the clone): "
                                f"mean episode length {s['refine_clone_mean_length']:.0f} -> "

@@ -50,6 +50,10 @@ curse of the selection episodes nor the kept one's luck on them (a clone that dr
 every round out); only one comparison is made, so no threshold has to cover five. It plays as many pairs as the
 remaining budget allows (worst case), and is skipped below 5.
 
+Lives (`marks`): a game that ends on its last life shows refine only that one failure; vidimit.marks finds
+the lives the frames draw (from the env's own episode ends, knowing nothing of the game), and each life lost
+before the end is treated as a failure too.
+
 Budget: `env_steps` counts every env step refine takes (play and selection). A round starts only if its
 worst case (all its episodes to the limit) still fits, so refine never exceeds it, except that while the kept
 policy still fails often (in `extend_failures` of the episodes that did not choose it) the budget grows, up to
@@ -133,6 +137,14 @@ class RefineConfig:
     their episodes and its rounds do not beat them (sessions 8-12), so Flapper keeps its <= 200,000 env steps.
     1/3, not 1/2: Catcher's refined policies fail in 40-70% of their episodes, so 20 of them can dip under 1/2 by
     chance and stop refine (seed 2's round 7 play: 9 of 20). BENCHMARKS.md, "Session 13".
+    marks: look for a lives counter in the frames (vidimit.marks: rows of the input that change for good at the
+    end of every failed episode, and the same number of times before it) and treat each life lost before the end
+    like the termination: the `horizon` steps before it are not imitated, and "branch" branches there (a branch
+    survives if no life is lost within `horizon` steps past the mark). Refine sees a game with lives only at its
+    last one, so without this the steps that lost the earlier ones are imitated as good play. On (session 14;
+    BENCHMARKS.md, "Session 14"): Catcher at 170,000 steps, seeds 0 / 1 / 2, 25.40 / 24.34 / 25.50 against
+    22.96 / 21.28 / 23.96 without it (the clones 18.58 / 18.38 / 17.58, 50 episodes); no effect where none is found
+    (Flapper: no band, refine bit-identical).
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -166,7 +178,7 @@ class RefineConfig:
     final_z: float = 1.0  # > 0: after the rounds the last candidate replaces the kept one if it beats it by this z
     extend_to: float = 3.0  # the budget may grow to this x env_steps while the kept policy fails often; 1 = off
     extend_failures: float = 1 / 3  # "often": at least this fraction of its episodes end in termination
-    marks: bool = False  # find a lives counter in the frames (vidimit.marks); treat each lost life as a failure
+    marks: bool = True  # find a lives counter in the frames (vidimit.marks); treat each lost life as a failure
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
