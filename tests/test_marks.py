@@ -180,15 +180,17 @@ def test_refine_with_marks_on_either_game(env_id, monkeypatch):
         cfg = RefineConfig(env_steps=10**6, rounds=1, play_episodes=play, select_episodes=sel,
                            max_episode_steps=limit, extend_to=1.0, marks=marks)
         said: list[str] = []
+        logged: list[tuple[str, int, float]] = []
         frames = [np.zeros((limit + 1, 80, 80), np.uint8)]
         res = refine_policy(pol, env, frames, [np.zeros(limit, np.int64)], None, cfg, seed=0, progress=False,
-                            say=said.append)
-        runs[marks] = (res, said)
-    (off, said_off), (on, said_on) = runs[False], runs[True]
-    assert said_off == [] and off.band is None
+                            say=said.append, log=lambda *m, into=logged: into.append(m))
+        runs[marks] = (res, said, logged)
+    (off, said_off, log_off), (on, said_on, log_on) = runs[False], runs[True]
+    assert said_off == [] and off.band is None and not [m for m in log_off if m[0] == "refine/lives_lost"]
     if env_id == FLAPPER:
-        assert on.band is None and said_on == [] and on.rounds == off.rounds
+        assert on.band is None and said_on == [] and on.rounds == off.rounds and log_on == log_off
         return
+    assert [m[2] for m in log_on if m[0] == "refine/lives_lost"] == [on.rounds[1]["marks"]]  # the refine curve
     assert on.band is not None and on.band.marks == 2
     assert len(said_on) == 1 and "lives" in said_on[0] and "refine__marks=False" in said_on[0]
     r_on, r_off = on.rounds[1], off.rounds[1]

@@ -742,6 +742,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                     log("refine/branch_labels", steps, n_labels)
             if band is not None:
                 extra["marks"] = sum(len(e.marks) for e in eps)
+                if log is not None:
+                    log("refine/lives_lost", steps, extra["marks"])
             play_s += time.perf_counter() - tp
             if player is best:  # fresh seeds that chose nothing: how often the kept policy fails
                 new = (sum(e.terminated for e in eps), len(eps))
