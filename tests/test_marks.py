@@ -192,7 +192,7 @@ def test_refine_with_marks_on_either_game(env_id, monkeypatch):
         return
     assert [m[2] for m in log_on if m[0] == "refine/lives_lost"] == [on.rounds[1]["marks"]]  # the refine curve
     assert on.band is not None and on.band.marks == 2
-    assert len(said_on) == 1 and "lives" in said_on[0] and "refine__marks=False" in said_on[0]
+    assert len(said_on) == 1 and "count 3 lives" in said_on[0] and "refine__marks=False" in said_on[0]
     r_on, r_off = on.rounds[1], off.rounds[1]
     assert r_on["marks"] == 2 * r_on["branch_failures"]  # each failed episode lost two lives before its end
     assert r_on["branch_marks"] == r_on["marks"] and "marks" not in r_off

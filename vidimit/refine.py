@@ -628,9 +628,10 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         nonlocal band
         band = find_band(played)
         if band is not None and say is not None:
-            say(f"the frames count lives: rows {band.top}-{band.bottom - 1} of the policy's 80x80 input change at the "
-                f"end of every failed episode and {band.marks} time(s) before it ({where}), so refine treats each "
-                "life lost as a failure (refine__marks=False turns this off)")
+            times = "once" if band.marks == 1 else f"{band.marks} times"
+            say(f"the frames count {band.marks + 1} lives: rows {band.top}-{band.bottom - 1} of the policy's 80x80 "
+                f"input change for good at the end of the failed episodes and {times} before it ({where}), so "
+                "refine treats each life lost as a failure (refine__marks=False turns this off)")
 
     def scored(cand: TrainedPolicy, round_: int, extra: dict[str, Any]) -> tuple[Score, dict[str, Any]]:
         nonlocal steps, play_s
