@@ -85,31 +85,7 @@ def test_a_counter_that_is_not_of_lives_is_refused():
     assert find_band(_synthetic([2, 2], [True, True])) is None  # too few failures to tell
 
 
-class _StandThenExpert:
-    """A test double that knows the game (tests may): stands still (NOOP) until step `s_on`, then plays
-    Catcher's scripted expert on the true state of whichever copy of the env stepped last."""
-
-    def __init__(self, s_on: int):
-        from test_refine_branch import _Tracked
-
-        from vidimit.envs.experts import get_expert
-
-        self.tracked, self.expert, self.n_actions, self.s_on = _Tracked, get_expert(CATCHER), 3, s_on
-
-    def _action(self) -> int:
-        info = self.tracked.current.info
-        return 0 if info["step"] < self.s_on else int(self.expert.rule(info))
-
-    def logits(self, x: np.ndarray) -> np.ndarray:
-        z = np.zeros((len(x), self.n_actions), np.float32)
-        z[:, self._action()] = 1.0
-        return z
-
-    def act_batch(self, x: np.ndarray) -> np.ndarray:
-        return np.full(len(x), self._action(), np.int64)
-
-
-def _keeps_its_lives(pol: _StandThenExpert, ep, t: int, action: int, until: int) -> bool:
+def _keeps_its_lives(pol, ep, t: int, action: int, until: int) -> bool:
     """Independently of refine: replay from the seed to t, take `action`, the policy plays on: no life lost by
     `until`."""
     from test_refine_branch import _Tracked
@@ -131,15 +107,20 @@ def _keeps_its_lives(pol: _StandThenExpert, ep, t: int, action: int, until: int)
 
 
 def test_refine_branches_at_a_lost_life_and_does_not_imitate_the_steps_before_it():
-    from test_refine_branch import _Tracked
+    """The policy stands still until step s_on, then plays Catcher's scripted expert (test_refine_branch's double,
+    which reads the true state of whichever copy of the env stepped last)."""
+    from test_refine_branch import _LateExpert, _Tracked
+
+    def late(s_on: int) -> _LateExpert:
+        return _LateExpert(CATCHER, 3, s_on)
 
     band = find_band(_random_play(CATCHER)[0])
     env = _Tracked(make_env(CATCHER))
-    first = play_episode(_StandThenExpert(10**9), env, 7, LIMIT, band=band).marks[0]  # the still paddle's 1st miss
+    first = play_episode(late(10**9), env, 7, LIMIT, band=band).marks[0]  # the still paddle's 1st miss
     s_on = first
-    while play_episode(_StandThenExpert(s_on - 1), env, 7, LIMIT, band=band).marks[:1] == (first,):
+    while play_episode(late(s_on - 1), env, 7, LIMIT, band=band).marks[:1] == (first,):
         s_on -= 1  # the latest start from which the expert still misses that object: one step earlier saves it
-    pol = _StandThenExpert(s_on)
+    pol = late(s_on)
     ep = play_episode(pol, env, 7, LIMIT, snapshot_every=STRIDE, snapshot_keep=HORIZON // STRIDE + 1, band=band)
     assert not ep.terminated and ep.marks == (first,)  # the expert keeps its last two lives
     assert [m for m, _s in ep.mark_snapshots] == [first]

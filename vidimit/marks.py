@@ -101,16 +101,21 @@ def find_band(episodes: Sequence[tuple[np.ndarray, bool]], min_terminated: int =
     top, bottom = common[0], common[-1] + 1
     if bottom - top > 8:  # a lives counter is a short row of pips or digits, not half the screen
         return None
-    before = []
+    before = []  # per episode: the band's changes before its end
+    term_counts = []  # the same, of the terminated episodes only
+    ended = 0  # terminated episodes whose band changed at the end
     for ch, T, term in changes:
-        ev = [t for t in _events(ch, top, bottom) if not (term and t > T - END)]
-        before.append((len(ev), term, any(t > T - END for t in _events(ch, top, bottom))))
-    term_counts = [n for n, term, _end in before if term]
+        ev = _events(ch, top, bottom)
+        at_end = term and any(t > T - END for t in ev)
+        n = sum(1 for t in ev if not (term and t > T - END))
+        before.append(n)
+        if term:
+            term_counts.append(n)
+            ended += at_end
     m, n_m = Counter(term_counts).most_common(1)[0]
-    ended = sum(end for _n, term, end in before if term)
     if m < 1 or n_m < agree * len(term_counts) or ended < agree * len(term_counts):
         return None
-    if max(n for n, _term, _end in before) > m:  # more failures than lives: not a lives counter
+    if max(before) > m:  # more failures than lives: not a lives counter
         return None
     return Band(top, bottom, m)
 
@@ -120,5 +125,6 @@ def episode_marks(frames80: np.ndarray, terminated: bool, band: Band | None) -> 
     if band is None or frames80 is None or len(frames80) < 2:
         return ()
     T = len(frames80) - 1
-    ev = _events(persistent_changes(frames80), band.top, band.bottom)
+    # every test of a persistent change is per pixel, so the band's rows alone give the band's changes
+    ev = _events(persistent_changes(np.asarray(frames80)[:, band.top:band.bottom]), 0, band.bottom - band.top)
     return tuple(t for t in ev if not (terminated and t > T - END))

@@ -138,10 +138,11 @@ class RefineConfig:
     1/3, not 1/2: Catcher's refined policies fail in 40-70% of their episodes, so 20 of them can dip under 1/2 by
     chance and stop refine (seed 2's round 7 play: 9 of 20). BENCHMARKS.md, "Session 13".
     marks: look for a lives counter in the frames (vidimit.marks: rows of the input that change for good at the
-    end of every failed episode, and the same number of times before it) and treat each life lost before the end
-    like the termination: the `horizon` steps before it are not imitated, and "branch" branches there (a branch
-    survives if no life is lost within `horizon` steps past the mark). Refine sees a game with lives only at its
-    last one, so without this the steps that lost the earlier ones are imitated as good play. On (session 14;
+    end of the failed episodes, and the same number of times before it, each in 80% of them) and treat each life
+    lost before the end like the termination: the `horizon` steps before it are not imitated, and "branch"
+    branches there (a branch survives if no life is lost within `horizon` steps past the mark). Refine sees a game
+    with lives only at its last one, so without this the steps that lost the earlier ones are imitated as good
+    play. On (session 14;
     BENCHMARKS.md, "Session 14"): Catcher at 170,000 steps, seeds 0 / 1 / 2, 25.40 / 24.34 / 25.50 against
     22.96 / 21.28 / 23.96 without it (the clones 18.58 / 18.38 / 17.58, 50 episodes); no effect where none is found
     (Flapper: no band, refine bit-identical).
@@ -636,7 +637,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     def scored(cand: TrainedPolicy, round_: int, extra: dict[str, Any]) -> tuple[Score, dict[str, Any]]:
         nonlocal steps, play_s
         tp = time.perf_counter()
-        played: list[tuple[np.ndarray, bool]] | None = [] if cfg.marks and band is None and round_ == 0 else None
+        played: list[tuple[np.ndarray, bool]] | None = [] if cfg.marks and round_ == 0 else None  # the clone's
         sc = score_policy(cand, env, sel, limit, signals, cfg.signal_episodes, played)
         if played:
             look_for_band(played, "the clone's selection episodes")
