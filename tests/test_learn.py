@@ -180,3 +180,26 @@ def test_learn_says_so_when_f_cannot_tell_the_actions_apart_on_many_expert_steps
         assert len(lines) == 1 and "10.0% of the expert's steps" in lines[0] and "--steps" in lines[0], err
     else:
         assert not lines, err
+
+
+def test_a_set_value_of_the_wrong_kind_is_refused_in_one_line():
+    """`--set refine__marks=maybe` used to be a truthy string that turned marks on; every default given back as
+    itself is still taken, an int widens to a float field, and a field whose default is None takes anything."""
+    import dataclasses
+
+    from vidimit.errors import InputError
+    from vidimit.learn import LearnConfig, apply_settings
+
+    cfg = LearnConfig()
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        subs = dataclasses.fields(v) if dataclasses.is_dataclass(v) else [None]
+        for g in subs:
+            key = f.name if g is None else f"{f.name}__{g.name}"
+            apply_settings(cfg, [f"{key}={(v if g is None else getattr(v, g.name))!r}"])
+    assert apply_settings(cfg, ["refine__extend_to=1", "refine__marks=False"]).refine.marks is False
+    assert apply_settings(cfg, ["refine__max_episode_steps=200"]).refine.max_episode_steps == 200
+    for bad, word in [("refine__marks=maybe", "bool"), ("refine__env_steps=1.5", "int"),
+                      ("refine__env_steps=True", "int"), ("refine__method=3", "str")]:
+        with pytest.raises(InputError, match=f"--set {bad.split('=')[0]}=.*expected {word}"):
+            apply_settings(cfg, [bad])

@@ -962,6 +962,7 @@ def apply_settings(cfg: LearnConfig, pairs: Sequence[str] | None) -> LearnConfig
         if target is None or not dataclasses.is_dataclass(target) or \
                 fname not in {f.name for f in dataclasses.fields(target)}:
             raise InputError(f"--set {key}: no such config field (see RUN/config.json of any run for the names)")
+        _check_setting(key, getattr(target, fname), value)
         try:
             if sep:
                 cfg = dataclasses.replace(cfg, **{stage: dataclasses.replace(target, **{fname: value})})
@@ -970,6 +971,30 @@ def apply_settings(cfg: LearnConfig, pairs: Sequence[str] | None) -> LearnConfig
         except (TypeError, ValueError) as e:
             raise InputError(f"--set {key}={value!r}: {e}") from None
     return cfg
+
+
+def _check_setting(key: str, current: Any, value: Any) -> None:
+    """A --set value of another kind than the field's default is refused in one line: `refine__marks=maybe` would
+    otherwise be a truthy string and quietly turn the feature on. Numbers may widen (an int for a float field);
+    a field whose default is None takes anything its own checks accept."""
+    if current is None:
+        return
+    want: tuple[type, ...]
+    if isinstance(current, bool):
+        want = (bool,)
+    elif isinstance(current, int):
+        want = (int,)
+    elif isinstance(current, float):
+        want = (int, float)
+    elif isinstance(current, (tuple, list)):
+        want = (tuple, list)
+    elif isinstance(current, str):
+        want = (str,)
+    else:
+        return
+    if not isinstance(value, want) or (isinstance(value, bool) and bool not in want):
+        raise InputError(f"--set {key}={value!r}: expected {' or '.join(t.__name__ for t in want)} like its "
+                         f"default {current!r}")
 
 
 def _wants_state_demos(inputs: Sequence[str], resume: str | None) -> bool:
