@@ -323,7 +323,7 @@ def test_selection_play_and_confirmation_seeds_never_meet():
                                 {"extend_to": 0.5}, {"extend_failures": 0.0}, {"extend_failures": 1.5},
                                 {"max_episode_steps": 0}, {"confirm_episodes": -1}, {"select_episodes": 1001},
                                 {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
-                                {"branch_stride": 0}, {"branch_weight": 0},
+                                {"branch_stride": 0}, {"branch_weight": 0}, {"branch_span": "first"},
                                 {"play_from": "worst"}, {"final_z": -1.0}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):

@@ -91,7 +91,7 @@ def _survives(env_id: str, pol: _LateExpert, ep, t: int, action: int) -> bool:
 @pytest.mark.parametrize("env_id", ["vidimit/Flapper-v0", "vidimit/Catcher-v0"])
 def test_branch_labels_are_the_actions_that_survive_the_failure(env_id):
     env, pol, ep = _failing_late_expert(env_id)
-    labels, spent, counts = branch_labels(pol, env, ep, LIMIT, HORIZON, STRIDE, budget=10**6)
+    labels, spent, counts = branch_labels(pol, env, ep, LIMIT, HORIZON, STRIDE, budget=10**6, span="all")
     assert labels, f"{env_id}: no branch saved the episode"
     T = ep.length
     points = [t for t in range(max(0, T - HORIZON), T) if t % STRIDE == 0]
@@ -108,11 +108,72 @@ def test_branch_labels_are_the_actions_that_survive_the_failure(env_id):
             assert not ok, f"{env_id}: step {t} could be saved by {ok} but got no label"
     # the same labels without env copies (replayed from the seed), which costs the replayed steps as well
     labels2, spent2, _ = branch_labels(pol, env, dataclasses.replace(ep, snapshots=()), LIMIT, HORIZON, STRIDE,
-                                       budget=10**6)
+                                       budget=10**6, span="all")
     assert labels2 == labels and spent2 > spent
     # a smaller budget is never exceeded, and what it finds is what the full search found first
-    few, spent3, _ = branch_labels(pol, env, ep, LIMIT, HORIZON, STRIDE, budget=spent - 1)
+    few, spent3, _ = branch_labels(pol, env, ep, LIMIT, HORIZON, STRIDE, budget=spent - 1, span="all")
     assert spent3 <= spent - 1 and few == labels[: len(few)]
+    # span "last" (the default): the same labels from the latest one back, up to the first point none survives
+    last, spent4, _ = branch_labels(pol, env, ep, LIMIT, HORIZON, STRIDE, budget=10**6)
+    labelled = [t for t in reversed(points) if t in found]
+    run = [t for t in reversed(points) if t <= labelled[0]]
+    run = run[: next((i for i, t in enumerate(run) if t not in found), len(run))]
+    assert last == [(t, found[t]) for t in run] and spent4 <= spent
+
+
+class _Corridor(gymnasium.Env):
+    """A test env with known rescues: it ends in its termination at step `fail` unless action 1 is taken at one
+    of the `rescues` steps (then it runs to the time limit). Frames show the step count, so they differ."""
+
+    def __init__(self, fail: int, rescues: set[int], limit: int = 200):
+        self.metadata = {"render_modes": ["rgb_array"]}
+        self.fail, self.rescues, self.limit = fail, set(rescues), limit
+        self.action_space = gymnasium.spaces.Discrete(2)
+        self.observation_space = gymnasium.spaces.Discrete(1)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.saved = 0, False
+        return 0, {}
+
+    def step(self, a):
+        self.saved |= int(a) == 1 and self.t in self.rescues
+        self.t += 1
+        return 0, 0.0, self.t >= self.fail and not self.saved, self.t >= self.limit, {}
+
+    def render(self):
+        img = np.zeros((80, 80, 3), np.uint8)
+        img[:, :, 0] = self.t % 256
+        return img
+
+
+class _Stay:
+    n_actions = 2
+
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        return np.tile(np.asarray([[1.0, 0.0]], np.float32), (len(x), 1))
+
+    def act_batch(self, x: np.ndarray) -> np.ndarray:
+        return np.zeros(len(x), np.int64)
+
+
+def test_branch_span_last_keeps_only_the_last_run_of_rescues():
+    """Rescues at 36 and 34 (the failure's last chances: 38 is too late) and, separately, at 20 (an earlier
+    change of route): "all" labels the three, "last" only 36 and 34, and spends fewer env steps on it."""
+    env = _Corridor(fail=40, rescues={36, 34, 20})
+    ep = play_episode(_Stay(), env, 0, 200, snapshot_every=STRIDE, snapshot_keep=HORIZON // STRIDE + 1)
+    assert ep.terminated and ep.length == 40
+    every, spent_all, c_all = branch_labels(_Stay(), env, ep, 200, HORIZON, STRIDE, 10**6, span="all")
+    last, spent_last, c_last = branch_labels(_Stay(), env, ep, 200, HORIZON, STRIDE, 10**6, span="last")
+    assert every == [(36, 1), (34, 1), (20, 1)]
+    assert last == [(36, 1), (34, 1)]
+    assert c_last["points"] == 4 < c_all["points"] and spent_last < spent_all  # 38, 36, 34, then 32 fails: stop
+    # no rescue at all: both branch every point and label none
+    env0 = _Corridor(fail=40, rescues=set())
+    ep0 = play_episode(_Stay(), env0, 0, 200, snapshot_every=STRIDE, snapshot_keep=HORIZON // STRIDE + 1)
+    for span in ("all", "last"):
+        labels, _, counts = branch_labels(_Stay(), env0, ep0, 200, HORIZON, STRIDE, 10**6, span=span)
+        assert labels == [] and counts["points"] == 15
 
 
 def test_no_branches_for_an_episode_that_did_not_fail_or_an_env_that_does_not_replay():

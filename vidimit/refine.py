@@ -80,6 +80,7 @@ from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
 
 METHODS = ("self_imitation", "dagger", "branch")
 PLAYERS = ("best", "latest")
+SPANS = ("last", "all")
 # one training seed's block of episode seeds, from RefineConfig.seed_base + _SEED_BLOCK * (seed % 1000): selection
 # at +0, round r's play at +_PLAY_OFFSET + r * play_episodes, the confirmation at +_CONFIRM_OFFSET
 _SEED_BLOCK = 10_000
@@ -169,6 +170,7 @@ class RefineConfig:
     dagger_min_margin: float = 0.5  # phi units, as inference confidence
     branch_stride: int = 2  # "branch": steps between two env copies (branch points) in play
     branch_weight: int = 10  # "branch": how many times each branch label counts in the fine-tuning
+    branch_span: str = "last"  # "branch": "last" = only the last run of rescuable steps before a failure; "all"
     max_episode_steps: int | None = None
     seed_base: int = 100_000
     promote_z: float = 2.0
@@ -184,6 +186,8 @@ class RefineConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise InputError(f"refine method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.branch_span not in SPANS:
+            raise InputError(f"refine branch_span must be one of {', '.join(SPANS)}, got {self.branch_span!r}")
         if self.play_from not in PLAYERS:
             raise InputError(f"refine play_from must be one of {', '.join(PLAYERS)}, got {self.play_from!r}")
         if self.env_steps < 0:
@@ -407,23 +411,30 @@ def _play_on(policy: TrainedPolicy, env: Any, stack: np.ndarray, first: int, ste
         _, _reward, term, trunc, _info = env.step(a)  # the env's reward and info are never used
         if term:
             return False, k + 1
-        st = stacker.push(render_frame(env))
-        if band is not None and band.changed(ref, st[-1]):
-            return False, k + 1
+        if band is not None:  # a life lost on the last step counts too, so this frame is needed before `trunc`
+            st = stacker.push(render_frame(env))
+            if band.changed(ref, st[-1]):
+                return False, k + 1
         if trunc:
             return True, k + 1
+        if band is None:
+            st = stacker.push(render_frame(env))
         a = int(policy.act_batch(st[None])[0])
     return True, steps
 
 
 def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int, horizon: int, stride: int,
-                  budget: int, band: Band | None = None) -> tuple[list[tuple[int, int]], int, dict[str, int]]:
+                  budget: int, band: Band | None = None, span: str = "last"
+                  ) -> tuple[list[tuple[int, int]], int, dict[str, int]]:
     """The "branch" labels of one played episode (module docstring): [(t, the action that survived)], the env
     steps spent (never more than `budget`), and counts (branched steps, tries, skipped for a replay that did not
     match, marks branched). At the episode's termination, works from `episode.snapshots`, else by replaying `env`
     from the episode's seed with the actions it took. With a `band`, each of the episode's marks (a life lost,
     vidimit.marks) is branched as well, from the snapshots kept before it (never replayed: a mark lies mid-episode),
-    an action surviving if the band does not change again within `horizon` steps past the mark."""
+    an action surviving if the band does not change again within `horizon` steps past the mark.
+    span "last": going back from the failure, branching stops at the first branch point after a labelled one where
+    no action survives: the labels are the last run of rescuable steps (the failure's last chances), not the
+    earlier, separate rescues that change the whole route (RefineConfig.branch_span); "all": every branch point."""
     counts = {"points": 0, "tries": 0, "skipped": 0, "marks": 0}
     labels: list[tuple[int, int]] = []
     spent = 0
@@ -441,6 +452,7 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
         if watch is not None:
             points = [t for t in points if t in snaps]
             counts["marks"] += 1
+        found = False
         for t in reversed(points):  # from the last chance back
             stack = stack_at(episode.frames80, t)
             order = np.argsort(-policy.logits(stack[None])[0], kind="stable")
@@ -467,6 +479,11 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
                 if survived:
                     labels.append((t, alt))
                     break
+            else:  # no action survives from t
+                if found and span == "last":
+                    break
+                continue
+            found = True
     return labels, spent, counts
 
 
@@ -726,7 +743,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 reserve = len(sel) * limit  # the round's candidate must still be scored
                 for e in eps:
                     labs, spent, counts = branch_labels(player, env, e, limit, cfg.horizon, cfg.branch_stride,
-                                                        max(0, budget - steps - reserve), band)
+                                                        max(0, budget - steps - reserve), band, cfg.branch_span)
                     steps += spent
                     bar.update(spent)
                     tally.update(counts)
