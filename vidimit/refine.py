@@ -23,11 +23,13 @@ Methods (`RefineConfig.method`; figures with seeds in BENCHMARKS.md):
   where an episode ends in its termination at step T, each kept step t of the last `horizon` is replayed from its
   copy with each other action (in the policy's own order of preference) and the policy then plays on; an action
   after which the episode survives to T + `horizon` (or to its limit) is kept as the label of state t: there it did
-  better than what the policy did. The policy is fine-tuned on the expert's samples, the greedy play's steps that
-  self-imitation keeps, and every round's branch labels (each counted `branch_weight` times: a clone fails in few
-  places). The labels carry what neither the videos nor the clone have (which action avoids a failure, from the
-  env's own episode end); the kept play anchors the policy's own states around them (the labels alone, without it,
-  lowered Catcher's clone: BENCHMARKS.md, "Session 10"). An env that cannot be deep-copied is replayed from its seed
+  better than what the policy did. Going back from T, branching stops at the first step after a label from which
+  no action survives (`branch_span` "last"): the labels are the failure's last chances. The policy is fine-tuned
+  on the expert's samples, the greedy play's steps that self-imitation keeps, and every round's branch labels
+  (each counted `branch_weight` times: a clone fails in few places). The labels carry what neither the videos nor
+  the clone have (which action avoids a failure, from the env's own episode end); the kept play anchors the
+  policy's own states around them (the labels alone, without it, lowered Catcher's clone: BENCHMARKS.md,
+  "Session 10"). An env that cannot be deep-copied is replayed from its seed
   with the actions taken (those steps count in the budget); one whose replay does not reproduce the episode's frames
   is not branched (`branch_skipped` in the round's row).
 
@@ -114,6 +116,13 @@ class RefineConfig:
     horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them); for
     "branch", the steps before a termination that are branched from, and how far past it a branch must survive.
     branch_stride / branch_weight: "branch"'s steps between two env copies, and the weight of each of its labels.
+    branch_span: which of a failure's branch points are labelled. "last": going back from the failure, the points
+    are branched until, after one that got a label, one where no action survives: only the failure's last chances,
+    the run of rescuable steps that ends at the latest one. "all": every point of the `horizon` (before session 15).
+    A rescue that lies before a point where nothing helps is a change of the whole route, not a correction (a flap
+    20 steps before Flapper's crash): of the clone's labels at Flapper seed 0, 31% were the scripted expert's
+    action with "all" and 50% with "last", with Catcher's 87% unchanged (all but 4 of 218 labels kept); fewer
+    branches also leave more of the budget to play (BENCHMARKS.md, "Session 15").
     epochs: fine-tuning passes per round over the training samples (expert + kept); lr: its Adam rate, cosine.
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
     seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
