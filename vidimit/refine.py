@@ -420,14 +420,13 @@ def _play_on(policy: TrainedPolicy, env: Any, stack: np.ndarray, first: int, ste
         _, _reward, term, trunc, _info = env.step(a)  # the env's reward and info are never used
         if term:
             return False, k + 1
-        if band is not None:  # a life lost on the last step counts too, so this frame is needed before `trunc`
-            st = stacker.push(render_frame(env))
-            if band.changed(ref, st[-1]):
-                return False, k + 1
+        if trunc and band is None:  # no frame needed: nothing is played after the time limit
+            return True, k + 1
+        st = stacker.push(render_frame(env))
+        if band is not None and band.changed(ref, st[-1]):  # a life lost on the last step counts too
+            return False, k + 1
         if trunc:
             return True, k + 1
-        if band is None:
-            st = stacker.push(render_frame(env))
         a = int(policy.act_batch(st[None])[0])
     return True, steps
 
@@ -461,12 +460,13 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
         if watch is not None:
             points = [t for t in points if t in snaps]
             counts["marks"] += 1
-        found = False
+        found = False  # this failure has a label
         for t in reversed(points):  # from the last chance back
             stack = stack_at(episode.frames80, t)
             order = np.argsort(-policy.logits(stack[None])[0], kind="stable")
             alts = [int(a) for a in order if int(a) != int(episode.actions[t])]
             counts["points"] += 1
+            saved = False
             for alt in alts:
                 replay = 0 if t in snaps else t
                 if spent + replay + (end - t) > budget:
@@ -487,12 +487,12 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
                 spent += n
                 if survived:
                     labels.append((t, alt))
+                    saved = True
                     break
-            else:  # no action survives from t
-                if found and span == "last":
-                    break
-                continue
-            found = True
+            if saved:
+                found = True
+            elif found and span == "last":  # the run of last chances is over
+                break
     return labels, spent, counts
 
 
