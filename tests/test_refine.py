@@ -19,6 +19,7 @@ from vidimit.refine import (
     Episode,
     RefineConfig,
     Signals,
+    cap_play,
     confirm_seeds,
     play_episode,
     play_seeds,
@@ -197,6 +198,49 @@ def test_rounds_play_and_fine_tune_the_best_or_the_newest_candidate(clone, monke
     assert all(p is policy for p in played[:half]) and all(p is want for p in played[half:])
 
 
+def test_cap_play_thins_only_the_played_samples_to_the_cap():
+    rng = np.random.default_rng(0)
+    valid = [rng.random(300) < 0.8, np.ones(4, bool), rng.random(200) < 0.5, np.array([False, False, False, True])]
+    labels = [False, True, False, True]
+    n_play = int(valid[0].sum() + valid[2].sum())
+    out = cap_play(valid, labels, 100, np.random.default_rng(1))
+    assert int(out[0].sum() + out[2].sum()) == 100 < n_play
+    assert all((o <= v).all() for o, v in zip(out, valid, strict=True))  # never a left-out sample back in
+    assert (out[1] == valid[1]).all() and (out[3] == valid[3]).all()  # the branch labels are all kept
+    assert out[0].sum() > 0 and out[2].sum() > 0  # thinned across the episodes, not the first ones cut
+    again = cap_play(valid, labels, 100, np.random.default_rng(1))
+    assert all((a == b).all() for a, b in zip(out, again, strict=True))
+    under = cap_play(valid, labels, n_play, np.random.default_rng(1))
+    assert all((a == b).all() for a, b in zip(under, valid, strict=True))
+
+
+@pytest.mark.parametrize("share", [0.0, 0.25])
+def test_play_share_caps_the_kept_play_in_each_fine_tuning(clone, monkeypatch, share):
+    """The fine-tuning sees all of the expert's samples and, with play_share > 0, at most share x as many of the
+    aggregated play's (0: all of it, which grows with every round)."""
+    import vidimit.refine as refine_mod
+
+    policy, frames, actions = clone
+    seen = []
+    real_train = refine_mod.train_policy
+
+    def train(fr, ac, va, *args, **kwargs):
+        seen.append((int(sum(v.sum() for v in va[:len(frames)])), int(sum(v.sum() for v in va[len(frames):])),
+                     len(fr) - len(frames)))
+        return real_train(fr, ac, va, *args, **kwargs)
+
+    monkeypatch.setattr(refine_mod, "train_policy", train)
+    cfg = RefineConfig(**{**TINY.__dict__, "method": "self_imitation", "play_share": share})
+    refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
+    n_expert = sum(len(a) for a in actions)
+    assert len(seen) == 2 and all(e == n_expert for e, _, _ in seen)
+    assert seen[1][2] > seen[0][2]  # round 2 trains on both rounds' episodes
+    if share:
+        assert all(p == int(share * n_expert) for _, p, _ in seen)
+    else:
+        assert seen[1][1] > seen[0][1] > int(0.25 * n_expert)  # the cap above would bind in both rounds
+
+
 @pytest.mark.parametrize("fresh, promoted", [([90, 100, 80, 100, 95, 85], True), ([60, 95, 40, 100, 80, 50], False)])
 def test_confirmation_judges_the_runner_up_on_fresh_seeds_only(clone, monkeypatch, fresh, promoted):
     """The clone drew lucky selection seeds, so promote_z 2 keeps it; the runner-up (round 2, the best-looking
@@ -324,7 +368,7 @@ def test_selection_play_and_confirmation_seeds_never_meet():
                                 {"max_episode_steps": 0}, {"confirm_episodes": -1}, {"select_episodes": 1001},
                                 {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
                                 {"branch_stride": 0}, {"branch_weight": 0}, {"branch_span": "first"},
-                                {"play_from": "worst"}, {"final_z": -1.0}])
+                                {"play_from": "worst"}, {"final_z": -1.0}, {"play_share": -0.5}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

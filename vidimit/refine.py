@@ -156,6 +156,13 @@ class RefineConfig:
     BENCHMARKS.md, "Session 14"): Catcher at 170,000 steps, seeds 0 / 1 / 2, 25.40 / 24.34 / 25.50 against
     22.96 / 21.28 / 23.96 without it (the clones 18.58 / 18.38 / 17.58, 50 episodes); no effect where none is found
     (Flapper: no band, refine bit-identical).
+    play_share: at most this x the expert's samples of the kept play (not the branch labels) in each fine-tuning,
+    thinned at random (`cap_play`); 0 = all of it, which grows with every round (Flapper: ~18,000 a round against
+    the expert's 10,000). 0, measured (session 16; BENCHMARKS.md, "Session 16"): with 1 the rounds play worse on
+    both games, at the same clones, seeds and budget (170,000, extend_to 1): Flapper's ten rounds average 113.98
+    against 118.92 (seed 0: 114.59 / 105.99 / 99.63 / 101.03 against 122.23 / 112.67 / 113.49), Catcher keeps
+    29.76 / 18.38 (the clone) / 17.58 (the clone) against 29.64 / 28.34 / 28.60. Our reading (untested further): the
+    policy's own play anchors it against the pull of the few heavy labels, which grows as the play is thinned.
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -191,6 +198,7 @@ class RefineConfig:
     extend_to: float = 3.0  # the budget may grow to this x env_steps while the kept policy fails often; 1 = off
     extend_failures: float = 1 / 3  # "often": at least this fraction of its episodes end in termination
     marks: bool = True  # find a lives counter in the frames (vidimit.marks); treat each lost life as a failure
+    play_share: float = 0.0  # > 0: the kept play's samples in a fine-tuning, at most this x the expert's; 0 = all
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -215,6 +223,8 @@ class RefineConfig:
             raise InputError(f"refine extend_failures must be in (0, 1], got {self.extend_failures}")
         if self.promote_z < 0:
             raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
+        if self.play_share < 0:
+            raise InputError(f"refine play_share must be >= 0 (0 = no cap), got {self.play_share}")
         if self.branch_stride < 1 or self.branch_weight < 1:
             raise InputError("refine needs branch_stride >= 1 and branch_weight >= 1")
         if self.confirm_episodes < 0:
@@ -506,6 +516,30 @@ def selection_seeds(cfg: RefineConfig, seed: int) -> list[int]:
     return [base + i for i in range(cfg.select_episodes)]
 
 
+def cap_play(valid: Sequence[np.ndarray], is_label: Sequence[bool], cap: int,
+             rng: np.random.Generator) -> list[np.ndarray]:
+    """The kept masks with the played samples (not the branch labels) thinned at random to at most `cap`.
+
+    Rounds aggregate their play, so by the third round a Flapper fine-tuning sees ~6x more of the policy's own
+    greedy steps than of the expert's: self-imitation of what the policy already does outweighs the videos it
+    imitates, and what the labels correct. A cap keeps the expert's share whatever the round.
+    """
+    out = [np.asarray(v, bool).copy() for v in valid]
+    play = [i for i, lab in enumerate(is_label) if not lab]
+    counts = [int(out[i].sum()) for i in play]
+    total = sum(counts)
+    if total <= cap:
+        return out
+    keep = np.zeros(total, bool)
+    keep[rng.choice(total, size=max(0, cap), replace=False)] = True
+    at = 0
+    for i, c in zip(play, counts, strict=True):
+        idx = np.nonzero(out[i])[0]
+        out[i][idx[~keep[at:at + c]]] = False
+        at += c
+    return out
+
+
 def play_seeds(cfg: RefineConfig, seed: int, round_: int) -> list[int]:
     base = _seed_block(cfg, seed) + _PLAY_OFFSET + round_ * cfg.play_episodes
     return [base + i for i in range(cfg.play_episodes)]
@@ -707,6 +741,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         kept_frames: list[np.ndarray] = []
         kept_actions: list[np.ndarray] = []
         kept_valid: list[np.ndarray] = []
+        kept_label: list[bool] = []  # per kept entry: a branch label (never capped) rather than played steps
         for r in range(1, cfg.rounds + 1):
             worst_case = (cfg.play_episodes + len(sel)) * limit
             if steps + worst_case > cfg.env_steps:  # past the base budget: only while the kept policy fails often
@@ -792,12 +827,14 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 new_actions = [e.actions for e in eps]
                 new_valid = [e.kept(cfg.horizon) for e in eps]
                 agree = float("nan")
+            n_played = len(eps)
             del eps  # the played frames (and any env copies) are no longer needed
             if not cfg.aggregate:
-                kept_frames, kept_actions, kept_valid = [], [], []
+                kept_frames, kept_actions, kept_valid, kept_label = [], [], [], []
             kept_frames += new_frames
             kept_actions += new_actions
             kept_valid += new_valid
+            kept_label += [i >= n_played for i in range(len(new_frames))]  # the branch labels follow the episodes
             n_kept = int(sum(v.sum() for v in new_valid))
             if log is not None:
                 log("refine/play_mean_length", steps, play_len)
@@ -809,7 +846,11 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             ev = list(expert_valid) if expert_valid is not None else [np.ones(len(a), bool) for a in expert_actions]
             frames = [*expert_frames, *kept_frames]
             actions = [*expert_actions, *kept_actions]
-            valid = [*ev, *kept_valid]
+            train_valid = kept_valid
+            if cfg.play_share > 0:
+                cap = int(cfg.play_share * sum(int(v.sum()) for v in ev))
+                train_valid = cap_play(kept_valid, kept_label, cap, np.random.default_rng([int(seed) % (2**32), r, 7]))
+            valid = [*ev, *train_valid]
             if sum(int(v.sum()) for v in kept_valid) == 0:
                 cand = player  # nothing to learn from this round's play
             else:
