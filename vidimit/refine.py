@@ -521,8 +521,9 @@ def cap_play(valid: Sequence[np.ndarray], is_label: Sequence[bool], cap: int,
     """The kept masks with the played samples (not the branch labels) thinned at random to at most `cap`.
 
     Rounds aggregate their play, so by the third round a Flapper fine-tuning sees ~6x more of the policy's own
-    greedy steps than of the expert's: self-imitation of what the policy already does outweighs the videos it
-    imitates, and what the labels correct. A cap keeps the expert's share whatever the round.
+    greedy steps than of the expert's; a cap keeps the expert's share whatever the round. The thought was that
+    the play drowns the videos and the labels; measured, the rounds play worse with the cap on both games
+    (RefineConfig.play_share), so it is off by default.
     """
     out = [np.asarray(v, bool).copy() for v in valid]
     play = [i for i, lab in enumerate(is_label) if not lab]
