@@ -139,6 +139,17 @@ def test_refine_branches_at_a_lost_life_and_does_not_imitate_the_steps_before_it
             assert found[t] in ok
         else:
             assert not ok, f"step {t} could be saved by {ok} but got no label"
+    # an env that cannot be copied: the episode has its marks but no copies, and the mark is replayed from the
+    # seed instead, with the same labels and points, at the cost of the steps up to each try
+    from test_refine_branch import _Uncopyable
+
+    bare = _Tracked(_Uncopyable(make_env(CATCHER)))
+    ep2 = play_episode(pol, bare, 7, LIMIT, snapshot_every=STRIDE, snapshot_keep=HORIZON // STRIDE + 1, band=band)
+    assert ep2.marks == (first,) and ep2.snapshots == () and ep2.mark_snapshots == ()
+    assert np.array_equal(ep2.actions, ep.actions)
+    labels2, spent2, counts2 = branch_labels(pol, bare, ep2, LIMIT, HORIZON, STRIDE, 10**6, band)
+    assert labels2 == labels and counts2["points"] == counts["points"] and counts2["skipped"] == 0
+    assert spent2 >= spent + counts2["tries"] * (first - HORIZON)
 
 
 @pytest.mark.parametrize("env_id", [CATCHER, FLAPPER])

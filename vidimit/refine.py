@@ -448,8 +448,9 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
     steps spent (never more than `budget`), and counts (branched steps, tries, skipped for a replay that did not
     match, marks branched). At the episode's termination, works from `episode.snapshots`, else by replaying `env`
     from the episode's seed with the actions it took. With a `band`, each of the episode's marks (a life lost,
-    vidimit.marks) is branched as well, from the snapshots kept before it (never replayed: a mark lies mid-episode),
-    an action surviving if the band does not change again within `horizon` steps past the mark.
+    vidimit.marks) is branched as well, from the snapshots kept before it (in an env that cannot be copied,
+    replayed from the seed like a termination: mid-episode, so each try costs the steps up to it), an action
+    surviving if the band does not change again within `horizon` steps past the mark.
     span "last": going back from the failure, branching stops at the first branch point after a labelled one where
     no action survives: the labels are the last run of rescuable steps (the failure's last chances), not the
     earlier, separate rescues that change the whole route (RefineConfig.branch_span); "all": every branch point."""
@@ -463,11 +464,14 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
     if episode.terminated:
         events.append((T, dict(episode.snapshots), None))
     if band is not None:
-        events += [(m, dict(sn), band) for m, sn in sorted(episode.mark_snapshots, reverse=True)]
+        if episode.snapshots:
+            events += [(m, dict(sn), band) for m, sn in sorted(episode.mark_snapshots, reverse=True)]
+        else:  # the env could not be copied: every mark is replayed from the seed
+            events += [(m, {}, band) for m in sorted(episode.marks, reverse=True)]
     for fail_t, snaps, watch in events:
         end = min(limit, fail_t + horizon)
         points = [t for t in range(max(0, fail_t - horizon), fail_t) if t % stride == 0]
-        if watch is not None:
+        if watch is not None and snaps:  # only the points whose copies were kept before the mark
             points = [t for t in points if t in snaps]
             counts["marks"] += 1
         found = False  # this failure has a label
@@ -799,7 +803,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 n_labels = len(b_frames) // cfg.branch_weight
                 extra = {"branch_failures": sum(e.terminated for e in eps), "branch_points": tally["points"],
                          "branch_tries": tally["tries"], "branch_labels": n_labels, "branch_skipped": tally["skipped"],
-                         "branch_replayed": sum(e.terminated and not e.snapshots for e in eps)}
+                         "branch_replayed": sum((e.terminated or bool(e.marks)) and not e.snapshots for e in eps)}
                 if band is not None:
                     extra["branch_marks"] = tally["marks"]
                 if log is not None:
