@@ -44,13 +44,13 @@ policy so far (`play_from`). Episode length
 is what a failure-ends-the-episode game rewards and the only outcome refine may see; the estimated reward
 (how expert-like the motion is) ranks candidates that all reach the time limit.
 
-Confirmation (`confirm_episodes` > 0; off by default until measured on both games at three seeds): after the
-rounds, the best-looking candidate that was not kept (by its selection score) and the kept one play
-`confirm_episodes` FRESH seeds (`confirm_seeds`), and the runner-up replaces the kept one if its lengths there beat
-the kept one's by `confirm_z` standard errors of the paired difference. The fresh seeds carry neither the winner's
-curse of the selection episodes nor the kept one's luck on them (a clone that drew easy selection seeds keeps
-every round out); only one comparison is made, so no threshold has to cover five. It plays as many pairs as the
-remaining budget allows (worst case), and is skipped below 5.
+Confirmation (`confirm_episodes` > 0; off by default: at three seeds of both games it changed no kept policy and
+cost ~35,000 env steps, BENCHMARKS.md "Session 16"): after the rounds, the best-looking candidate that was not kept
+(by its selection score) and the kept one play `confirm_episodes` FRESH seeds (`confirm_seeds`), and the runner-up
+replaces the kept one if its lengths there beat the kept one's by `confirm_z` standard errors of the paired
+difference. The fresh seeds carry neither the winner's curse of the selection episodes nor the kept one's luck on
+them (a clone that drew easy selection seeds keeps every round out); only one comparison is made, so no threshold
+has to cover five. It plays as many pairs as the remaining budget allows (worst case), and is skipped below 5.
 
 Lives (`marks`): a game that ends on its last life shows refine only that one failure; vidimit.marks finds
 the lives the frames draw (from the env's own episode ends, knowing nothing of the game), and each life lost
