@@ -104,10 +104,22 @@ def _ready() -> int:
 def _warm_pool(workers: int) -> None:
     if workers in _WARM:
         return
+    if not _WARM:
+        import atexit
+
+        atexit.register(_close_warm)
     ex = _new_pool(workers)
     for _ in range(workers):  # each submit to a pool with no idle worker starts one more process (not waited for)
         ex.submit(_ready)
     _WARM[workers] = ex
+
+
+def _close_warm() -> None:
+    """At exit, the warm pools nothing took over are shut down while the interpreter is whole: one left for the
+    module teardown is collected after concurrent.futures' own globals are gone, and its callback then prints an
+    'Exception ignored ... weakref_cb' (the end of the test suite's run)."""
+    while _WARM:
+        _WARM.popitem()[1].shutdown(wait=False, cancel_futures=True)
 
 
 def add_parallel_args(p: Any, what: str) -> None:
@@ -269,6 +281,7 @@ def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any
                     p.terminate()
             for p in procs:
                 p.join(timeout=10)
+        ex = None  # an exception raised from here keeps this frame alive in its traceback: not the pool with it
 
 
 def _pmap_ray(fn: Callable[[T], R], items: list[T], address: str, bar: Any) -> list[R]:
