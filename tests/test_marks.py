@@ -149,6 +149,7 @@ def test_refine_branches_at_a_lost_life_and_does_not_imitate_the_steps_before_it
     assert np.array_equal(ep2.actions, ep.actions)
     labels2, spent2, counts2 = branch_labels(pol, bare, ep2, LIMIT, HORIZON, STRIDE, 10**6, band)
     assert labels2 == labels and counts2["points"] == counts["points"] and counts2["skipped"] == 0
+    assert counts2["marks"] == counts["marks"] == 1
     assert spent2 >= spent + counts2["tries"] * (first - HORIZON)
 
 

@@ -471,9 +471,10 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
     for fail_t, snaps, watch in events:
         end = min(limit, fail_t + horizon)
         points = [t for t in range(max(0, fail_t - horizon), fail_t) if t % stride == 0]
-        if watch is not None and snaps:  # only the points whose copies were kept before the mark
-            points = [t for t in points if t in snaps]
+        if watch is not None:
             counts["marks"] += 1
+            if snaps:  # only the points whose copies were kept before the mark (none kept: all are replayed)
+                points = [t for t in points if t in snaps]
         found = False  # this failure has a label
         for t in reversed(points):  # from the last chance back
             stack = stack_at(episode.frames80, t)
