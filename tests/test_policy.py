@@ -137,6 +137,32 @@ def test_train_policy_fine_tunes_from_init_and_leaves_it_alone() -> None:
     assert logged and all(m.startswith("refine_policy/") for m in logged)
 
 
+def test_distill_keeps_a_fine_tuning_near_its_init_and_its_labels_still_win() -> None:
+    """`distill` (refine's `anchor`): fine-tuned on the init's own choices (as refine's kept play is), hard labels
+    alone drive the logits far from the init's (ever surer); with the KL term they stay near them, on the same data
+    and seed. Where the new labels contradict the init (a weight <= 1), the fine-tuned net still follows them."""
+    frames, actions = _square_task(n_videos=2, T=80)
+    cfg = dataclasses.replace(TINY, epochs=6, shift_px=0, brightness=0.0, val_fraction=0.0)
+    base = train_policy(frames, actions, None, 2, cfg, seed=3)
+    x = np.concatenate([stack_frames(f)[:80] for f in frames])
+    own = [base.act_batch(stack_frames(f)[:80]) for f in frames]
+
+    def drift(p: object) -> float:
+        return float(np.abs((p.logits(x) - p.bias) - (base.logits(x) - base.bias)).mean())
+
+    ft = {w: train_policy(frames, own, None, 2, dataclasses.replace(cfg, epochs=10, distill=w), seed=5, init=base)
+          for w in (0.0, 1.0)}
+    assert drift(ft[1.0]) < 0.5 * drift(ft[0.0])
+    flipped = [1 - a for a in actions]
+    against = train_policy(frames, flipped, None, 2, dataclasses.replace(cfg, epochs=20, distill=1.0), seed=5,
+                           init=base)
+    assert float((against.act_batch(x) == np.concatenate(flipped)).mean()) > 0.9
+    # without init there is nothing to match: distill changes nothing
+    a = train_policy(frames, actions, None, 2, dataclasses.replace(cfg, epochs=1), seed=4)
+    b = train_policy(frames, actions, None, 2, dataclasses.replace(cfg, epochs=1, distill=1.0), seed=4)
+    np.testing.assert_array_equal(a.logits(x), b.logits(x))
+
+
 def test_average_policies_means_the_weights_and_calibrates_the_bias() -> None:
     """refine's weight average: the mean of each weight, input standardisation kept, the decision bias calibrated
     on the given samples so the averaged net picks each action as often as their labels do; ensembles refused."""

@@ -241,6 +241,27 @@ def test_play_share_caps_the_kept_play_in_each_fine_tuning(clone, monkeypatch, s
         assert seen[1][1] > seen[0][1] > int(0.25 * n_expert)  # the cap above would bind in both rounds
 
 
+def test_anchor_reaches_every_fine_tuning(clone, monkeypatch):
+    """refine's `anchor` is each round's fine-tuning `distill` (what it does: tests/test_policy.py), and off by
+    default; the policy a round starts from is the one the KL term matches."""
+    import vidimit.refine as refine_mod
+
+    policy, frames, actions = clone
+    real_train = refine_mod.train_policy
+    for w, cfg in ((1.0, RefineConfig(**{**TINY.__dict__, "method": "self_imitation", "anchor": 1.0})),
+                   (0.0, RefineConfig(**{**TINY.__dict__, "method": "self_imitation"}))):
+        seen = []
+
+        def train(fr, ac, va, n, ft_cfg, *args, seen=seen, **kwargs):
+            seen.append((ft_cfg.distill, kwargs["init"]))
+            return real_train(fr, ac, va, n, ft_cfg, *args, **kwargs)
+
+        monkeypatch.setattr(refine_mod, "train_policy", train)
+        refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
+        assert len(seen) == 2 and all(d == w for d, _ in seen)
+        assert seen[0][1] is policy
+
+
 @pytest.mark.parametrize("fresh, promoted", [([90, 100, 80, 100, 95, 85], True), ([60, 95, 40, 100, 80, 50], False)])
 def test_confirmation_judges_the_runner_up_on_fresh_seeds_only(clone, monkeypatch, fresh, promoted):
     """The clone drew lucky selection seeds, so promote_z 2 keeps it; the runner-up (round 2, the best-looking
@@ -368,7 +389,8 @@ def test_selection_play_and_confirmation_seeds_never_meet():
                                 {"max_episode_steps": 0}, {"confirm_episodes": -1}, {"select_episodes": 1001},
                                 {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
                                 {"branch_stride": 0}, {"branch_weight": 0}, {"branch_span": "first"},
-                                {"play_from": "worst"}, {"final_z": -1.0}, {"play_share": -0.5}])
+                                {"play_from": "worst"}, {"final_z": -1.0}, {"play_share": -0.5},
+                                {"anchor": -1.0}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

@@ -105,6 +105,11 @@ class PolicyConfig:
     # refine gained less from it (115.8 -> 105.3) and learn took 1.8x as long
     ensemble: int = 1
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
+    # fine-tuning only (train_policy's init): also match the init net's logits on every batch, KL(init || net) x
+    # this weight. What the hard labels of a fine-tuning do not say (how sure the clone was, its second choice) is
+    # kept from the net it starts from; at a state whose label differs, the label still wins for a weight <= 1
+    # (the optimum of CE + w KL puts >= 1 / (1 + w) on the label). 0 = off (refine's `anchor` sets it)
+    distill: float = 0.0
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
 
 
@@ -535,6 +540,11 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     background = model.in_mean.detach().cpu().numpy().copy()
     ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
+    teacher = None
+    if init is not None and cfg.distill > 0:
+        teacher = copy.deepcopy(init).to(dev).eval()
+        for p in teacher.parameters():
+            p.requires_grad_(False)
     loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).to(dev), label_smoothing=cfg.label_smoothing)
     bs = int(cfg.batch_size)
     steps_per_epoch = max(1, math.ceil(len(train_sel) / bs))
@@ -556,7 +566,13 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total))
         x = _augment(samples.stacks(sel), cfg, rng, background).to(dev)
-        loss = loss_fn(model(x), labels_t[torch.from_numpy(sel).to(dev)])
+        out = model(x)
+        loss = loss_fn(out, labels_t[torch.from_numpy(sel).to(dev)])
+        if teacher is not None:
+            with torch.no_grad():
+                target = torch.log_softmax(teacher(x), dim=1)
+            loss = loss + cfg.distill * nn.functional.kl_div(torch.log_softmax(out, dim=1), target,
+                                                             reduction="batchmean", log_target=True)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -163,6 +163,11 @@ class RefineConfig:
     against 118.92 (seed 0: 114.59 / 105.99 / 99.63 / 101.03 against 122.23 / 112.67 / 113.49), Catcher keeps
     29.76 / 18.38 (the clone) / 17.58 (the clone) against 29.64 / 28.34 / 28.60. Our reading (untested further): the
     policy's own play anchors it against the pull of the few heavy labels, which grows as the play is thinned.
+    anchor: each fine-tuning also matches the logits of the net it starts from (KL(init || net) x anchor on every
+    batch; PolicyConfig.distill), the issue's "penalty that keeps it close to the clone": the hard labels of the
+    kept play (the policy's own greedy choices) make a net ever surer, and how sure the clone was, which no hard
+    label carries, drifts; with the KL term it is kept, while the branch labels, which contradict the net, still
+    win for anchor <= 1. 0 = off (measurement: BENCHMARKS.md, "Session 17").
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -199,6 +204,7 @@ class RefineConfig:
     extend_failures: float = 1 / 3  # "often": at least this fraction of its episodes end in termination
     marks: bool = True  # find a lives counter in the frames (vidimit.marks); treat each lost life as a failure
     play_share: float = 0.0  # > 0: the kept play's samples in a fine-tuning, at most this x the expert's; 0 = all
+    anchor: float = 0.0  # > 0: each fine-tuning also matches the net it starts from (KL, this weight); 0 = off
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -223,6 +229,8 @@ class RefineConfig:
             raise InputError(f"refine extend_failures must be in (0, 1], got {self.extend_failures}")
         if self.promote_z < 0:
             raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
+        if self.anchor < 0:
+            raise InputError(f"refine anchor must be >= 0 (0 = off), got {self.anchor}")
         if self.play_share < 0:
             raise InputError(f"refine play_share must be >= 0 (0 = no cap), got {self.play_share}")
         if self.branch_stride < 1 or self.branch_weight < 1:
@@ -679,7 +687,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         raise InputError(f"the env has {env_n} actions, the policy {n}")
     limit = episode_limit(env, expert_frames, cfg)
     ft_cfg = dataclasses.replace(policy.cfg, epochs=cfg.epochs, lr=cfg.lr, val_fraction=0.0, early_stop=False,
-                                 threads=cfg.threads)
+                                 threads=cfg.threads, distill=cfg.anchor)
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(cfg.threads)))
     sel = selection_seeds(cfg, seed)
