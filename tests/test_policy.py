@@ -140,7 +140,7 @@ def test_train_policy_fine_tunes_from_init_and_leaves_it_alone() -> None:
 def test_distill_keeps_a_fine_tuning_near_its_init_and_its_labels_still_win() -> None:
     """`distill` (refine's `anchor`): fine-tuned on the init's own choices (as refine's kept play is), hard labels
     alone drive the logits far from the init's (ever surer); with the KL term they stay near them, on the same data
-    and seed. Where the new labels contradict the init (a weight <= 1), the fine-tuned net still follows them."""
+    and seed. Where the new labels contradict the init (weight 1), the fine-tuned net still follows them."""
     frames, actions = _square_task(n_videos=2, T=80)
     cfg = dataclasses.replace(TINY, epochs=6, shift_px=0, brightness=0.0, val_fraction=0.0)
     base = train_policy(frames, actions, None, 2, cfg, seed=3)

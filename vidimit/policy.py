@@ -107,8 +107,8 @@ class PolicyConfig:
     refit_all: bool = False  # after choosing the number of steps on held-out videos, retrain on all of them
     # fine-tuning only (train_policy's init): also match the init net's logits on every batch, KL(init || net) x
     # this weight. What the hard labels of a fine-tuning do not say (how sure the clone was, its second choice) is
-    # kept from the net it starts from; at a state whose label differs, the label still wins for a weight <= 1
-    # (the optimum of CE + w KL puts >= 1 / (1 + w) on the label). 0 = off (refine's `anchor` sets it)
+    # kept from the net it starts from; at a state whose label differs, the optimum of c CE + w KL puts
+    # >= c / (c + w) on the label (c its class weight), so it wins where w <= c. 0 = off (refine's `anchor` sets it)
     distill: float = 0.0
     threads: int = 1  # torch CPU threads: 1 is as fast as 2 when the other core is busy, and reproducible
 

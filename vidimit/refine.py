@@ -166,8 +166,8 @@ class RefineConfig:
     anchor: each fine-tuning also matches the logits of the net it starts from (KL(init || net) x anchor on every
     batch; PolicyConfig.distill), the issue's "penalty that keeps it close to the clone": the hard labels of the
     kept play (the policy's own greedy choices) make a net ever surer, and how sure the clone was, which no hard
-    label carries, drifts; with the KL term it is kept, while the branch labels, which contradict the net, still
-    win for anchor <= 1. 0, measured (session 17; BENCHMARKS.md, "Session 17"; same clones, seeds and budget as
+    label carries, drifts; with the KL term it is kept, while a branch label, which contradicts the net, still
+    wins at its state where anchor <= its class weight (PolicyConfig.distill). 0, measured (session 17; BENCHMARKS.md, "Session 17"; same clones, seeds and budget as
     session 15): with 1 Flapper's rounds average 120.47 against 118.92 (within noise; seed 0's round 1 124.09, but
     5 crashes in its 20 selection episodes against the clone's 3, so the clone is kept), and what refine keeps only
     gets worse: Flapper seed 1 promotes round 3 by final_z (119.88 against the clone's 122.99), Catcher keeps
