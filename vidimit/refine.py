@@ -167,11 +167,12 @@ class RefineConfig:
     batch; PolicyConfig.distill), the issue's "penalty that keeps it close to the clone": the hard labels of the
     kept play (the policy's own greedy choices) make a net ever surer, and how sure the clone was, which no hard
     label carries, drifts; with the KL term it is kept, while a branch label, which contradicts the net, still
-    wins at its state where anchor <= its class weight (PolicyConfig.distill). 0, measured (session 17; BENCHMARKS.md, "Session 17"; same clones, seeds and budget as
-    session 15): with 1 Flapper's rounds average 120.47 against 118.92 (within noise; seed 0's round 1 124.09, but
-    5 crashes in its 20 selection episodes against the clone's 3, so the clone is kept), and what refine keeps only
-    gets worse: Flapper seed 1 promotes round 3 by final_z (119.88 against the clone's 122.99), Catcher keeps
-    27.80 / 26.62 / 29.70 against 29.64 / 28.34 / 28.60 (at seeds 0 / 1 one round fewer fits the budget).
+    wins at its state where anchor <= its class weight (PolicyConfig.distill). 0, measured (session 17;
+    BENCHMARKS.md, "Session 17"; same clones, seeds and budget as session 15): with 1 Flapper's rounds average
+    120.47 against 118.92 (within noise; seed 0's round 1 124.09, but 5 crashes in its 20 selection episodes
+    against the clone's 3, so the clone is kept), and what refine keeps only gets worse: Flapper seed 1 promotes
+    round 3 by final_z (119.88 against the clone's 122.99), Catcher keeps 27.80 / 26.62 / 29.70 against 29.64 /
+    28.34 / 28.60 (at seeds 0 / 1 one round fewer fits the budget).
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
