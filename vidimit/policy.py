@@ -540,11 +540,8 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     background = model.in_mean.detach().cpu().numpy().copy()
     ema_model = copy.deepcopy(model) if cfg.ema > 0 else None
-    teacher = None
-    if init is not None and cfg.distill > 0:
-        teacher = copy.deepcopy(init).to(dev).eval()
-        for p in teacher.parameters():
-            p.requires_grad_(False)
+    # the net to match (distill): a frozen copy of init, only ever run under no_grad
+    teacher = copy.deepcopy(init).to(dev).eval() if init is not None and cfg.distill > 0 else None
     loss_fn = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).to(dev), label_smoothing=cfg.label_smoothing)
     bs = int(cfg.batch_size)
     steps_per_epoch = max(1, math.ceil(len(train_sel) / bs))
