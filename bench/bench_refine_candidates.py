@@ -32,7 +32,7 @@ from vidimit.errors import InputError
 from vidimit.evaluate import evaluate
 from vidimit.explorer import make_env
 from vidimit.learn import apply_settings, config_from_dict, config_to_dict
-from vidimit.policy import average_policies, load_policy
+from vidimit.policy import average_policies, load_policy, save_policy
 from vidimit.refine import paired_z, score_policy, selection_seeds
 from vidimit.runs import atomic_write_json
 
@@ -107,6 +107,8 @@ def main() -> int:
     ap.add_argument("--average", action="store_true",
                     help="also evaluate weight averages of the candidates (vidimit.policy.average_policies, the "
                          "bias calibrated on the expert samples): of all of them, of the rounds, of the kept and later")
+    ap.add_argument("--save", default=None,
+                    help="also write every candidate to SAVE/<i>-<run>/round<r>.pt (for bench/bench_signals.py)")
     ap.add_argument("--json", default="bench/results/refine_candidates.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -120,6 +122,12 @@ def main() -> int:
         run_cfg = config_from_dict(json.loads((scratch / "config.json").read_text()))
         original, _ = load_policy(run / "policy.pt")
         reproduced = same_weights(res.policy, original)
+        if args.save:
+            meta = {"env_id": cfg["env_id"], "env_kwargs": cfg.get("env_kwargs") or {}}
+            (Path(args.save) / f"{i}-{run.name}").mkdir(parents=True, exist_ok=True)
+            for cand, r in zip(res.candidates, res.rounds, strict=True):
+                save_policy(Path(args.save) / f"{i}-{run.name}" / f"round{int(r['round'])}.pt", cand,
+                            {**meta, "refine_round": int(r["round"]), "selection_lengths": list(r["lengths"])})
         rows = []
         clone_sel = res.rounds[0]["lengths"]
         last = len(res.rounds) - 1

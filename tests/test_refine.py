@@ -390,7 +390,7 @@ def test_selection_play_and_confirmation_seeds_never_meet():
                                 {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
                                 {"branch_stride": 0}, {"branch_weight": 0}, {"branch_span": "first"},
                                 {"play_from": "worst"}, {"final_z": -1.0}, {"play_share": -0.5},
-                                {"anchor": -1.0}])
+                                {"anchor": -1.0}, {"branch_noise": 1.0}, {"branch_noise": -0.01}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

@@ -255,3 +255,91 @@ def test_the_budget_grows_on_either_game_only_for_a_policy_that_fails_often(env_
         assert len(res.rounds) == 1 + cfg.rounds or res.env_steps + worst > res.budget
     else:
         assert res.budget == cfg.env_steps and res.env_steps <= cfg.env_steps and len(res.rounds) == 2
+
+
+class _Constant:
+    """Always action 0: with exploration, the steps whose action is not 0 are exactly the explored ones."""
+
+    def __init__(self, n: int):
+        self.n_actions = n
+
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        z = np.zeros((len(x), self.n_actions), np.float32)
+        z[:, 0] = 1.0
+        return z
+
+    def act_batch(self, x: np.ndarray) -> np.ndarray:
+        return np.zeros(len(x), np.int64)
+
+
+@pytest.mark.parametrize("env_id", ["vidimit/Flapper-v0", "vidimit/Catcher-v0"])
+def test_play_marks_the_explored_steps(env_id):
+    env = make_env(env_id)
+    pol = _Constant(int(env.action_space.n))
+    ep = play_episode(pol, env, SEED, 300, 0.3, np.random.default_rng(0))
+    assert ep.explored.shape == ep.actions.shape and 0 < ep.explored.sum() < ep.length
+    assert np.array_equal(ep.explored, ep.actions != 0)
+    rng = np.random.default_rng(0)
+    greedy = play_episode(pol, env, SEED, 300, 0.0, rng)
+    assert not greedy.explored.any() and rng.random() == np.random.default_rng(0).random()  # no draw taken
+
+
+@pytest.mark.parametrize("env_id", ["vidimit/Flapper-v0", "vidimit/Catcher-v0"])
+def test_branch_noise_branches_from_the_noisy_failures_and_imitates_only_the_policys_own_steps(env_id, monkeypatch):
+    """The scripted expert (fine-tuning stubbed: each candidate is its player) never fails in 200 greedy steps on
+    either game, so greedy play has no failure to branch from; with branch_noise its play takes random actions,
+    and on Flapper a random flap is fatal, so there are failures to branch from. Either way the fine-tuning
+    imitates only the play's own choices (never an explored step), and the noisy play's failures do not count as
+    the policy's own: refine does not extend its budget for them."""
+    import vidimit.refine as refine_mod
+    from vidimit.policy import PolicyConfig
+
+    env = _Tracked(make_env(env_id))
+    pol = _LateExpert(env_id, int(env.action_space.n), 0)
+    pol.cfg = PolicyConfig()
+    played, trained = [], []
+    real_play = refine_mod.play_episode
+
+    def recording_play(*args, **kwargs):
+        ep = real_play(*args, **kwargs)
+        if kwargs.get("snapshot_every"):  # refine's play for data (selection takes no env copies)
+            played.append(ep)
+        return ep
+
+    def stub_train(frames, actions, valid, n, cfg, **kwargs):
+        trained.append(valid)
+        return kwargs["init"]
+
+    monkeypatch.setattr(refine_mod, "play_episode", recording_play)
+    monkeypatch.setattr(refine_mod, "train_policy", stub_train)
+    limit, sel, play = 200, 2, 4
+    frames = [np.zeros((limit + 1, 80, 80), np.uint8)]
+    out = {}
+    for noise in (0.0, 0.05):
+        played.clear()
+        trained.clear()
+        cfg = RefineConfig(env_steps=(sel + 2 * (sel + play)) * limit, rounds=2, play_episodes=play,
+                           select_episodes=sel, max_episode_steps=limit, horizon=10, extend_to=3.0,
+                           branch_noise=noise)
+        res = refine_policy(pol, env, frames, [np.zeros(limit, np.int64)], None, cfg, seed=0, progress=False)
+        assert len(res.rounds) == 3 and res.extended is None  # greedy selection never fails: no extension
+        assert len(trained) == 2 and len(played) == 2 * play
+        at = 1  # the entries of the last fine-tuning: the expert's, then each round's play and its labels
+        for r in (1, 2):
+            eps = played[(r - 1) * play:r * play]
+            for e, v in zip(eps, trained[-1][at:at + play], strict=True):
+                assert np.array_equal(v, e.kept(cfg.horizon) & ~e.explored)
+                assert not v[e.explored].any()
+            at += play + res.rounds[r]["branch_labels"] * cfg.branch_weight
+        assert at == len(trained[-1])
+        out[noise] = (sum(e.terminated for e in played), sum(int(e.explored.sum()) for e in played),
+                      sum(r.get("branch_labels", 0) for r in res.rounds[1:]))
+    # a budget that fits one round: the next one needs the extension, which the noisy failures must not buy
+    cfg = RefineConfig(env_steps=(sel + (sel + play)) * limit, rounds=2, play_episodes=play, select_episodes=sel,
+                       max_episode_steps=limit, horizon=10, extend_to=3.0, branch_noise=0.05)
+    res = refine_policy(pol, env, frames, [np.zeros(limit, np.int64)], None, cfg, seed=0, progress=False)
+    assert len(res.rounds) == 2 and res.extended is None and res.budget == cfg.env_steps
+    assert out[0.0] == (0, 0, 0)  # greedy: no failure, no random step, no label
+    assert out[0.05][1] > 0
+    if env_id == "vidimit/Flapper-v0":
+        assert out[0.05][0] >= play and out[0.05][2] >= 1  # noisy failures, and branches that rescue them

@@ -210,6 +210,7 @@ class RefineConfig:
     marks: bool = True  # find a lives counter in the frames (vidimit.marks); treat each lost life as a failure
     play_share: float = 0.0  # > 0: the kept play's samples in a fine-tuning, at most this x the expert's; 0 = all
     anchor: float = 0.0  # > 0: each fine-tuning also matches the net it starts from (KL, this weight); 0 = off
+    branch_noise: float = 0.0  # "branch": per-step probability of a random other action in play; 0 = greedy
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -234,6 +235,8 @@ class RefineConfig:
             raise InputError(f"refine extend_failures must be in (0, 1], got {self.extend_failures}")
         if self.promote_z < 0:
             raise InputError(f"refine promote_z must be >= 0, got {self.promote_z}")
+        if not 0.0 <= self.branch_noise < 1.0:
+            raise InputError(f"refine branch_noise must be in [0, 1) (0 = greedy play), got {self.branch_noise}")
         if self.anchor < 0:
             raise InputError(f"refine anchor must be >= 0 (0 = off), got {self.anchor}")
         if self.play_share < 0:
@@ -330,6 +333,7 @@ class Episode:
     margins: np.ndarray | None = None
     snapshots: tuple[tuple[int, Any], ...] = ()  # (t, a copy of the env before action t), the latest ones
     marks: tuple[int, ...] = ()  # frames where a life went out before the end (vidimit.marks): failures too
+    explored: np.ndarray | None = None  # [T] bool: the steps whose action was the random one (explore > 0)
     mark_snapshots: tuple[tuple[int, tuple[tuple[int, Any], ...]], ...] = ()  # (mark, the snapshots before it)
 
     @property
@@ -372,7 +376,7 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
     frames = [stack[-1]] if keep_frames else None
     if signals is not None:
         signals.reset(frame, stack[-1])
-    actions, rewards, labels, margins = [], [], [], []
+    actions, rewards, labels, margins, explored = [], [], [], [], []
     terminated = False
     limit = max_steps if budget is None else min(max_steps, budget)
     snaps: deque[tuple[int, Any]] = deque(maxlen=max(1, snapshot_keep))
@@ -385,8 +389,10 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
             if copyable:
                 snaps.append((len(actions), snap))
         a = int(policy.act_batch(stack[None])[0])
-        if explore > 0 and rng is not None and rng.random() < explore:
+        flip = explore > 0 and rng is not None and rng.random() < explore
+        if flip:
             a = int((a + rng.integers(1, n)) % n)  # a random OTHER action
+        explored.append(flip)
         if dagger and signals is not None:
             lab, m = signals.label(actions[::-1])
             labels.append(lab)
@@ -411,7 +417,7 @@ def play_episode(policy: TrainedPolicy, env: Any, seed: int, max_steps: int, exp
         terminated=terminated, est_reward=np.asarray(rewards, np.float32) if signals is not None else None,
         labels=np.asarray(labels, np.int64) if dagger and signals is not None else None,
         margins=np.asarray(margins, np.float32) if dagger and signals is not None else None,
-        snapshots=tuple(snaps) if copyable else (), marks=marks,
+        snapshots=tuple(snaps) if copyable else (), marks=marks, explored=np.asarray(explored, bool),
         mark_snapshots=tuple((m, at_change[m]) for m in marks if m in at_change and copyable),
     )
 
@@ -784,11 +790,12 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             eps = []
             dagger = cfg.method == "dagger"
             branching = cfg.method == "branch"
+            noisy = branching and cfg.branch_noise > 0  # its play is then no measure of how often the policy fails
             extra: dict[str, Any] = {}
             for i, s in enumerate(play_seeds(cfg, seed, r)):
                 rng = np.random.default_rng([int(seed) % (2**32), r, i])
-                if branching:  # greedy: the failures to branch from are the policy's own
-                    e = play_episode(player, env, s, limit, 0.0, None, snapshot_every=cfg.branch_stride,
+                if branching:  # greedy unless branch_noise: the failures to branch from are the policy's own
+                    e = play_episode(player, env, s, limit, cfg.branch_noise, rng, snapshot_every=cfg.branch_stride,
                                      snapshot_keep=cfg.horizon // cfg.branch_stride + 1, band=band)
                 else:
                     e = play_episode(player, env, s, limit, cfg.explore, rng, signals if dagger else None,
@@ -827,7 +834,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 if log is not None:
                     log("refine/lives_lost", steps, extra["marks"])
             play_s += time.perf_counter() - tp
-            if player is best:  # fresh seeds that chose nothing: how often the kept policy fails
+            if player is best and not noisy:  # fresh seeds that chose nothing: how often the kept policy fails
                 new = (sum(e.terminated for e in eps), len(eps))
                 fails = (fails[0] + new[0], fails[1] + new[1]) if fails_of == best_round else new
                 fails_of = best_round
@@ -836,7 +843,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             if branching:  # self-imitation of the greedy play, plus the branch labels at its failures
                 new_frames += b_frames
                 new_actions = [e.actions for e in eps] + b_actions
-                new_valid = [e.kept(cfg.horizon) for e in eps] + b_valid
+                new_valid = [e.kept(cfg.horizon) & ~e.explored for e in eps] + b_valid  # its own choices only
                 agree = float("nan")
             elif dagger:
                 new_actions = [e.labels for e in eps]
