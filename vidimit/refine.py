@@ -112,7 +112,16 @@ class RefineConfig:
     signal_episodes: the first this many selection episodes also run the detector and the predictor for the
     estimated reward (the tie-break and a curve; the detector costs more than the policy and the env together).
     explore: per-step probability of a random other action while playing for data (never in selection; not in
-    "branch", whose play is greedy: its failures to branch from are the policy's own).
+    "branch", whose play is greedy unless branch_noise: its failures to branch from are the policy's own).
+    branch_noise: "branch"'s play takes a random other action with this probability per step; the explored steps
+    are never imitated, and that play no longer counts as the policy's failures (extend_to). The thought (noise
+    injection, as in DART): a greedy Flapper clone fails in 2-4 of 20 episodes, so a round finds 0-13 labels, and
+    random actions make failures common, whose branches label recoveries. 0, measured (session 18; BENCHMARKS.md,
+    "Session 18"; session 15's clones, seeds and budget): with 0.005 Flapper's rounds find 30-57 labels each and
+    play worse (seed 0: 81.19-101.37 against the clone's 117.50; refine keeps the clone / round 2 120.75 / round 5
+    117.36 against the clones' 117.50 / 122.99 / 122.39), Catcher keeps 27.62 / 27.92 / 27.26 against 29.64 /
+    28.34 / 28.60: recoveries from states greedy play never reaches, counted branch_weight times, pull the policy
+    off its own.
     horizon: K, the steps before a termination that self-imitation drops (the fatal mistake lies in them); for
     "branch", the steps before a termination that are branched from, and how far past it a branch must survive.
     branch_stride / branch_weight: "branch"'s steps between two env copies, and the weight of each of its labels.
