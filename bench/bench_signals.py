@@ -43,18 +43,10 @@ from vidimit.runs import atomic_write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _stamp import stamp
+from bench_refine_candidates import ranks
 
 NOISY_SEED = 700_000  # disjoint from evaluation (< 100,000) and refine's blocks (100,000 + 1,000 per seed)
 PROBE_SEED = 800_000
-
-
-def ranks(x: list[float]) -> np.ndarray:
-    x = np.asarray(x, float)
-    r = np.empty(len(x))
-    r[np.argsort(x, kind="stable")] = np.arange(len(x), dtype=float)
-    for v in np.unique(x):
-        r[x == v] = r[x == v].mean()
-    return r
 
 
 def rank_corr(a: list[float], b: list[float]) -> float:
