@@ -148,10 +148,15 @@ class _Corridor(gymnasium.Env):
 
 
 class _Stay:
-    n_actions = 2
+    """Always action 0: with exploration, the steps whose action is not 0 are exactly the explored ones."""
+
+    def __init__(self, n: int = 2):
+        self.n_actions = n
 
     def logits(self, x: np.ndarray) -> np.ndarray:
-        return np.tile(np.asarray([[1.0, 0.0]], np.float32), (len(x), 1))
+        z = np.zeros((len(x), self.n_actions), np.float32)
+        z[:, 0] = 1.0
+        return z
 
     def act_batch(self, x: np.ndarray) -> np.ndarray:
         return np.zeros(len(x), np.int64)
@@ -257,25 +262,10 @@ def test_the_budget_grows_on_either_game_only_for_a_policy_that_fails_often(env_
         assert res.budget == cfg.env_steps and res.env_steps <= cfg.env_steps and len(res.rounds) == 2
 
 
-class _Constant:
-    """Always action 0: with exploration, the steps whose action is not 0 are exactly the explored ones."""
-
-    def __init__(self, n: int):
-        self.n_actions = n
-
-    def logits(self, x: np.ndarray) -> np.ndarray:
-        z = np.zeros((len(x), self.n_actions), np.float32)
-        z[:, 0] = 1.0
-        return z
-
-    def act_batch(self, x: np.ndarray) -> np.ndarray:
-        return np.zeros(len(x), np.int64)
-
-
 @pytest.mark.parametrize("env_id", ["vidimit/Flapper-v0", "vidimit/Catcher-v0"])
 def test_play_marks_the_explored_steps(env_id):
     env = make_env(env_id)
-    pol = _Constant(int(env.action_space.n))
+    pol = _Stay(int(env.action_space.n))
     ep = play_episode(pol, env, SEED, 300, 0.3, np.random.default_rng(0))
     assert ep.explored.shape == ep.actions.shape and 0 < ep.explored.sum() < ep.length
     assert np.array_equal(ep.explored, ep.actions != 0)
