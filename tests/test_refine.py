@@ -20,7 +20,9 @@ from vidimit.refine import (
     RefineConfig,
     Signals,
     cap_play,
+    cap_rng,
     confirm_seeds,
+    episode_rng,
     play_episode,
     play_seeds,
     refine_policy,
@@ -212,6 +214,17 @@ def test_cap_play_thins_only_the_played_samples_to_the_cap():
     assert all((a == b).all() for a, b in zip(out, again, strict=True))
     under = cap_play(valid, labels, n_play, np.random.default_rng(1))
     assert all((a == b).all() for a, b in zip(under, valid, strict=True))
+
+
+def test_the_caps_stream_is_none_of_the_play_episodes_streams():
+    """With branch_noise and play_share both on, the thinning and a play episode's random actions would draw the
+    same numbers if they shared a stream (the cap's key was play episode 7's)."""
+    for seed in (0, 3, 2**32 + 5):
+        for r in (1, 4):
+            cap = cap_rng(seed, r).integers(2**62, size=4)
+            assert (cap_rng(seed, r).integers(2**62, size=4) == cap).all()  # a stream of its own, not a fresh draw
+            for i in range(256):
+                assert not (episode_rng(seed, r, i).integers(2**62, size=4) == cap).any()
 
 
 @pytest.mark.parametrize("share", [0.0, 0.25])

@@ -549,6 +549,19 @@ def selection_seeds(cfg: RefineConfig, seed: int) -> list[int]:
     return [base + i for i in range(cfg.select_episodes)]
 
 
+def episode_rng(seed: int, r: int, i: int) -> np.random.Generator:
+    """Round r's play episode i draws its exploration from its own stream, so episodes do not depend on each
+    other's length."""
+    return np.random.default_rng([int(seed) % (2**32), r, i])
+
+
+def cap_rng(seed: int, r: int) -> np.random.Generator:
+    """Round r's thinning of the kept play (`cap_play`), on a stream no play episode has: numpy's SeedSequence reads
+    a 3-word key as [seed, r, i, 0], so a fourth word that is not 0 sets it apart from all of them (the key was
+    [seed, r, 7], play episode 7's, which mattered once both draw: branch_noise > 0 with play_share > 0)."""
+    return np.random.default_rng([int(seed) % (2**32), r, 1, 0xCA9])
+
+
 def cap_play(valid: Sequence[np.ndarray], is_label: Sequence[bool], cap: int,
              rng: np.random.Generator) -> list[np.ndarray]:
     """The kept masks with the played samples (not the branch labels) thinned at random to at most `cap`.
@@ -802,7 +815,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             noisy = branching and cfg.branch_noise > 0  # its play is then no measure of how often the policy fails
             extra: dict[str, Any] = {}
             for i, s in enumerate(play_seeds(cfg, seed, r)):
-                rng = np.random.default_rng([int(seed) % (2**32), r, i])
+                rng = episode_rng(seed, r, i)
                 if branching:  # greedy unless branch_noise: the failures to branch from are the policy's own
                     e = play_episode(player, env, s, limit, cfg.branch_noise, rng, snapshot_every=cfg.branch_stride,
                                      snapshot_keep=cfg.horizon // cfg.branch_stride + 1, band=band)
@@ -884,7 +897,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             train_valid = kept_valid
             if cfg.play_share > 0:
                 cap = int(cfg.play_share * sum(int(v.sum()) for v in ev))
-                train_valid = cap_play(kept_valid, kept_label, cap, np.random.default_rng([int(seed) % (2**32), r, 7]))
+                train_valid = cap_play(kept_valid, kept_label, cap, cap_rng(seed, r))
             valid = [*ev, *train_valid]
             if sum(int(v.sum()) for v in kept_valid) == 0:
                 cand = player  # nothing to learn from this round's play
