@@ -35,17 +35,20 @@ def detection_and_agreement(run: Path, videos: Path) -> dict:
     found = near = frames = 0
     eq = steps = 0
     per_action: dict[int, list[int]] = {}
+    from vidimit.detectors import load_track
+    from vidimit.phi import anchor_positions
+
     # the position phi follows: a sprite blitted by its rotated surface's corner is tracked by that corner (the
-    # run's phi anchor, vidimit.phi), which is what such a game's truth records, not the sprite's centre
+    # run's resolved phi anchor), which is what such a game's truth records, not the sprite's centre
     cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
-    key = "pos_tl_px" if cfg.get("phi", {}).get("anchor") == "topleft" else "pos_px"
+    anchor = cfg.get("phi", {}).get("anchor", "centre")
     for truth_file in sorted((videos / "truth").glob("*.npz")):
         truth = np.load(truth_file)
         tr = run / "tracks" / truth_file.name
         if tr.is_file():
-            t = np.load(tr)
-            ok = t["found"].astype(bool)
-            err = np.linalg.norm(t[key] - truth["pos_px"], axis=1)
+            t = load_track(tr)
+            ok = t.found
+            err = np.linalg.norm(anchor_positions(t, anchor) - truth["pos_px"], axis=1)
             found, near, frames = found + int(ok.sum()), near + int((ok & (err <= 2.0)).sum()), frames + len(ok)
         inf = run / "inferred" / truth_file.name
         if inf.is_file():
