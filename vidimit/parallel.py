@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import os
 import socket
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -87,6 +88,7 @@ def make_engine(workers: int | None = None, ray: str | None = None, *, warm: boo
 
 
 _WARM: dict[int, Any] = {}  # workers -> a started ProcessPoolExecutor that the next pmap with that many takes over
+_HELD: list[Any] = []  # the pool every pmap with worker processes uses while `held` is open (at most one)
 
 
 def _new_pool(workers: int) -> Any:
@@ -122,15 +124,15 @@ def _close_warm() -> None:
         _WARM.popitem()[1].shutdown(wait=False, cancel_futures=True)
 
 
-def add_parallel_args(p: Any, what: str) -> None:
+def add_parallel_args(p: Any, what: str, tasks: str | None = None) -> None:
     """--workers N and --ray auto|ADDRESS on an argparse parser; `what` says what they spread ("videos are
-    detected")."""
+    detected"), `tasks` what becomes Ray tasks (default: what's first word)."""
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help=f"worker processes the {what} in (default: this machine's cores, {default_workers()}); the "
                         "results do not depend on it")
     p.add_argument("--ray", default=None, metavar="auto|ADDRESS",
-                   help=f"run the {what.split()[0]} as Ray tasks instead: auto starts a local Ray instance, ADDRESS "
-                        "(host:port) joins a running cluster; needs the optional extra: " + RAY_EXTRA)
+                   help=f"run the {tasks or what.split()[0]} as Ray tasks instead: auto starts a local Ray instance, "
+                        "ADDRESS (host:port) joins a running cluster; needs the optional extra: " + RAY_EXTRA)
 
 
 def _import_ray() -> Any:
@@ -211,11 +213,13 @@ def _init_worker() -> None:
 
 
 def pmap(fn: Callable[[T], R], items: Sequence[T], engine: Engine | None = None, *, desc: str = "",
-         unit: str = "item", progress: bool = True) -> list[R]:
+         unit: str = "item", progress: bool = True, each: Callable[[int, R], None] | None = None) -> list[R]:
     """`[fn(x) for x in items]` on `engine`, in input order, with a progress bar over the items as they finish.
 
     fn must be a module-level function (worker processes and Ray import it by name) and its items picklable.
     The first item that raises stops the rest (pending ones are cancelled) and its exception is raised here.
+    each(i, result): called here as each item's result arrives (in the order they finish), for a caller's own
+    progress (refine's bar counts env steps, not episodes).
     """
     engine = engine or Engine()
     items = list(items)
@@ -227,15 +231,34 @@ def pmap(fn: Callable[[T], R], items: Sequence[T], engine: Engine | None = None,
                disable=not progress or len(items) < 2)
     try:
         if engine.ray:
-            return _pmap_ray(fn, items, engine.ray, bar)
+            return _pmap_ray(fn, items, engine.ray, bar, each)
         if engine.workers == 1 or len(items) == 1:
-            return _pmap_here(fn, items, bar)
-        return _pmap_processes(fn, items, min(engine.workers, len(items)), bar)
+            return _pmap_here(fn, items, bar, each)
+        return _pmap_processes(fn, items, min(engine.workers, len(items)), bar, each)
     finally:
         bar.close()
 
 
-def _pmap_here(fn: Callable[[T], R], items: list[T], bar: Any) -> list[R]:
+@contextmanager
+def held(engine: Engine | None) -> Iterator[None]:
+    """Inside, every pmap with worker processes uses one pool, started here and shut down at the end, instead of a
+    pool of its own: a stage that maps many times over small batches (refine: two maps a round, 20 episodes each)
+    then pays the workers' start (an interpreter, torch: ~2 s each on a busy machine) once, not per map. A map that
+    fails or is interrupted stops the pool's workers as usual; the next map inside starts a new pool."""
+    if engine is None or engine.ray or engine.workers < 2 or _HELD:
+        yield  # in process, Ray (it keeps its own workers), or already held by an enclosing stage
+        return
+    _HELD.append(_WARM.pop(engine.workers, None) or _new_pool(engine.workers))
+    for _ in range(engine.workers):  # start them now, so they import while the caller does its first work
+        _HELD[0].submit(_ready)
+    try:
+        yield
+    finally:
+        while _HELD:
+            _HELD.pop().shutdown(wait=False, cancel_futures=True)
+
+
+def _pmap_here(fn: Callable[[T], R], items: list[T], bar: Any, each: Callable[[int, R], None] | None) -> list[R]:
     """In this process, one core like any worker: OpenCV on one thread while it runs (torch's count is the
     stage's own business: evaluation and detection set theirs), restored after."""
     import cv2
@@ -243,19 +266,25 @@ def _pmap_here(fn: Callable[[T], R], items: list[T], bar: Any) -> list[R]:
     before = _one_thread(torch=False)
     try:
         out = []
-        for x in items:
+        for i, x in enumerate(items):
             out.append(fn(x))
             bar.update(1)
+            if each is not None:
+                each(i, out[-1])
         return out
     finally:
         cv2.setNumThreads(before)
 
 
-def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any) -> list[R]:
+def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any,
+                    each: Callable[[int, R], None] | None) -> list[R]:
     from concurrent.futures import FIRST_EXCEPTION, wait
 
-    ex = _WARM.pop(workers, None) or _new_pool(workers)  # a pool is used by one pmap, then shut down
+    held_pool = bool(_HELD)
+    # a pool is used by one pmap, then shut down, unless `held` keeps one for several
+    ex = _HELD[0] if held_pool else _WARM.pop(workers, None) or _new_pool(workers)
     futures = [ex.submit(fn, x) for x in items]
+    index = {f: i for i, f in enumerate(futures)}
     ok = False
     try:
         pending = set(futures)
@@ -268,11 +297,15 @@ def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any
                     # worker would name it
                     first = min((g for g in done if g.exception() is not None), key=futures.index)
                     raise first.exception()  # type: ignore[misc]
+            if each is not None:
+                for f in sorted(done, key=index.__getitem__):
+                    each(index[f], f.result())
         ok = True
         return [f.result() for f in futures]
     finally:
-        if ok:  # every result is in: the idle workers exit on their own, nothing to wait for
-            ex.shutdown(wait=False)
+        if ok:  # every result is in: the idle workers exit on their own (or wait for the next map), nothing to wait for
+            if not held_pool:
+                ex.shutdown(wait=False)
         else:  # an error or Ctrl-C: do not wait for the other items
             procs = list(getattr(ex, "_processes", {}).values())
             ex.shutdown(wait=False, cancel_futures=True)
@@ -281,22 +314,29 @@ def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any
                     p.terminate()
             for p in procs:
                 p.join(timeout=10)
+            if held_pool and _HELD and _HELD[0] is ex:  # the next map inside `held` starts a new pool
+                _HELD[0] = _new_pool(workers)
         ex = None  # an exception raised from here keeps this frame alive in its traceback: not the pool with it
 
 
-def _pmap_ray(fn: Callable[[T], R], items: list[T], address: str, bar: Any) -> list[R]:
+def _pmap_ray(fn: Callable[[T], R], items: list[T], address: str, bar: Any,
+              each: Callable[[int, R], None] | None) -> list[R]:
     _connect_ray(address)
     import ray
 
     task = ray.remote(num_cpus=1)(_ray_call)
     fn_ref = ray.put(fn)
     refs = [task.remote(fn_ref, x) for x in items]
+    index = {r: i for i, r in enumerate(refs)}
     try:
         pending = list(refs)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
-            ray.get(done)
+            got = ray.get(done)
             bar.update(len(done))
+            if each is not None:
+                for r, res in zip(done, got, strict=True):
+                    each(index[r], res)
         return ray.get(refs)
     except BaseException as e:
         for r in refs:
