@@ -119,6 +119,21 @@ class Predictor:
         self.val_error_const_vel_px = float(val_error_const_vel_px)
         self._hc = None
 
+    def __getstate__(self) -> dict:
+        """Pickled as its weights: the net's class is local to `_make_net` (it closes over the config), and a
+        predictor travels to refine's worker processes inside its signals."""
+        state = dict(self.__dict__)
+        net = state.pop("net")
+        state["_net_state"] = ({k: v.detach().cpu() for k, v in net.state_dict().items()}, net.training)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        weights, training = state.pop("_net_state")
+        self.__dict__.update(state)
+        self.net = _make_net(len(self.names), self.ctx_dim, self.cfg)
+        self.net.load_state_dict(weights)
+        self.net.train(training)
+
     def _ctx_tensor(self, ctx):
         import torch
 
