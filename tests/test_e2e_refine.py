@@ -33,9 +33,9 @@ def rec(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def run(rec, tmp_path_factory) -> Path:
-    """One uninterrupted tiny learn, refine included (the tiny preset's own refine settings)."""
+    """One uninterrupted tiny learn, refine included (the tiny preset's own refine settings), in one process."""
     run_dir = tmp_path_factory.mktemp("runs") / "tiny"
-    r = cli("learn", str(rec), "--preset", "tiny", "--out", str(run_dir), "--seed", "0", "--quiet")
+    r = cli("learn", str(rec), "--preset", "tiny", "--out", str(run_dir), "--seed", "0", "--quiet", "--workers", "1")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "refine" in r.stdout  # the summary table has a refine row
     # refine's outcome is said once: the final check's line carries "the clone is kept" when nothing beat it
@@ -99,25 +99,29 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
 def test_nan_reward_interrupted_in_refine_and_resumed_is_bit_identical(run, rec, tmp_path):
     """The env's reward replaced by NaN (tests/nan_reward_env.py) must change nothing that learn makes; a Ctrl-C
     during refine leaves the best policy so far as a playable policy.pt, and --resume restarts refine from the
-    clone (policy_bc.pt) with the same seeds, so the finished run equals the uninterrupted one, bit for bit."""
+    clone (policy_bc.pt) with the same seeds, so the finished run equals the uninterrupted one, bit for bit; and
+    this run spreads its videos and refine's episodes over two worker processes where the other played in one."""
     run_dir = tmp_path / "nan"
     metrics = run_dir / "metrics.jsonl"
     rc, err = interrupt_cli(
         ["learn", rec, "--preset", "tiny", "--out", run_dir, "--seed", "0", "--quiet", "--env",
-         "nan_reward_env:NaNRewardFlapper-v0", "--detector", "env:vidimit/Flapper-v0"],
+         "nan_reward_env:NaNRewardFlapper-v0", "--detector", "env:vidimit/Flapper-v0", "--workers", "2"],
         lambda: metrics.is_file() and "refine/mean_length" in metrics.read_text(), env=NAN_ENV)
     assert rc == 130, err[-2000:]
     assert (run_dir / "policy_bc.pt").is_file() and not (run_dir / "summary.json").exists()
     e = cli("evaluate", str(run_dir / "policy.pt"), "--env", "vidimit/Flapper-v0", "--episodes", "1",
             "--max-steps", "40", "--json", "--quiet")
     assert e.returncode == 0, e.stderr[-2000:]
-    r = cli("learn", "--resume", str(run_dir), "--quiet", env=NAN_ENV)
+    r = cli("learn", "--resume", str(run_dir), "--quiet", "--workers", "2", env=NAN_ENV)
     assert r.returncode == 0, r.stderr[-3000:]
     assert _same(run_dir / "policy_bc.pt", run / "policy_bc.pt")
     assert _same(run_dir / "policy.pt", run / "policy.pt")
     a = json.loads((run / "summary.json").read_text())
     b = json.loads((run_dir / "summary.json").read_text())
     assert a["refine_env_steps"] == b["refine_env_steps"] and a["refine_best_round"] == b["refine_best_round"]
+    assert a["refine_played_in"] == "in process" and b["refine_played_in"] == "2 worker processes"
+    assert json.loads((run / "refine.json").read_text())["refine_candidates"] == \
+        json.loads((run_dir / "refine.json").read_text())["refine_candidates"]
     # the plotted curve is the resumed refine's alone (metrics.jsonl keeps both tries, with a restart mark between)
     from vidimit.runs import read_metrics
 

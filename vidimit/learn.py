@@ -224,8 +224,8 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     out: where the summary table is printed (default sys.stdout; progress bars go to stderr).
     truth_dir: diagnosis only (`learn --truth DIR`): after learning has finished, DIR/<stem>.npz's true actions
         are logged beside the inferred ones and their agreement goes into the summary. Nothing learned reads it.
-    engine: how the videos are detected (vidimit.parallel.Engine: worker processes or Ray; None: in this process);
-        no result depends on it.
+    engine: how the videos are detected and refine's episodes played (vidimit.parallel.Engine: worker processes or
+        Ray; None: in this process); no result depends on it.
 
     The loop reads top to bottom; each step is a function of this module with the same name.
     """
@@ -327,7 +327,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
                              f"{100 * float(np.mean(np.concatenate(actions) == 1)):.1f}%\n")
 
     # 5. Refine the clone by playing (vidimit.refine): policy_bc.pt keeps the clone, policy.pt the best so far.
-    refined = refine_clone(env, experts, predictor, dynamics, names, cfg, run, viewer, log, progress)
+    refined = refine_clone(env, experts, predictor, dynamics, names, cfg, run, viewer, log, progress, engine)
 
     # 6. Summary (also after a resume of a finished run: it is rebuilt from the files).
     if inferred is None:
@@ -636,15 +636,18 @@ def clone_policy(experts: Sequence[ExpertVideo], inferred: Sequence[Any], n_acti
 
 
 def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynamics: Any, names: tuple[str, ...],
-                 cfg: LearnConfig, run: Path, viewer: Any, log: _Log, progress: bool) -> dict[str, Any]:
+                 cfg: LearnConfig, run: Path, viewer: Any, log: _Log, progress: bool, engine: Any = None
+                 ) -> dict[str, Any]:
     """The clone (RUN/policy_bc.pt) refined by playing the env (vidimit.refine); RUN/policy.pt is the best policy
     so far at every moment (the clone first), so a Ctrl-C during refine leaves it playable. RUN/refine.json
     (written last) says refine is done; a resumed run without it restarts refine from the clone, with the same
-    seeds, so it ends as an uninterrupted run would. Returns refine's figures for the summary."""
+    seeds, so it ends as an uninterrupted run would. engine: where refine's episodes play (vidimit.parallel; each
+    worker makes its own env from the run's id and kwargs); no result depends on it. Returns refine's figures for
+    the summary."""
     from vidimit.detectors import make_detector
     from vidimit.phi import OnlinePhi
     from vidimit.policy import load_policy, save_policy
-    from vidimit.refine import Signals, refine_policy
+    from vidimit.refine import EnvMaker, Signals, refine_policy
     from vidimit.runs import atomic_write_bytes
 
     done = run / REFINE_FILE
@@ -668,11 +671,13 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
     t0 = time.perf_counter()
     res = refine_policy(clone, env, [e.frames80 for e in experts], [d["actions"].astype(np.int64) for d in data],
                         valid, cfg.refine, cfg.seed, signals=signals, log=log, on_best=on_best, progress=progress,
-                        device=cfg.device, say=lambda line: sys.stderr.write(f"vidimit learn: refine: {line}\n"))
+                        device=cfg.device, say=lambda line: sys.stderr.write(f"vidimit learn: refine: {line}\n"),
+                        engine=engine, env_maker=EnvMaker(cfg.env_id, tuple(sorted(dict(cfg.env_kwargs).items()))))
     out = {"refine_env_steps": int(res.env_steps), "refine_best_round": int(res.best_round),
            "refine_budget": int(res.budget),
            "refine_rounds": max(0, len(res.rounds) - 1), "refine_seconds": time.perf_counter() - t0,
-           "refine_method": cfg.refine.method, "refine_candidates": res.rounds}
+           "refine_method": cfg.refine.method, "refine_played_in": res.played_in,
+           "refine_candidates": res.rounds}
     if res.extended is not None:
         out["refine_extended"] = res.extended
     if res.band is not None:  # the lives counter refine found in the frames (vidimit.marks)
@@ -865,8 +870,8 @@ def learn_command(inputs: Sequence[str], *, resume: str | None = None, out: str 
     viewer (side channel) for the run, or None for none. Ctrl-C leaves the last completed cycle and says how to
     go on. refine_steps: refine's env-step budget (None: the preset's; 0: off). frame_stride: video frames per
     env step (None: the preset's; 0: found from the videos).
-    workers / ray: how the videos are detected (vidimit.parallel.make_engine; None: the machine's cores); checked
-    before anything is written.
+    workers / ray: how the videos are detected and refine's episodes played (vidimit.parallel.make_engine; None: the
+    machine's cores); checked before anything is written.
     """
     from vidimit.parallel import make_engine
 

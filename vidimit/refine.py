@@ -60,6 +60,13 @@ Budget: `env_steps` counts every env step refine takes (play and selection). A r
 worst case (all its episodes to the limit) still fits, so refine never exceeds it, except that while the kept
 policy still fails often (in `extend_failures` of the episodes that did not choose it) the budget grows, up to
 `extend_to` x env_steps (RefineConfig).
+
+Where episodes play: one process, or worker processes (`refine_policy(engine=..., env_maker=...)`, learn's
+--workers). Each episode is one `run_episode(EpisodeTask)`, which depends on its task alone: its seed, its
+exploration stream (`episode_rng`), its own copy of the signals, and its own env (a worker makes one from the
+EnvMaker and keeps it; an env's `reset(seed=...)` is trusted to set it wholly, which replaying from a seed assumes
+too). A "branch" episode is branched in the same call, where its env copies are (they do not travel), as a
+BranchTrace that the round then charges to the budget in episode order: the result is the one-process result.
 """
 
 from __future__ import annotations
@@ -69,6 +76,7 @@ import dataclasses
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -469,24 +477,53 @@ def _play_on(policy: TrainedPolicy, env: Any, stack: np.ndarray, first: int, ste
     return True, steps
 
 
+@dataclass
+class BranchTrace:
+    """One episode's branching as it went, so a budget can be applied afterwards: `cut(budget)` is exactly what
+    branching with that budget gives (`branch_labels`), for any budget up to the one the trace was made with.
+    An episode branched in a worker process (refine's rounds over vidimit.parallel) does not know what the
+    episodes before it spend; the parent cuts the traces in episode order, as one process would have branched
+    them. checks: at each budget check, (the steps the next try needs in all, labels before it, spent before it,
+    counts before it); a branching stopped by its budget ends on the check that stopped it."""
+
+    labels: list[tuple[int, int]]
+    spent: int
+    counts: dict[str, int]
+    checks: list[tuple[int, int, int, dict[str, int]]]
+
+    def cut(self, budget: int) -> tuple[list[tuple[int, int]], int, dict[str, int]]:
+        for need, n, spent, counts in self.checks:
+            if need > budget:
+                return self.labels[:n], spent, dict(counts)
+        return list(self.labels), self.spent, dict(self.counts)
+
+
 def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int, horizon: int, stride: int,
                   budget: int, band: Band | None = None, span: str = "last"
                   ) -> tuple[list[tuple[int, int]], int, dict[str, int]]:
     """The "branch" labels of one played episode (module docstring): [(t, the action that survived)], the env
     steps spent (never more than `budget`), and counts (branched steps, tries, skipped for a replay that did not
-    match, marks branched). At the episode's termination, works from `episode.snapshots`, else by replaying `env`
-    from the episode's seed with the actions it took. With a `band`, each of the episode's marks (a life lost,
-    vidimit.marks) is branched as well, from the snapshots kept before it (in an env that cannot be copied,
-    replayed from the seed like a termination: mid-episode, so each try costs the steps up to it), an action
-    surviving if the band does not change again within `horizon` steps past the mark.
-    span "last": going back from the failure, branching stops at the first branch point after a labelled one where
-    no action survives: the labels are the last run of rescuable steps (the failure's last chances), not the
-    earlier, separate rescues that change the whole route (RefineConfig.branch_span); "all": every branch point."""
+    match, marks branched); `branch_trace` cut at `budget`."""
+    return branch_trace(policy, env, episode, limit, horizon, stride, budget, band, span).cut(budget)
+
+
+def branch_trace(policy: TrainedPolicy, env: Any, episode: Episode, limit: int, horizon: int, stride: int,
+                 budget: int | None = None, band: Band | None = None, span: str = "last") -> BranchTrace:
+    """Branch one played episode (`branch_labels`), stopping at the first try that `budget` (None: none) cannot pay for,
+    and recording every budget check (BranchTrace). At the episode's termination, works from `episode.snapshots`,
+    else by replaying `env` from the episode's seed with the actions it took. With a `band`, each of the
+    episode's marks (a life lost, vidimit.marks) is branched as well, from the snapshots kept before it (in an
+    env that cannot be copied, replayed from the seed like a termination: mid-episode, so each try costs the
+    steps up to it), an action surviving if the band does not change again within `horizon` steps past the mark.
+    span "last": going back from the failure, branching stops at the first branch point after a labelled one where no
+    action survives: the labels are the last run of rescuable steps (the failure's last chances), not the earlier,
+    separate rescues that change the whole route (RefineConfig.branch_span); "all": every branch point."""
     counts = {"points": 0, "tries": 0, "skipped": 0, "marks": 0}
     labels: list[tuple[int, int]] = []
+    checks: list[tuple[int, int, int, dict[str, int]]] = []
     spent = 0
     if episode.frames80 is None:
-        return labels, spent, counts
+        return BranchTrace(labels, spent, counts, checks)
     T = episode.length
     events: list[tuple[int, dict[int, Any], Band | None]] = []  # (the failure's frame, snapshots, band to watch)
     if episode.terminated:
@@ -512,8 +549,10 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
             saved = False
             for alt in alts:
                 replay = 0 if t in snaps else t
-                if spent + replay + (end - t) > budget:
-                    return labels, spent, counts
+                need = spent + replay + (end - t)
+                checks.append((need, len(labels), spent, dict(counts)))
+                if budget is not None and need > budget:
+                    return BranchTrace(labels, spent, counts, checks)
                 if t in snaps:
                     branch = copy.deepcopy(snaps[t])
                 else:
@@ -524,7 +563,7 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
                     spent += t
                     if not np.array_equal(preprocess(render_frame(branch)), episode.frames80[t]):
                         counts["skipped"] += 1  # the env does not replay: no branch can be trusted
-                        return labels, spent, counts
+                        return BranchTrace(labels, spent, counts, checks)
                 counts["tries"] += 1
                 survived, n = _play_on(policy, branch, stack, alt, end - t, watch)
                 spent += n
@@ -536,7 +575,106 @@ def branch_labels(policy: TrainedPolicy, env: Any, episode: Episode, limit: int,
                 found = True
             elif found and span == "last":  # the run of last chances is over
                 break
-    return labels, spent, counts
+    return BranchTrace(labels, spent, counts, checks)
+
+
+@dataclass(frozen=True)
+class EnvMaker:
+    """How to make the env (vidimit.explorer.make_env's id and kwargs): what a worker process gets instead of the
+    env object (a pygame env may not pickle, and one that does is megabytes: Flapper's 8 MB), to make its own once."""
+
+    env_id: str
+    env_kwargs: tuple[tuple[str, Any], ...] = ()
+
+    def make(self) -> Any:
+        from vidimit.explorer import make_env
+
+        return make_env(self.env_id, dict(self.env_kwargs))
+
+
+_WORKER_ENVS: dict[str, Any] = {}  # in a worker process: EnvMaker -> its env, made by the first task that needs it
+
+
+def _task_env(env: Any) -> Any:
+    if not isinstance(env, EnvMaker):
+        return env  # in this process: the caller's env
+    key = repr(env)
+    if key not in _WORKER_ENVS:
+        _WORKER_ENVS[key] = env.make()
+    return _WORKER_ENVS[key]
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One of refine's episodes, as one call of `run_episode` (in this process or a worker): everything it
+    depends on is in it, its exploration stream by its key (`episode_rng`), so where it runs cannot change it.
+    That holds for an env that `reset(seed=...)` sets wholly, which replaying from a seed assumes as well
+    (a branch whose replay does not match is not trusted: `branch_skipped`). branch: (horizon, stride, span,
+    the most env steps its branching may spend) for "branch"'s play, None for none."""
+
+    policy: TrainedPolicy
+    env: Any  # the env (in this process) or an EnvMaker (a worker's own env)
+    seed: int
+    max_steps: int
+    explore: float = 0.0
+    rng_key: tuple[int, int, int] | None = None
+    signals: Signals | None = None
+    dagger: bool = False
+    keep_frames: bool = True
+    band: Band | None = None
+    branch: tuple[int, int, str, int] | None = None
+
+
+@dataclass(frozen=True)
+class Played:
+    """`run_episode`'s result: the episode without its env copies (they stay where it was played), whether it had
+    them (branches started from copies, not replays), and its branching (None without)."""
+
+    episode: Episode
+    copied: bool
+    trace: BranchTrace | None
+
+
+def run_episode(task: EpisodeTask) -> Played:
+    """Play one episode and, for "branch", branch it at once, where its env copies are."""
+    env = _task_env(task.env)
+    rng = episode_rng(*task.rng_key) if task.rng_key is not None else None
+    # The episode observes with its own copy of the signals as refine got them: a detector learns across episodes
+    # (the template detector's model of static scenery), so a shared one would make an episode's estimated reward
+    # depend on the episodes played before it in the same process, and so on where it plays.
+    signals = copy.deepcopy(task.signals)
+    trace = None
+    if task.branch is not None:
+        horizon, stride, span, budget = task.branch
+        e = play_episode(task.policy, env, task.seed, task.max_steps, task.explore, rng, snapshot_every=stride,
+                         snapshot_keep=horizon // stride + 1, band=task.band)
+        # this episode's own steps are spent before any branch of the round
+        trace = branch_trace(task.policy, env, e, task.max_steps, horizon, stride, max(0, budget - e.length),
+                             task.band, span)
+    else:
+        e = play_episode(task.policy, env, task.seed, task.max_steps, task.explore, rng, signals,
+                         dagger=task.dagger, keep_frames=task.keep_frames, band=task.band)
+    return Played(dataclasses.replace(e, snapshots=(), mark_snapshots=()), bool(e.snapshots), trace)
+
+
+def _picklable(obj: Any) -> bool:
+    import pickle
+
+    try:
+        pickle.dumps(obj)
+    except Exception:
+        return False
+    return True
+
+
+def run_episodes(tasks: Sequence[EpisodeTask], engine: Any = None,
+                 each: Callable[[Played], None] | None = None) -> list[Played]:
+    """`run_episode` over the tasks, in their order, on `engine` (vidimit.parallel; None: in this process);
+    each(played) as each one finishes (refine's progress bar)."""
+    from vidimit.parallel import pmap
+
+    return pmap(run_episode, tasks, engine, progress=False,
+                each=None if each is None else lambda _i, p: each(p))
 
 
 def _seed_block(cfg: RefineConfig, seed: int) -> int:
@@ -640,12 +778,15 @@ def promotes(cand: Score, best: Score, cfg: RefineConfig, z: float | None = None
 
 def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
                  signals: Signals | None = None, signal_episodes: int | None = None,
-                 played: list[tuple[np.ndarray, bool]] | None = None) -> Score:
+                 played: list[tuple[np.ndarray, bool]] | None = None, engine: Any = None,
+                 each: Callable[[Played], None] | None = None) -> Score:
     """Greedy play on `seeds` -> Score; the estimated reward over the first `signal_episodes` (None: all).
-    played: where given, each episode's (frames80, terminated) is appended to it (to find a lives counter)."""
+    played: where given, each episode's (frames80, terminated) is appended to it (to find a lives counter).
+    env: the env, or an EnvMaker where `engine` spreads the episodes over worker processes (`run_episodes`)."""
     n_sig = len(seeds) if signal_episodes is None else signal_episodes
-    eps = [play_episode(policy, env, s, max_steps, signals=signals if i < n_sig else None,
-                        keep_frames=played is not None) for i, s in enumerate(seeds)]
+    tasks = [EpisodeTask(policy, env, int(s), max_steps, signals=signals if i < n_sig else None,
+                         keep_frames=played is not None) for i, s in enumerate(seeds)]
+    eps = [p.episode for p in run_episodes(tasks, engine, each)]
     if played is not None:
         played += [(e.frames80, e.terminated) for e in eps]
     rewards = [e.est_reward for e in eps if e.est_reward is not None and len(e.est_reward)]
@@ -674,6 +815,7 @@ class RefineResult:
     budget: int = 0  # the env-step budget refine ended with: env_steps, or more if it was extended
     extended: dict[str, Any] | None = None  # when the budget grew (to `budget`): the round, the kept one's failures
     band: Band | None = None  # the lives counter refine found in the frames (cfg.marks), if any
+    played_in: str = "in process"  # where the episodes played (vidimit.parallel.Engine.describe)
 
     @property
     def improved(self) -> bool:
@@ -694,8 +836,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                   expert_actions: Sequence[np.ndarray], expert_valid: Sequence[np.ndarray] | None,
                   cfg: RefineConfig = RefineConfig(), seed: int = 0, *, signals: Signals | None = None,
                   log: LogFn | None = None, on_best: Callable[[TrainedPolicy, dict[str, Any]], None] | None = None,
-                  progress: bool = True, device: str = "cpu", say: Callable[[str], None] | None = None
-                  ) -> RefineResult:
+                  progress: bool = True, device: str = "cpu", say: Callable[[str], None] | None = None,
+                  engine: Any = None, env_maker: EnvMaker | None = None) -> RefineResult:
     """Improve the cloned `policy` by playing `env` (module docstring); returns the best candidate.
     device: where the fine-tuning trains (vidimit.policy.train_policy); play is on the CPU.
 
@@ -706,10 +848,15 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     on_best(policy, row): called whenever a candidate becomes the best (the clone first), so a caller can save it
     at once and a Ctrl-C leaves the best so far. say(line): told when the budget grows (extend_to) and when a lives
     counter is found (marks), as it happens.
+    engine / env_maker: with an engine of several workers (vidimit.parallel) and the recipe of `env`, the play
+    and selection episodes run over worker processes, each making its own env from env_maker (`run_episodes`);
+    the fine-tunings stay here. The result does not depend on the engine.
     Same seed, same machine -> the same result.
     """
     import torch
     from tqdm import tqdm
+
+    from vidimit.parallel import held
 
     t0 = time.perf_counter()
     if cfg.method == "dagger" and (signals is None or signals.dynamics is None):
@@ -729,6 +876,17 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     train_s = 0.0
     play_s = 0.0
     bar = tqdm(total=cfg.env_steps, desc="refine", unit="step", disable=not progress, leave=False, mininterval=0.5)
+    src, eng = env, None  # where episodes play: here, on `env`; or over the engine's workers, each on its own env
+    if env_maker is not None and engine is not None and (engine.ray or engine.workers > 1):
+        if _picklable((policy, signals)):
+            src, eng = env_maker, engine
+        elif say is not None:  # slower, not wrong: the same episodes, one after the other
+            say(f"its episodes play in this process, not on {engine.describe()}: the policy or the detector / "
+                "predictor chain cannot be sent to another process (it does not pickle)")
+    where = "in process" if eng is None else eng.describe()
+
+    def tick(p: Played) -> None:
+        bar.update(p.episode.length)
 
     band: Band | None = None
 
@@ -745,12 +903,11 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         nonlocal steps, play_s
         tp = time.perf_counter()
         played: list[tuple[np.ndarray, bool]] | None = [] if cfg.marks and round_ == 0 else None  # the clone's
-        sc = score_policy(cand, env, sel, limit, signals, cfg.signal_episodes, played)
+        sc = score_policy(cand, src, sel, limit, signals, cfg.signal_episodes, played, eng, tick)
         if played:
             look_for_band(played, "the clone's selection episodes")
         play_s += time.perf_counter() - tp
         steps += sc.env_steps
-        bar.update(sc.env_steps)
         row = {"round": round_, "env_steps": steps, "mean_length": sc.mean_length, "terminated": sc.terminated,
                "est_reward": None if np.isnan(sc.est_reward) else sc.est_reward, "lengths": list(sc.lengths),
                **extra}
@@ -767,9 +924,12 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     extended: dict[str, Any] | None = None
 
 
+    pool = ExitStack()
     try:
+        pool.enter_context(held(eng))  # one pool of workers for all of refine's episodes
         if cfg.env_steps < len(sel) * limit:  # not even the clone's score fits: refine is off
-            return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit, budget=budget)
+            return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit, budget=budget,
+                                played_in=where)
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
         # How often the kept policy fails, from every episode it played that did not choose it: the clone's
@@ -809,22 +969,23 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             # Play for data: the best policy so far (or the newest candidate), a little exploration, this round's seeds.
             player = cands[-1] if cfg.play_from == "latest" else best
             tp = time.perf_counter()
-            eps = []
             dagger = cfg.method == "dagger"
             branching = cfg.method == "branch"
             noisy = branching and cfg.branch_noise > 0  # its play is then no measure of how often the policy fails
             extra: dict[str, Any] = {}
+            reserve = len(sel) * limit  # the round's candidate must still be scored
+            tasks = []
             for i, s in enumerate(play_seeds(cfg, seed, r)):
-                rng = episode_rng(seed, r, i)
                 if branching:  # greedy unless branch_noise: the failures to branch from are the policy's own
-                    e = play_episode(player, env, s, limit, cfg.branch_noise, rng, snapshot_every=cfg.branch_stride,
-                                     snapshot_keep=cfg.horizon // cfg.branch_stride + 1, band=band)
+                    tasks.append(EpisodeTask(player, src, s, limit, cfg.branch_noise, (seed, r, i), band=band,
+                                             branch=(cfg.horizon, cfg.branch_stride, cfg.branch_span,
+                                                     max(0, budget - steps - reserve))))
                 else:
-                    e = play_episode(player, env, s, limit, cfg.explore, rng, signals if dagger else None,
-                                     dagger=dagger, band=band)
-                eps.append(e)
-                steps += e.length
-                bar.update(e.length)
+                    tasks.append(EpisodeTask(player, src, s, limit, cfg.explore, (seed, r, i),
+                                             signals if dagger else None, dagger=dagger, band=band))
+            played_eps = run_episodes(tasks, eng, tick)
+            eps = [p.episode for p in played_eps]
+            steps += sum(e.length for e in eps)
             if cfg.marks and band is None:  # none found yet: this round's play may show one (its marks, no branches)
                 look_for_band([(e.frames80, e.terminated) for e in eps], f"round {r}'s play")
                 if band is not None:
@@ -832,10 +993,9 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             if branching:
                 b_frames, b_actions, b_valid = [], [], []
                 tally: Counter[str] = Counter()
-                reserve = len(sel) * limit  # the round's candidate must still be scored
-                for e in eps:
-                    labs, spent, counts = branch_labels(player, env, e, limit, cfg.horizon, cfg.branch_stride,
-                                                        max(0, budget - steps - reserve), band, cfg.branch_span)
+                for e, p in zip(eps, played_eps, strict=True):  # in episode order, as one process branches them
+                    assert p.trace is not None
+                    labs, spent, counts = p.trace.cut(max(0, budget - steps - reserve))
                     steps += spent
                     bar.update(spent)
                     tally.update(counts)
@@ -846,7 +1006,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 n_labels = len(b_frames) // cfg.branch_weight
                 extra = {"branch_failures": sum(e.terminated for e in eps), "branch_points": tally["points"],
                          "branch_tries": tally["tries"], "branch_labels": n_labels, "branch_skipped": tally["skipped"],
-                         "branch_replayed": sum((e.terminated or bool(e.marks)) and not e.snapshots for e in eps)}
+                         "branch_replayed": sum((e.terminated or bool(e.marks)) and not p.copied
+                                                for e, p in zip(eps, played_eps, strict=True))}
                 if band is not None:
                     extra["branch_marks"] = tally["marks"]
                 if log is not None:
@@ -876,7 +1037,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 new_valid = [e.kept(cfg.horizon) for e in eps]
                 agree = float("nan")
             n_played = len(eps)
-            del eps  # the played frames (and any env copies) are no longer needed
+            del eps, played_eps  # the played frames are no longer needed
             if not cfg.aggregate:
                 kept_frames, kept_actions, kept_valid, kept_label = [], [], [], []
             kept_frames += new_frames
@@ -937,11 +1098,10 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             ru = max(others, key=lambda i: (scores[i].key(), -i))  # ties: the earlier one
             seeds = confirm_seeds(cfg, seed)[:n_pairs]
             tp = time.perf_counter()
-            a = score_policy(cands[ru], env, seeds, limit)
-            b = score_policy(best, env, seeds, limit)
+            a = score_policy(cands[ru], src, seeds, limit, engine=eng, each=tick)
+            b = score_policy(best, src, seeds, limit, engine=eng, each=tick)
             play_s += time.perf_counter() - tp
             steps += a.env_steps + b.env_steps
-            bar.update(a.env_steps + b.env_steps)
             z = paired_z(a.lengths, b.lengths)
             promoted = bool(z >= cfg.confirm_z)
             confirmation = {"runner_up": ru, "kept_before": best_round, "episodes": len(seeds),
@@ -958,8 +1118,9 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             if log is not None:
                 log("refine/best_mean_length", steps, rows[best_round]["mean_length"])
     finally:
+        pool.close()
         bar.close()
         torch.set_num_threads(prev_threads)
     return RefineResult(best, best_round, steps, rows, time.perf_counter() - t0, train_s, play_s, limit, cands,
-                        confirmation, final, budget, extended, band)
+                        confirmation, final, budget, extended, band, where)
 

@@ -53,7 +53,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         "after learning (learning never reads them)")
     from vidimit.parallel import add_parallel_args
 
-    add_parallel_args(p, "videos are detected")
+    add_parallel_args(p, "videos are detected and refine's episodes played", "videos and episodes")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     from vidimit.viewer import add_rerun_args
 
