@@ -67,6 +67,34 @@ def test_ray_tasks_play_the_episodes_of_one_process(env_id, n_actions, local_ray
     assert len(set(here.lengths.tolist())) > 1 or (here.action_counts > 0).sum() >= 2  # not all the same episode
 
 
+def test_refine_episodes_as_ray_tasks_refine_as_one_process(local_ray):
+    """learn --ray: refine's play and selection episodes as Ray tasks, each worker its own env (EnvMaker). One game
+    (Catcher: lives, so marks too); the two games' equality is tests/test_refine_workers.py's, on worker processes,
+    through the same run_episode."""
+    import torch
+    from test_refine_workers import _expert_play, _state
+
+    from vidimit.explorer import make_env
+    from vidimit.policy import PolicyConfig, train_policy
+    from vidimit.refine import EnvMaker, RefineConfig, refine_policy
+
+    env_id, n = "vidimit/Catcher-v0", 3
+    torch.set_num_threads(1)
+    data = [_expert_play(env_id, s) for s in (50, 51)]
+    frames, actions = [f for f, _ in data], [a for _, a in data]
+    pol = train_policy(frames, actions, None, n, PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2,
+                                                              evals_per_epoch=1, ensemble=1), seed=0)
+    cfg = RefineConfig(env_steps=2_500, rounds=1, play_episodes=3, select_episodes=3, max_episode_steps=150,
+                       epochs=1.0, extend_to=1.0)
+    here = refine_policy(pol, make_env(env_id), frames, actions, None, cfg, seed=2, progress=False)
+    on_ray = refine_policy(pol, make_env(env_id), frames, actions, None, cfg, seed=2, progress=False,
+                           engine=Engine(ray="auto"), env_maker=EnvMaker(env_id))
+    assert on_ray.played_in == "Ray (local instance)" and here.played_in == "in process"
+    assert on_ray.rounds == here.rounds and len(here.rounds) == 2 and here.rounds[1]["branch_tries"] > 0
+    sa, sb = _state(here.policy), _state(on_ray.policy)
+    assert all(np.array_equal(sa[k], sb[k]) for k in sa)
+
+
 def test_detect_cli_ray_auto_writes_the_tracks_of_one_worker(tmp_path):
     """`--ray auto` in its own process starts a local Ray instance, runs the videos there and shuts it down."""
     videos = tmp_path / "v"
