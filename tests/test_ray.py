@@ -71,19 +71,13 @@ def test_refine_episodes_as_ray_tasks_refine_as_one_process(local_ray):
     """learn --ray: refine's play and selection episodes as Ray tasks, each worker its own env (EnvMaker). One game
     (Catcher: lives, so marks too); the two games' equality is tests/test_refine_workers.py's, on worker processes,
     through the same run_episode."""
-    import torch
-    from test_refine_workers import _expert_play, _state
+    from test_refine_workers import _state, tiny_clone
 
     from vidimit.explorer import make_env
-    from vidimit.policy import PolicyConfig, train_policy
     from vidimit.refine import EnvMaker, RefineConfig, refine_policy
 
-    env_id, n = "vidimit/Catcher-v0", 3
-    torch.set_num_threads(1)
-    data = [_expert_play(env_id, s) for s in (50, 51)]
-    frames, actions = [f for f, _ in data], [a for _, a in data]
-    pol = train_policy(frames, actions, None, n, PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2,
-                                                              evals_per_epoch=1, ensemble=1), seed=0)
+    env_id = "vidimit/Catcher-v0"
+    pol, frames, actions = tiny_clone(env_id, 3)
     cfg = RefineConfig(env_steps=2_500, rounds=1, play_episodes=3, select_episodes=3, max_episode_steps=150,
                        epochs=1.0, extend_to=1.0)
     here = refine_policy(pol, make_env(env_id), frames, actions, None, cfg, seed=2, progress=False)

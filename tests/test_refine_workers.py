@@ -40,18 +40,24 @@ def _expert_play(env_id: str, seed: int, steps: int = 150) -> tuple[np.ndarray, 
     return np.stack(frames), np.asarray(actions, np.int64)
 
 
+def tiny_clone(env_id: str, n: int) -> tuple[object, list[np.ndarray], list[np.ndarray]]:
+    """(a tiny clone of 2 short expert episodes, their frames, their actions): it fails often (Catcher: it loses
+    lives, a band refine finds)."""
+    torch.set_num_threads(1)
+    data = [_expert_play(env_id, s) for s in (50, 51)]
+    frames, actions = [f for f, _ in data], [a for _, a in data]
+    pol = train_policy(frames, actions, None, n, PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2,
+                                                              evals_per_epoch=1, ensemble=1), seed=0)
+    return pol, frames, actions
+
+
 def _state(policy) -> dict[str, np.ndarray]:
     return {k: v.detach().numpy().copy() for k, v in policy.model.state_dict().items()}
 
 
 @pytest.mark.parametrize("env_id,n", [("vidimit/Flapper-v0", 2), ("vidimit/Catcher-v0", 3)])
 def test_refine_on_two_workers_is_refine_in_one_process(env_id, n):
-    """A tiny clone of 2 short expert episodes: it fails often (Catcher: it loses lives, a band refine finds)."""
-    torch.set_num_threads(1)
-    data = [_expert_play(env_id, s) for s in (50, 51)]
-    frames, actions = [f for f, _ in data], [a for _, a in data]
-    pol = train_policy(frames, actions, None, n, PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2,
-                                                              evals_per_epoch=1, ensemble=1), seed=0)
+    pol, frames, actions = tiny_clone(env_id, n)
     cfg = RefineConfig(env_steps=4_000, rounds=2, play_episodes=3, select_episodes=3, max_episode_steps=150,
                        epochs=1.0, extend_to=1.0)
     here = refine_policy(pol, make_env(env_id), frames, actions, None, cfg, seed=1, progress=False)

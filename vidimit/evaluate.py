@@ -319,16 +319,6 @@ class _LazyVideo:
         self.writer.write(frame)  # type: ignore[union-attr]
 
 
-def _picklable(obj: Any) -> bool:
-    import pickle
-
-    try:
-        pickle.dumps(obj)
-    except Exception:
-        return False
-    return True
-
-
 def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mapping[str, Any] | None = None,
              episodes: int = 20, seed: int = 0, max_steps: int | None = None, video_path: str | None = None,
              viewer: Any = None, progress: bool = True, desc: str = "evaluate", engine: Any = None,
@@ -342,7 +332,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     from tqdm import tqdm
 
     from vidimit.explorer import make_env
-    from vidimit.parallel import Engine, pmap
+    from vidimit.parallel import Engine, picklable, pmap
 
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
@@ -360,7 +350,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
                        max_steps=max_steps, need_discrete=need_discrete, n=n, device=device) for i in range(episodes)]
     engine = engine or Engine()
     side = video_path is not None or (viewer is not None and getattr(viewer, "enabled", False))
-    if not side and (engine.ray or engine.workers > 1) and not _picklable(actor):
+    if not side and (engine.ray or engine.workers > 1) and not picklable(actor):
         side = True  # an actor that cannot travel to another process (a state policy's local class) plays here
     t0 = time.perf_counter()
     if side or (engine.ray is None and engine.workers == 1):

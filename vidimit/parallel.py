@@ -124,6 +124,18 @@ def _close_warm() -> None:
         _WARM.popitem()[1].shutdown(wait=False, cancel_futures=True)
 
 
+def picklable(obj: Any) -> bool:
+    """Whether `obj` can travel to a worker process (a callable's local class cannot): a stage plays in its own
+    process instead of failing in a worker."""
+    import pickle
+
+    try:
+        pickle.dumps(obj)
+    except Exception:
+        return False
+    return True
+
+
 def add_parallel_args(p: Any, what: str, tasks: str | None = None) -> None:
     """--workers N and --ray auto|ADDRESS on an argparse parser; `what` says what they spread ("videos are
     detected"), `tasks` what becomes Ray tasks (default: what's first word)."""

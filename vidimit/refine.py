@@ -657,16 +657,6 @@ def run_episode(task: EpisodeTask) -> Played:
     return Played(dataclasses.replace(e, snapshots=(), mark_snapshots=()), bool(e.snapshots), trace)
 
 
-def _picklable(obj: Any) -> bool:
-    import pickle
-
-    try:
-        pickle.dumps(obj)
-    except Exception:
-        return False
-    return True
-
-
 def run_episodes(tasks: Sequence[EpisodeTask], engine: Any = None,
                  each: Callable[[Played], None] | None = None) -> list[Played]:
     """`run_episode` over the tasks, in their order, on `engine` (vidimit.parallel; None: in this process);
@@ -856,7 +846,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     import torch
     from tqdm import tqdm
 
-    from vidimit.parallel import held
+    from vidimit.parallel import held, picklable
 
     t0 = time.perf_counter()
     if cfg.method == "dagger" and (signals is None or signals.dynamics is None):
@@ -878,7 +868,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     bar = tqdm(total=cfg.env_steps, desc="refine", unit="step", disable=not progress, leave=False, mininterval=0.5)
     src, eng = env, None  # where episodes play: here, on `env`; or over the engine's workers, each on its own env
     if env_maker is not None and engine is not None and (engine.ray or engine.workers > 1):
-        if _picklable((policy, signals)):
+        if picklable((policy, signals)):
             src, eng = env_maker, engine
         elif say is not None:  # slower, not wrong: the same episodes, one after the other
             say(f"its episodes play in this process, not on {engine.describe()}: the policy or the detector / "
