@@ -190,6 +190,46 @@ def test_pmap_keeps_input_order_and_raises_the_first_failure():
                                                                                      None)], Engine(2))
 
 
+def _wait_for(job: tuple[str, str | None]) -> str:
+    """Item ("wait", FLAG): returns once FLAG exists ("saw it"), or "gave up" after a minute; ("go", None): at once."""
+    import time
+
+    kind, flag = job
+    if kind == "go":
+        return "went"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if Path(flag).exists():
+            return "saw it"
+        time.sleep(0.05)
+    return "gave up"
+
+
+def test_pmap_reports_each_result_as_it_arrives_and_with_a_held_pool(tmp_path):
+    """Progress (learn's refine bar counts env steps as episodes end): `each` gets a finished item's result while
+    others still run. The first item waits for a file that only `each`, told of the second's result, writes;
+    and a held pool serves several pmaps with the same processes."""
+    from vidimit import parallel
+
+    flag = tmp_path / "second-is-done"
+    seen: list[tuple[int, str]] = []
+
+    def each(i: int, r: str) -> None:
+        seen.append((i, r))
+        if i == 1:
+            flag.touch()
+
+    engine = Engine(2)
+    with parallel.held(engine):
+        pool = parallel._HELD[0]
+        assert pmap(_wait_for, [("wait", str(flag)), ("go", None)], engine, progress=False, each=each) == \
+            ["saw it", "went"]
+        assert seen == [(1, "went"), (0, "saw it")]  # in the order they finished, not input order
+        assert pmap(abs, [-1, -2, -3], engine, progress=False) == [1, 2, 3]
+        assert len(parallel._HELD) == 1 and parallel._HELD[0] is pool and not pool._shutdown_thread  # still up
+    assert parallel._HELD == []
+
+
 @pytest.mark.parametrize("n", ["0", "-1"])
 def test_bad_workers_is_one_line_and_writes_nothing(rec, tmp_path, n):
     env_id, videos = rec

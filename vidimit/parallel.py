@@ -290,7 +290,7 @@ def _pmap_here(fn: Callable[[T], R], items: list[T], bar: Any, each: Callable[[i
 
 def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any,
                     each: Callable[[int, R], None] | None) -> list[R]:
-    from concurrent.futures import FIRST_EXCEPTION, wait
+    from concurrent.futures import FIRST_COMPLETED, wait
 
     held_pool = bool(_HELD)
     # a pool is used by one pmap, then shut down, unless `held` keeps one for several
@@ -301,7 +301,9 @@ def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any
     try:
         pending = set(futures)
         while pending:
-            done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            # each result as it arrives (FIRST_EXCEPTION would wait for all of them unless one fails, and the
+            # bar and `each` would see nothing until the end)
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
             bar.update(len(done))
             for f in done:
                 if f.exception() is not None:
