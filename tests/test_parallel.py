@@ -227,6 +227,11 @@ def test_pmap_reports_each_result_as_it_arrives_and_with_a_held_pool(tmp_path):
         assert seen == [(1, "went"), (0, "saw it")]  # in the order they finished, not input order
         assert pmap(abs, [-1, -2, -3], engine, progress=False) == [1, 2, 3]
         assert len(parallel._HELD) == 1 and parallel._HELD[0] is pool and not pool._shutdown_thread  # still up
+        with pytest.raises(InputError, match="no such file"):  # a failed map stops the held pool and lets it go
+            pmap(detect_one, [VideoJob(0, Path("/nonexistent/a.mp4"), None),
+                              VideoJob(1, Path("/nonexistent/b.mp4"), None)], engine, progress=False)
+        assert parallel._HELD == [] and pool._shutdown_thread
+        assert pmap(abs, [-4, -5], engine, progress=False) == [4, 5]  # on a pool of its own
     assert parallel._HELD == []
 
 

@@ -256,7 +256,7 @@ def held(engine: Engine | None) -> Iterator[None]:
     """Inside, every pmap with worker processes uses one pool, started here and shut down at the end, instead of a
     pool of its own: a stage that maps many times over small batches (refine: two maps a round, 20 episodes each)
     then pays the workers' start (an interpreter, torch: ~2 s each on a busy machine) once, not per map. A map that
-    fails or is interrupted stops the pool's workers as usual; the next map inside starts a new pool."""
+    fails or is interrupted stops the pool's workers as usual and lets it go: a map after it gets a pool of its own."""
     if engine is None or engine.ray or engine.workers < 2 or _HELD:
         yield  # in process, Ray (it keeps its own workers), or already held by an enclosing stage
         return
@@ -309,7 +309,7 @@ def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any
                 if f.exception() is not None:
                     # the first failure in input order among those finished, so a bad video is named as one
                     # worker would name it
-                    first = min((g for g in done if g.exception() is not None), key=futures.index)
+                    first = min((g for g in done if g.exception() is not None), key=index.__getitem__)
                     raise first.exception()  # type: ignore[misc]
             if each is not None:
                 for f in sorted(done, key=index.__getitem__):
@@ -328,8 +328,8 @@ def _pmap_processes(fn: Callable[[T], R], items: list[T], workers: int, bar: Any
                     p.terminate()
             for p in procs:
                 p.join(timeout=10)
-            if held_pool and _HELD and _HELD[0] is ex:  # the next map inside `held` starts a new pool
-                _HELD[0] = _new_pool(workers)
+            if held_pool:  # stopped: no longer the held pool (a later map gets its own)
+                _HELD.clear()
         ex = None  # an exception raised from here keeps this frame alive in its traceback: not the pool with it
 
 
