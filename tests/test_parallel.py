@@ -151,6 +151,52 @@ def test_evaluate_cli_workers_same_json(tmp_path):
         assert res[1][k] == res[2][k], k
 
 
+def _only_in_the_parent(x: int) -> int:
+    import multiprocessing
+
+    if multiprocessing.parent_process() is not None:  # a worker process
+        raise InputError("not in the parent")
+    return x
+
+
+def test_fails_there_reports_what_a_worker_raises_and_keeps_the_held_pool():
+    from vidimit import parallel
+    from vidimit.parallel import fails_there
+
+    assert fails_there(_only_in_the_parent, 1, Engine(1)) is None  # in process: nothing to probe
+    engine = Engine(2)
+    with parallel.held(engine):
+        pool = parallel._HELD[0]
+        assert fails_there(abs, -1, engine) is None
+        assert len(parallel._HELD) == 1 and parallel._HELD[0] is pool and not pool._shutdown_thread  # kept up
+        err = fails_there(_only_in_the_parent, 1, engine)
+        assert isinstance(err, InputError) and "not in the parent" in str(err)
+        assert pmap(abs, [-4, -5], engine, progress=False) == [4, 5]  # the work goes on after a failed probe
+
+
+@pytest.mark.parametrize("env_id,n_actions", [("vidimit/Flapper-v0", 2), ("vidimit/Catcher-v0", 3)])
+def test_evaluate_plays_here_with_one_line_when_workers_do_not_know_the_env(env_id, n_actions, capfd):
+    """An env registered in this process alone (gymnasium.register in a test, or under a script's __main__ guard)
+    is unknown to a fresh worker: evaluate says so in one line and plays the same episodes here."""
+    import gymnasium
+
+    local = f"ParentOnly{n_actions}-v0"
+    spec = gymnasium.spec(env_id)
+    gymnasium.register(local, entry_point=spec.entry_point, max_episode_steps=spec.max_episode_steps)
+    try:
+        pol = _random_policy(n_actions, seed=3)
+        want = evaluate(pol, env_id, {}, episodes=3, seed=50, max_steps=120, progress=False, engine=Engine(1))
+        capfd.readouterr()
+        got = evaluate(pol, local, {}, episodes=3, seed=50, max_steps=120, progress=False, engine=Engine(2))
+        err = capfd.readouterr().err
+    finally:
+        gymnasium.registry.pop(local)
+    for k in ("returns", "lengths", "truncated", "action_counts"):
+        np.testing.assert_array_equal(getattr(want, k), getattr(got, k), err_msg=k)
+    lines = [ln for ln in err.splitlines() if "play in this process" in ln]
+    assert len(lines) == 1 and local in lines[0] and "register it in a module's top level" in lines[0], err
+
+
 def test_make_engine_checks_workers():
     assert make_engine(None, warm=False).workers == default_workers() >= 1
     assert make_engine(3, warm=False).workers == 3

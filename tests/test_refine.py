@@ -5,16 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
+from _expert_play import tiny_clone, weights
 from _refine_rule import kept_round, score_of
 from nan_reward_env import NaNReward
 
 import vidimit  # noqa: F401  (headless SDL before pygame)
-from vidimit.baselines import ExpertActor
 from vidimit.errors import InputError
 from vidimit.explorer import make_env
-from vidimit.frames import FrameStacker
-from vidimit.policy import PolicyConfig, train_policy
 from vidimit.refine import (
     Episode,
     RefineConfig,
@@ -30,45 +27,15 @@ from vidimit.refine import (
 )
 
 FLAPPER = "vidimit/Flapper-v0"
-TINY_POLICY = PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2, evals_per_epoch=1, ensemble=1)
 # extend_to 1: the tests of the budget mean env_steps (the budget's growth has a test of its own)
 TINY = RefineConfig(env_steps=3_000, rounds=2, play_episodes=2, select_episodes=2, max_episode_steps=120,
                     epochs=1.0, explore=0.05, horizon=10, extend_to=1.0)
 
 
 
-def _expert_data(episodes: int = 2, steps: int = 150) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """The scripted expert's 80x80 frames and true actions (what a clone is trained on), played in-process."""
-    frames, actions = [], []
-    for i in range(episodes):
-        env = make_env(FLAPPER)
-        actor = ExpertActor(FLAPPER, env)
-        obs, info = env.reset(seed=50 + i)
-        actor.reset()
-        st = FrameStacker()
-        f, a = [st.reset(env.render())[-1]], []
-        for _ in range(steps):
-            act = actor.act(None, obs, info)
-            obs, _, term, trunc, info = env.step(act)
-            a.append(act)
-            f.append(st.push(env.render())[-1])
-            if term or trunc:
-                break
-        env.close()
-        frames.append(np.stack(f))
-        actions.append(np.asarray(a, np.int64))
-    return frames, actions
-
-
 @pytest.fixture(scope="module")
 def clone():
-    torch.set_num_threads(1)
-    frames, actions = _expert_data()
-    return train_policy(frames, actions, None, 2, TINY_POLICY, seed=0), frames, actions
-
-
-def _state(policy) -> dict[str, np.ndarray]:
-    return {k: v.detach().numpy().copy() for k, v in policy.model.state_dict().items()}
+    return tiny_clone(FLAPPER, 2)
 
 
 def test_kept_drops_the_steps_before_a_termination_only():
@@ -99,7 +66,7 @@ def test_refine_never_reads_the_env_reward_bit_identical(clone):
     a = refine_policy(policy, make_env(FLAPPER), frames, actions, None, TINY, seed=1, progress=False)
     b = refine_policy(policy, NaNReward(make_env(FLAPPER)), frames, actions, None, TINY, seed=1, progress=False)
     assert a.rounds == b.rounds and a.best_round == b.best_round and a.env_steps == b.env_steps
-    sa, sb = _state(a.policy), _state(b.policy)
+    sa, sb = weights(a.policy), weights(b.policy)
     assert sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa)
     np.testing.assert_array_equal(a.policy.bias, b.policy.bias)
     # and it did something: two rounds were trained and scored, within the budget

@@ -205,13 +205,10 @@ class _Uncopyable(gymnasium.Wrapper):
 
 
 def test_refine_branch_rounds_report_their_labels_within_the_budget_with_or_without_env_copies():
-    from test_refine import TINY, _expert_data
+    from _expert_play import tiny_clone
+    from test_refine import TINY
 
-    from vidimit.policy import PolicyConfig, train_policy
-
-    frames, actions = _expert_data()
-    policy = train_policy(frames, actions, None, 2, PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2,
-                                                                  evals_per_epoch=1, ensemble=1), seed=0)
+    policy, frames, actions = tiny_clone("vidimit/Flapper-v0", 2)
     cfg = RefineConfig(**{**TINY.__dict__, "method": "branch", "env_steps": 20_000})
     res = refine_policy(policy, make_env("vidimit/Flapper-v0"), frames, actions, None, cfg, seed=1, progress=False)
     assert [r["round"] for r in res.rounds] == [0, 1, 2] and res.env_steps <= cfg.env_steps

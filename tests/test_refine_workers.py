@@ -9,50 +9,13 @@ import dataclasses
 
 import numpy as np
 import pytest
-import torch
+from _expert_play import tiny_clone, weights
 from test_refine_branch import HORIZON, LIMIT, STRIDE, _failing_late_expert
 
 import vidimit  # noqa: F401  (headless SDL before pygame)
-from vidimit.baselines import ExpertActor
-from vidimit.explorer import make_env, render_rgb
-from vidimit.frames import FrameStacker
+from vidimit.explorer import make_env
 from vidimit.parallel import Engine
-from vidimit.policy import PolicyConfig, train_policy
 from vidimit.refine import EnvMaker, RefineConfig, branch_labels, branch_trace, refine_policy
-
-
-def _expert_play(env_id: str, seed: int, steps: int = 150) -> tuple[np.ndarray, np.ndarray]:
-    """The scripted expert's 80x80 frames and true actions, played in-process."""
-    env = make_env(env_id)
-    actor = ExpertActor(env_id, env)
-    obs, info = env.reset(seed=seed)
-    actor.reset()
-    st = FrameStacker()
-    frames, actions = [st.reset(render_rgb(env, env_id))[-1]], []
-    for _ in range(steps):
-        a = int(actor.act(None, obs, info))
-        obs, _, term, trunc, info = env.step(a)
-        actions.append(a)
-        frames.append(st.push(render_rgb(env, env_id))[-1])
-        if term or trunc:
-            break
-    env.close()
-    return np.stack(frames), np.asarray(actions, np.int64)
-
-
-def tiny_clone(env_id: str, n: int) -> tuple[object, list[np.ndarray], list[np.ndarray]]:
-    """(a tiny clone of 2 short expert episodes, their frames, their actions): it fails often (Catcher: it loses
-    lives, a band refine finds)."""
-    torch.set_num_threads(1)
-    data = [_expert_play(env_id, s) for s in (50, 51)]
-    frames, actions = [f for f, _ in data], [a for _, a in data]
-    pol = train_policy(frames, actions, None, n, PolicyConfig(channels=(4, 8, 8), hidden=32, epochs=2,
-                                                              evals_per_epoch=1, ensemble=1), seed=0)
-    return pol, frames, actions
-
-
-def _state(policy) -> dict[str, np.ndarray]:
-    return {k: v.detach().numpy().copy() for k, v in policy.model.state_dict().items()}
 
 
 @pytest.mark.parametrize("env_id,n", [("vidimit/Flapper-v0", 2), ("vidimit/Catcher-v0", 3)])
@@ -67,7 +30,7 @@ def test_refine_on_two_workers_is_refine_in_one_process(env_id, n):
     assert spread.rounds == here.rounds and spread.env_steps == here.env_steps
     assert spread.best_round == here.best_round and spread.band == here.band
     for a, b in zip(here.candidates, spread.candidates, strict=True):
-        sa, sb = _state(a), _state(b)
+        sa, sb = weights(a), weights(b)
         assert all(np.array_equal(sa[k], sb[k]) for k in sa)
     # what it compared: rounds that played, failed and were branched (in the workers' env copies)
     assert len(here.rounds) >= 2
@@ -76,6 +39,34 @@ def test_refine_on_two_workers_is_refine_in_one_process(env_id, n):
     # with no env recipe refine cannot spread its episodes, and plays them here
     assert refine_policy(pol, make_env(env_id), frames, actions, None, dataclasses.replace(cfg, rounds=0), seed=1,
                          progress=False, engine=Engine(workers=2)).played_in == "in process"
+
+
+@pytest.mark.parametrize("env_id,n", [("vidimit/Flapper-v0", 2), ("vidimit/Catcher-v0", 3)])
+def test_refine_plays_here_with_one_line_when_workers_cannot_make_the_env(env_id, n):
+    """An env registered only in this process is unknown to a worker: refine probes a worker before its first
+    episode, says so in one line and plays every episode here, as with no workers (not a failure after the
+    clone's training)."""
+    import gymnasium
+
+    pol, frames, actions = tiny_clone(env_id, n)
+    cfg = RefineConfig(env_steps=1_500, rounds=1, play_episodes=2, select_episodes=2, max_episode_steps=150,
+                       epochs=1.0, extend_to=1.0)
+    local = f"RefineParentOnly{n}-v0"
+    spec = gymnasium.spec(env_id)
+    gymnasium.register(local, entry_point=spec.entry_point, max_episode_steps=spec.max_episode_steps)
+    said: list[str] = []
+    try:
+        here = refine_policy(pol, make_env(env_id), frames, actions, None, cfg, seed=1, progress=False)
+        got = refine_policy(pol, make_env(local), frames, actions, None, cfg, seed=1, progress=False,
+                            engine=Engine(workers=2), env_maker=EnvMaker(local), say=said.append)
+    finally:
+        gymnasium.registry.pop(local)
+    assert got.played_in == "in process" and got.env_steps == here.env_steps > 0
+    assert [r["lengths"] for r in got.rounds] == [r["lengths"] for r in here.rounds]
+    sa, sb = weights(here.policy), weights(got.policy)
+    assert all(np.array_equal(sa[k], sb[k]) for k in sa)
+    lines = [s for s in said if "play in this process" in s]
+    assert len(lines) == 1 and local in lines[0], said
 
 
 @pytest.mark.parametrize("env_id", ["vidimit/Flapper-v0", "vidimit/Catcher-v0"])

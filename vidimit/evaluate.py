@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -331,8 +332,8 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     """
     from tqdm import tqdm
 
-    from vidimit.explorer import make_env
-    from vidimit.parallel import Engine, picklable, pmap
+    from vidimit.explorer import env_made, make_env
+    from vidimit.parallel import Engine, fails_there, held, picklable, pmap
 
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
@@ -353,7 +354,20 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     if not side and (engine.ray or engine.workers > 1) and not picklable(actor):
         side = True  # an actor that cannot travel to another process (a state policy's local class) plays here
     t0 = time.perf_counter()
-    if side or (engine.ray is None and engine.workers == 1):
+    here = side or (engine.ray is None and engine.workers == 1)
+    with held(None if here else engine):  # the probe's worker is one of the map's
+        if not here and (err := fails_there(env_made, (env_id, env_kwargs, need_discrete), engine)) is not None:
+            sys.stderr.write(f"vidimit: {desc}: the episodes play in this process, not on {engine.describe()}: a "
+                             f"worker process could not make env {env_id!r} ({err}); an env registered only in "
+                             "this process (gymnasium.register under `if __name__ == \"__main__\":`) is unknown "
+                             "there; register it in a module's top level\n")
+            here = True
+        if not here:
+            results = pmap(play_episode, jobs, engine, desc=desc, unit="ep", progress=progress)
+            if viewer is not None:
+                for job, r in zip(jobs, results, strict=True):
+                    viewer.eval_return(job.index, r.ret)
+    if here:
         # in this process: the frames go to one writer / viewer, in episode order
         writer = _LazyVideo(video_path) if video_path is not None else None
         results = []
@@ -373,11 +387,6 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
             raise
         finally:
             bar.close()
-    else:
-        results = pmap(play_episode, jobs, engine, desc=desc, unit="ep", progress=progress)
-        if viewer is not None:
-            for job, r in zip(jobs, results, strict=True):
-                viewer.eval_return(job.index, r.ret)
     has_score = all(r.score is not None for r in results)
     return EvalResult(
         env_id=env_id, env_kwargs=env_kwargs, seed=int(seed), returns=np.asarray([r.ret for r in results], np.float64),
@@ -423,8 +432,6 @@ def evaluate_command(policy_path: str | os.PathLike[str], *, env: str | None = N
     workers / ray: how the episodes are spread (vidimit.parallel.make_engine; workers None: the machine's cores);
     a video or the viewer's frames are played in this process (one line says so when that ignores --workers).
     """
-    import sys
-
     from vidimit.parallel import make_engine
     from vidimit.runs import parse_kv
 

@@ -100,6 +100,13 @@ def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, requir
     return env
 
 
+def env_made(recipe: tuple[str, Mapping[str, Any] | None, bool]) -> None:
+    """Make and close the env of (env_id, env_kwargs, require_discrete): a probe that a worker process knows the
+    env (vidimit.parallel.fails_there), raising what `make_env` raises there."""
+    env_id, env_kwargs, require_discrete = recipe
+    make_env(env_id, env_kwargs, require_discrete=require_discrete).close()
+
+
 def render_rgb(env: Any, env_id: str = "") -> np.ndarray:
     frame = env.render()
     if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3:

@@ -270,6 +270,31 @@ def held(engine: Engine | None) -> Iterator[None]:
             _HELD.pop().shutdown(wait=False, cancel_futures=True)
 
 
+def fails_there(fn: Callable[[T], Any], item: T, engine: Engine | None) -> Exception | None:
+    """What `fn(item)` raises in one of the engine's workers (None: it ran there, or the engine is this process).
+
+    A worker is a fresh interpreter: what the caller set up in this process alone is not there (an env that
+    `gymnasium.register` added under `if __name__ == "__main__":`), so a stage whose every task needs it would fail
+    in its first task, after its work so far. A stage probes once and plays in its own process instead. Called
+    inside the caller's `held(engine)`, the probe's worker is one of the pool the work then uses."""
+    if engine is None or (engine.ray is None and engine.workers < 2):
+        return None
+    from tqdm import tqdm
+
+    bar = tqdm(total=1, disable=True)
+    try:
+        with held(engine):
+            if engine.ray:
+                _pmap_ray(fn, [item], engine.ray, bar, None)
+            else:
+                _pmap_processes(fn, [item], engine.workers, bar, None)
+    except Exception as e:  # Ctrl-C is not a failure of the probe
+        return e
+    finally:
+        bar.close()
+    return None
+
+
 def _pmap_here(fn: Callable[[T], R], items: list[T], bar: Any, each: Callable[[int, R], None] | None) -> list[R]:
     """In this process, one core like any worker: OpenCV on one thread while it runs (torch's count is the
     stage's own business: evaluation and detection set theirs), restored after."""

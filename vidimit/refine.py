@@ -604,6 +604,11 @@ def _task_env(env: Any) -> Any:
     return _WORKER_ENVS[key]
 
 
+def _worker_env(maker: EnvMaker) -> None:
+    """Refine's probe (vidimit.parallel.fails_there): the worker makes its env now and keeps it for the episodes."""
+    _task_env(maker)
+
+
 @dataclass(frozen=True)
 class EpisodeTask:
     """One of refine's episodes, as one call of `run_episode` (in this process or a worker): everything it
@@ -846,7 +851,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     import torch
     from tqdm import tqdm
 
-    from vidimit.parallel import held, picklable
+    from vidimit.parallel import fails_there, held, picklable
 
     t0 = time.perf_counter()
     if cfg.method == "dagger" and (signals is None or signals.dynamics is None):
@@ -920,6 +925,12 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         if cfg.env_steps < len(sel) * limit:  # not even the clone's score fits: refine is off
             return RefineResult(policy, 0, 0, [], time.perf_counter() - t0, 0.0, 0.0, limit, budget=budget,
                                 played_in=where)
+        if eng is not None and (err := fails_there(_worker_env, env_maker, eng)) is not None:
+            src, eng, where = env, None, "in process"  # slower, not wrong: the same episodes, one after the other
+            if say is not None:
+                say(f"its episodes play in this process: a worker process could not make env "
+                    f"{env_maker.env_id!r} ({err}); an env registered only in this process (gymnasium.register "
+                    "under `if __name__ == \"__main__\":`) is unknown there; register it in a module's top level")
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
         # How often the kept policy fails, from every episode it played that did not choose it: the clone's
