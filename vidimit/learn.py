@@ -794,7 +794,8 @@ def plot_metrics(run: str | Path) -> list[Path]:
         fig, axes = plt.subplots(len(ms), 1, figsize=(7, 2.2 * len(ms)), squeeze=False)
         for ax, m in zip(axes[:, 0], sorted(ms), strict=True):
             steps, values = zip(*metrics[m], strict=True)
-            ax.plot(steps, values, lw=1)
+            # a few points (refine's rounds, the cycles) are values, not a curve: each one drawn
+            ax.plot(steps, values, lw=1, marker="o" if len(steps) <= 30 else None, ms=3)
             ax.set_title(m, fontsize=9)
             ax.grid(alpha=0.3)
         axes[-1, 0].set_xlabel({"inference": "cycle", "refine": "refine's env steps"}.get(stage, "step"))
