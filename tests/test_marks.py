@@ -191,3 +191,43 @@ def test_refine_with_marks_on_either_game(env_id, monkeypatch):
     assert r_on["branch_marks"] == r_on["marks"] and "marks" not in r_off
     assert r_on["kept_steps"] < r_off["kept_steps"]  # the steps before each lost life are not imitated
     assert r_on["branch_points"] > r_off["branch_points"]
+
+
+def test_lives_first_seen_in_a_rounds_play_are_branched_in_that_round_without_env_copies(monkeypatch):
+    """Refine usually finds the lives in the clone's selection episodes. Where they first show in a round's play
+    (here the selection's search is made to find none), that round was branched before the band was known; in an
+    env that cannot be copied refine replays those episodes from their seeds with the band, so the round branches
+    its lost lives exactly as a round that knew the band from the start (real Catcher play, fine-tuning stubbed)."""
+    from test_refine_branch import _LateExpert, _Tracked, _Uncopyable
+
+    import vidimit.refine as refine_mod
+    from vidimit.policy import PolicyConfig
+
+    monkeypatch.setattr(refine_mod, "train_policy", lambda *args, **kwargs: kwargs["init"])
+    limit = 400
+    cfg = RefineConfig(env_steps=10**6, rounds=1, play_episodes=3, select_episodes=4, max_episode_steps=limit,
+                       extend_to=1.0, marks=True)
+    runs = {}
+    for late in (False, True):
+        searched: list[int] = []
+
+        def search(played, searched=searched, late=late):
+            searched.append(len(played))
+            return None if late and len(searched) == 1 else find_band(played)
+
+        monkeypatch.setattr(refine_mod, "find_band", search)
+        pol = _LateExpert(CATCHER, 3, 10**9)  # stands still: it loses its lives and fails
+        pol.cfg = PolicyConfig()
+        said: list[str] = []
+        res = refine_policy(pol, _Tracked(_Uncopyable(make_env(CATCHER))), [np.zeros((limit + 1, 80, 80), np.uint8)],
+                            [np.zeros(limit, np.int64)], None, cfg, seed=0, progress=False, say=said.append)
+        runs[late] = (res, said, searched)
+    (known, said_known, searched_known), (late, said_late, searched_late) = runs[False], runs[True]
+    assert searched_known == [4] and searched_late == [4, 3]  # the clone's selection; then round 1's play
+    assert "the clone's selection episodes" in said_known[0] and "round 1's play" in said_late[0]
+    assert late.band == known.band is not None
+    r_known, r_late = known.rounds[1], late.rounds[1]
+    assert r_late["marks"] == 2 * r_late["branch_failures"] > 0 and r_late["branch_marks"] == r_late["marks"]
+    assert r_late["branch_replayed"] == r_late["branch_failures"]  # every failed episode, replayed from its seed
+    for k in ("marks", "branch_marks", "branch_points", "branch_tries", "branch_labels", "kept_steps", "env_steps"):
+        assert r_late[k] == r_known[k], k

@@ -662,6 +662,20 @@ def run_episode(task: EpisodeTask) -> Played:
     return Played(dataclasses.replace(e, snapshots=(), mark_snapshots=()), bool(e.snapshots), trace)
 
 
+def _branch_new_marks(played: list[Played], eps: list[Episode], tasks: Sequence[EpisodeTask], env: Any,
+                      band: Band) -> list[Played]:
+    """A round's play that first showed the lives (`band`) was branched at its failures only. An episode played
+    without env copies is branched anew here, marks included, by replaying `env` from its seed, as branching after
+    the band is known does; one with copies keeps its branching, since it has no copies taken at the marks."""
+    out = list(played)
+    for k, (e, p, task) in enumerate(zip(eps, played, tasks, strict=True)):
+        if e.marks and not p.copied and task.branch is not None:
+            horizon, stride, span, bound = task.branch
+            out[k] = dataclasses.replace(p, trace=branch_trace(task.policy, env, e, task.max_steps, horizon, stride,
+                                                               max(0, bound - e.length), band, span))
+    return out
+
+
 def run_episodes(tasks: Sequence[EpisodeTask], engine: Any = None,
                  each: Callable[[Played], None] | None = None) -> list[Played]:
     """`run_episode` over the tasks, in their order, on `engine` (vidimit.parallel; None: in this process);
@@ -991,6 +1005,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 look_for_band([(e.frames80, e.terminated) for e in eps], f"round {r}'s play")
                 if band is not None:
                     eps = [dataclasses.replace(e, marks=episode_marks(e.frames80, e.terminated, band)) for e in eps]
+                    if branching:  # the round was branched before the band was known, so not at its marks
+                        played_eps = _branch_new_marks(played_eps, eps, tasks, env, band)
             if branching:
                 b_frames, b_actions, b_valid = [], [], []
                 tally: Counter[str] = Counter()
