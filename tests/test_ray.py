@@ -71,7 +71,7 @@ def test_refine_episodes_as_ray_tasks_refine_as_one_process(local_ray):
     """learn --ray: refine's play and selection episodes as Ray tasks, each worker its own env (EnvMaker). One game
     (Catcher: lives, so marks too); the two games' equality is tests/test_refine_workers.py's, on worker processes,
     through the same run_episode."""
-    from test_refine_workers import _state, tiny_clone
+    from _expert_play import tiny_clone, weights
 
     from vidimit.explorer import make_env
     from vidimit.refine import EnvMaker, RefineConfig, refine_policy
@@ -85,7 +85,7 @@ def test_refine_episodes_as_ray_tasks_refine_as_one_process(local_ray):
                            engine=Engine(ray="auto"), env_maker=EnvMaker(env_id))
     assert on_ray.played_in == "Ray (local instance)" and here.played_in == "in process"
     assert on_ray.rounds == here.rounds and len(here.rounds) == 2 and here.rounds[1]["branch_tries"] > 0
-    sa, sb = _state(here.policy), _state(on_ray.policy)
+    sa, sb = weights(here.policy), weights(on_ray.policy)
     assert all(np.array_equal(sa[k], sb[k]) for k in sa)
 
 
