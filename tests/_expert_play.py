@@ -3,6 +3,9 @@ policy refine's tests start from, on any built-in game."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import numpy as np
 import torch
 
@@ -46,3 +49,17 @@ def tiny_clone(env_id: str, n: int) -> tuple[TrainedPolicy, list[np.ndarray], li
 def weights(policy: TrainedPolicy) -> dict[str, np.ndarray]:
     """A policy's network weights as arrays (two policies are the same net when these are equal)."""
     return {k: v.detach().numpy().copy() for k, v in policy.model.state_dict().items()}
+
+
+@contextmanager
+def registered_only_here(env_id: str, name: str) -> Iterator[str]:
+    """`env_id`'s env under a second id, `name`, registered in this process only (as a script does under its
+    `__main__` guard): a spawned worker does not know it. Unregistered after."""
+    import gymnasium
+
+    spec = gymnasium.spec(env_id)
+    gymnasium.register(name, entry_point=spec.entry_point, max_episode_steps=spec.max_episode_steps)
+    try:
+        yield name
+    finally:
+        gymnasium.registry.pop(name)

@@ -178,19 +178,14 @@ def test_fails_there_reports_what_a_worker_raises_and_keeps_the_held_pool():
 def test_evaluate_plays_here_with_one_line_when_workers_do_not_know_the_env(env_id, n_actions, capfd):
     """An env registered in this process alone (gymnasium.register in a test, or under a script's __main__ guard)
     is unknown to a fresh worker: evaluate says so in one line and plays the same episodes here."""
-    import gymnasium
+    from _expert_play import registered_only_here
 
-    local = f"ParentOnly{n_actions}-v0"
-    spec = gymnasium.spec(env_id)
-    gymnasium.register(local, entry_point=spec.entry_point, max_episode_steps=spec.max_episode_steps)
-    try:
+    with registered_only_here(env_id, f"ParentOnly{n_actions}-v0") as local:
         pol = _random_policy(n_actions, seed=3)
         want = evaluate(pol, env_id, {}, episodes=3, seed=50, max_steps=120, progress=False, engine=Engine(1))
         capfd.readouterr()
         got = evaluate(pol, local, {}, episodes=3, seed=50, max_steps=120, progress=False, engine=Engine(2))
         err = capfd.readouterr().err
-    finally:
-        gymnasium.registry.pop(local)
     for k in ("returns", "lengths", "truncated", "action_counts"):
         np.testing.assert_array_equal(getattr(want, k), getattr(got, k), err_msg=k)
     lines = [ln for ln in err.splitlines() if "play in this process" in ln]

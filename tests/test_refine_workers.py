@@ -9,7 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from _expert_play import tiny_clone, weights
+from _expert_play import registered_only_here, tiny_clone, weights
 from test_refine_branch import HORIZON, LIMIT, STRIDE, _failing_late_expert
 
 import vidimit  # noqa: F401  (headless SDL before pygame)
@@ -46,21 +46,14 @@ def test_refine_plays_here_with_one_line_when_workers_cannot_make_the_env(env_id
     """An env registered only in this process is unknown to a worker: refine probes a worker before its first
     episode, says so in one line and plays every episode here, as with no workers (not a failure after the
     clone's training)."""
-    import gymnasium
-
     pol, frames, actions = tiny_clone(env_id, n)
     cfg = RefineConfig(env_steps=1_500, rounds=1, play_episodes=2, select_episodes=2, max_episode_steps=150,
                        epochs=1.0, extend_to=1.0)
-    local = f"RefineParentOnly{n}-v0"
-    spec = gymnasium.spec(env_id)
-    gymnasium.register(local, entry_point=spec.entry_point, max_episode_steps=spec.max_episode_steps)
     said: list[str] = []
-    try:
+    with registered_only_here(env_id, f"RefineParentOnly{n}-v0") as local:
         here = refine_policy(pol, make_env(env_id), frames, actions, None, cfg, seed=1, progress=False)
         got = refine_policy(pol, make_env(local), frames, actions, None, cfg, seed=1, progress=False,
                             engine=Engine(workers=2), env_maker=EnvMaker(local), say=said.append)
-    finally:
-        gymnasium.registry.pop(local)
     assert got.played_in == "in process" and got.env_steps == here.env_steps > 0
     assert [r["lengths"] for r in got.rounds] == [r["lengths"] for r in here.rounds]
     sa, sb = weights(here.policy), weights(got.policy)

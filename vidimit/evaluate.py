@@ -332,7 +332,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     """
     from tqdm import tqdm
 
-    from vidimit.explorer import env_made, make_env
+    from vidimit.explorer import env_made, make_env, unknown_in_workers
     from vidimit.parallel import Engine, fails_there, held, picklable, pmap
 
     if episodes < 1:
@@ -357,10 +357,8 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     here = side or (engine.ray is None and engine.workers == 1)
     with held(None if here else engine):  # the probe's worker is one of the map's
         if not here and (err := fails_there(env_made, (env_id, env_kwargs, need_discrete), engine)) is not None:
-            sys.stderr.write(f"vidimit: {desc}: the episodes play in this process, not on {engine.describe()}: a "
-                             f"worker process could not make env {env_id!r} ({err}); an env registered only in "
-                             "this process (gymnasium.register under `if __name__ == \"__main__\":`) is unknown "
-                             "there; register it in a module's top level\n")
+            sys.stderr.write(f"vidimit: {desc}: the episodes play in this process, not on {engine.describe()}: "
+                             f"{unknown_in_workers(env_id, err)}\n")
             here = True
         if not here:
             results = pmap(play_episode, jobs, engine, desc=desc, unit="ep", progress=progress)

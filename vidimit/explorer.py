@@ -107,6 +107,13 @@ def env_made(recipe: tuple[str, Mapping[str, Any] | None, bool]) -> None:
     make_env(env_id, env_kwargs, require_discrete=require_discrete).close()
 
 
+def unknown_in_workers(env_id: str, err: Exception) -> str:
+    """Why a stage plays its episodes in its own process after a worker could not make its env (`env_made`)."""
+    return (f"a worker process could not make env {env_id!r} ({err}); an env registered only in this process "
+            "(gymnasium.register under `if __name__ == \"__main__\":`) is unknown there; register it in a "
+            "module's top level")
+
+
 def render_rgb(env: Any, env_id: str = "") -> np.ndarray:
     frame = env.render()
     if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3:

@@ -865,6 +865,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
     import torch
     from tqdm import tqdm
 
+    from vidimit.explorer import unknown_in_workers
     from vidimit.parallel import fails_there, held, picklable
 
     t0 = time.perf_counter()
@@ -942,9 +943,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         if eng is not None and (err := fails_there(_worker_env, env_maker, eng)) is not None:
             src, eng, where = env, None, "in process"  # slower, not wrong: the same episodes, one after the other
             if say is not None:
-                say(f"its episodes play in this process: a worker process could not make env "
-                    f"{env_maker.env_id!r} ({err}); an env registered only in this process (gymnasium.register "
-                    "under `if __name__ == \"__main__\":`) is unknown there; register it in a module's top level")
+                say(f"its episodes play in this process: {unknown_in_workers(env_maker.env_id, err)}")
         best, best_round = policy, 0
         best_score, row = scored(policy, 0, {})
         # How often the kept policy fails, from every episode it played that did not choose it: the clone's
