@@ -35,18 +35,45 @@ def resolve_env_id(env_id: str) -> str:
     return ENV_ALIASES.get(env_id, env_id)
 
 
+class ActionIndex(gymnasium.ActionWrapper):
+    """vidimit's discrete actions are the indices 0..n-1 (the policy's logits, inferred/, truth/, evaluate's
+    counts); an env whose `Discrete` space starts elsewhere (gymnasium's `Discrete(3, start=-1)`: left, stay,
+    right) is given `start + i` for index i. `make_env` wraps such an env, so no stage has to know."""
+
+    def __init__(self, env: gymnasium.Env):
+        super().__init__(env)
+        self.start = int(env.action_space.start)
+        self.action_space = gymnasium.spaces.Discrete(int(env.action_space.n))
+
+    def action(self, action: Any) -> Any:
+        return type(self.env.action_space.start)(self.start + int(action))
+
+
+def action_start(env: Any) -> int:
+    """The env's own action for vidimit's action 0 (0 unless `make_env` wrapped it in `ActionIndex`)."""
+    return env.start if isinstance(env, ActionIndex) else 0
+
+
 def make_env(env_id: str, render_mode: str | None = "rgb_array", **kwargs: Any) -> gymnasium.Env:
-    """`gymnasium.make` with vidimit's envs registered and user-facing errors as `InputError`."""
+    """`gymnasium.make` with vidimit's envs registered and user-facing errors as `InputError`; a `Discrete`
+    action space that does not start at 0 is seen through `ActionIndex`."""
     from vidimit.errors import InputError
 
     env_id = resolve_env_id(env_id)
     try:
-        return gymnasium.make(env_id, render_mode=render_mode, **kwargs)
+        env = gymnasium.make(env_id, render_mode=render_mode, **kwargs)
+        space = env.action_space
+        if isinstance(space, gymnasium.spaces.Discrete) and int(space.start) != 0:
+            env = ActionIndex(env)
+        return env
     except gymnasium.error.Error as e:  # NameNotFound, VersionNotFound, NamespaceNotFound, ...
         known = ", ".join([*sorted(ENV_ALIASES), FLAPPER_ID, CATCHER_ID])
         raise InputError(f"unknown env {env_id!r} ({e}); try one of: {known}, or module:EnvId") from None
-    except ModuleNotFoundError as e:
-        raise InputError(f"env {env_id!r}: cannot import module {e.name!r}") from None
+    except ModuleNotFoundError as e:  # gymnasium re-raises the import's error without its name
+        missing = e.name or getattr(e.__cause__, "name", None) or env_id.partition(":")[0]
+        raise InputError(f"env {env_id!r}: no module named {missing!r}; is it on PYTHONPATH?") from None
+    except ImportError as e:  # the module is there but its own imports fail
+        raise InputError(f"env {env_id!r}: its module failed to import ({e})") from None
     except TypeError as e:
         raise InputError(f"env {env_id!r}: bad env arguments {kwargs} ({e})") from None
     except (ValueError, AttributeError) as e:  # an env's own check of its arguments

@@ -88,18 +88,21 @@ def bc_from_true_actions(inputs: Sequence[str | Path], n_actions: int = 2, cfg: 
 
 
 class ExpertActor:
-    """The env's scripted expert as a rollout Actor (it reads the true state in `info`)."""
+    """The env's scripted expert as a rollout Actor (it reads the true state in `info`); it plays the env's own
+    actions, which it hands on as vidimit's indices (`vidimit.envs.ActionIndex`)."""
 
     def __init__(self, env_id: str, env: Any = None):
+        from vidimit.envs import action_start
         from vidimit.envs.experts import get_expert
 
         self.expert = get_expert(env_id, env)
+        self.start = action_start(env)
 
     def reset(self) -> None:
         self.expert.reset()
 
     def act(self, stack_u8: np.ndarray, obs: Any, info: dict[str, Any]) -> int:
-        return int(self.expert.act(obs, info))
+        return int(self.expert.act(obs, info)) - self.start
 
 
 def evaluate_expert(env_id: str, env_kwargs: Mapping[str, Any] | None = None, episodes: int = 20, seed: int = 0,

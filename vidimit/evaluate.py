@@ -332,6 +332,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     """
     from tqdm import tqdm
 
+    from vidimit.envs import action_start
     from vidimit.explorer import env_made, make_env, unknown_in_workers
     from vidimit.parallel import Engine, fails_there, held, picklable, pmap
 
@@ -344,6 +345,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
     probe = make_env(env_id, env_kwargs, require_discrete=need_discrete)  # fail on a bad id / kwargs / space first
     discrete = hasattr(probe.action_space, "n")  # a Box (continuous) space: no per-action counts
     n = int(probe.action_space.n) if discrete else 0
+    start = action_start(probe)
     probe.close()
     if n_actions is not None and n != n_actions:
         raise InputError(f"env {env_id!r} has {n} actions, the policy was trained for {n_actions}")
@@ -393,6 +395,7 @@ def rollouts(actor: Actor, n_actions: int | None, env_id: str, env_kwargs: Mappi
         action_counts=np.sum([r.action_counts for r in results], axis=0).astype(np.int64) if n
         else np.zeros(0, np.int64),
         truncated=np.asarray([r.truncated for r in results], bool), seconds=time.perf_counter() - t0,
+        extra={"action_start": start} if start else {},
     )
 
 
@@ -403,6 +406,7 @@ def format_result(res: EvalResult, title: str = "") -> str:
             return "-"
         return f"{fmt.format(m)} ± {fmt.format(s)}"
 
+    start = int(res.extra.get("action_start", 0))
     rows = [
         ("env", f"{res.env_id} {res.env_kwargs or ''}".strip()),
         ("episodes", f"{res.episodes} (seeds {res.seed}..{res.seed + res.episodes - 1})"),
@@ -410,7 +414,8 @@ def format_result(res: EvalResult, title: str = "") -> str:
          + f"  [min {res.returns.min():.2f}, max {res.returns.max():.2f}]"),
         ("length", pm(res.mean_length, res.std_length, "{:.1f}") + f"  ({int(res.truncated.sum())} reached the limit)"),
         ("score", pm(res.mean_score, res.std_score)),
-        ("action rates", ", ".join(f"{a}: {r:.3f}" for a, r in enumerate(res.action_rates))),
+        # labelled with the env's own actions: index a is action start + a (vidimit.envs.ActionIndex)
+        ("action rates", ", ".join(f"{a + start}: {r:.3f}" for a, r in enumerate(res.action_rates))),
         ("time", f"{res.seconds:.1f} s"),
     ]
     from vidimit.runs import format_rows

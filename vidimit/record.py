@@ -107,20 +107,25 @@ def _pos_px(info: dict[str, Any]) -> tuple[float, float]:
 
 
 def run_episode(env: Any, expert: Any, seed: int, max_steps: int | None, on_frame: Any = None) -> EpisodeTruth:
-    """Play one episode; `on_frame(frame_rgb)` gets all T+1 frames in order (frame t before action t)."""
+    """Play one episode; `on_frame(frame_rgb)` gets all T+1 rendered frames in order (frame t before action t),
+    whatever the env observes (the video is what a camera would see, not the observation)."""
+    from vidimit.envs import action_start
+    from vidimit.explorer import render_rgb
+
+    start = action_start(env)  # the expert plays the env's own actions; vidimit records indices
     obs, info = env.reset(seed=seed)
     expert.reset()
     truth = EpisodeTruth(seed=seed, infos=[info])
     if on_frame is not None:
-        on_frame(obs)
+        on_frame(render_rgb(env))
     while True:
-        action = int(expert.act(obs, info))
+        action = int(expert.act(obs, info)) - start
         obs, reward, terminated, truncated, info = env.step(action)
         truth.actions.append(action)
         truth.rewards.append(float(reward))
         truth.infos.append(info)
         if on_frame is not None:
-            on_frame(obs)
+            on_frame(render_rgb(env))
         if max_steps is not None and len(truth.actions) >= max_steps:
             truncated = True
         if terminated or truncated:
@@ -154,8 +159,9 @@ def record(out_dir: str | Path, cfg: RecordConfig, force: bool = False, progress
     """
     from tqdm import tqdm
 
-    from vidimit.envs import make_env, resolve_env_id
+    from vidimit.envs import action_start, make_env, resolve_env_id
     from vidimit.envs.experts import get_expert
+    from vidimit.explorer import render_rgb
     from vidimit.runs import atomic_save_npz, atomic_write_json, check_output_dir
     from vidimit.video import VideoWriter
 
@@ -169,11 +175,11 @@ def record(out_dir: str | Path, cfg: RecordConfig, force: bool = False, progress
     try:
         expert = get_expert(env_id, env)
         _pos_px(env.reset(seed=cfg.seed)[1])  # the truth needs the agent's position: check before writing anything
+        h, w = render_rgb(env, env_id).shape[:2]
         out = Path(out_dir)
         previous = _previous_files(out) if force else []
         out = check_output_dir(out, force=force)
         fps = float(env.metadata.get("render_fps", 30))
-        h, w = env.observation_space.shape[:2]
         if force:  # the folder is no longer a complete recording until the new manifest is written
             with contextlib.suppress(FileNotFoundError):
                 (out / "manifest.json").unlink()
@@ -202,6 +208,7 @@ def record(out_dir: str | Path, cfg: RecordConfig, force: bool = False, progress
             "vidimit_version": __version__,
             "env_id": env_id,
             "env_kwargs": cfg.env_kwargs,
+            "action_start": action_start(env),  # truth/ actions are indices: the env's own action is start + index
             "expert": _expert_description(expert),
             "seed": cfg.seed,
             "seeds": [e["seed"] for e in episodes],
