@@ -88,6 +88,7 @@ def test_video_frame_t_is_shown_before_action_t(tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["--env", "vidimit/NoSuch-v0"], "unknown env"),
+    (["--env", "no_such_module_xyz:Game-v0"], "no module named 'no_such_module_xyz'; is it on PYTHONPATH?"),
     (["--episodes", "0"], "--episodes must be at least 1"),
     (["--episodes", "-3"], "--episodes must be at least 1"),
     (["--env", "CartPole-v1"], "no scripted expert"),
@@ -100,6 +101,15 @@ def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, messa
     rc, _, err = _run_cli(capsys, *argv, "--out", str(out))
     assert rc == 2
     assert message in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_an_env_module_whose_own_imports_fail_is_one_line(tmp_path, capsys, monkeypatch):
+    (tmp_path / "users_game.py").write_text("from vidimit.envs.flapper import NoSuchThing\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "rec"
+    rc, _, err = _run_cli(capsys, "--env", "users_game:Game-v0", "--out", str(out))
+    assert rc == 2 and err.count("\n") == 1 and "its module failed to import" in err and "NoSuchThing" in err, err
     assert not out.exists()
 
 
