@@ -113,6 +113,25 @@ def test_an_env_module_whose_own_imports_fail_is_one_line(tmp_path, capsys, monk
     assert not out.exists()
 
 
+def test_an_env_that_does_not_say_where_its_agent_is_cannot_be_recorded(tmp_path, capsys, monkeypatch):
+    (tmp_path / "users_game2.py").write_text(
+        "import gymnasium\n"
+        "from vidimit.envs.experts import FlapperExpert\n"
+        "from vidimit.envs.flapper import FlapperEnv\n"
+        "class Game(FlapperEnv):  # its expert reads the info; record also needs the agent's position there\n"
+        "    def reset(self, *, seed=None, options=None):\n"
+        "        obs, info = super().reset(seed=seed, options=options)\n"
+        "        return obs, {k: v for k, v in info.items() if k != 'pos_px' and k not in ('bird_x', 'bird_y')}\n"
+        "    def expert(self):\n"
+        "        return FlapperExpert()\n"
+        "gymnasium.register('Game-v0', entry_point=Game)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "rec"
+    rc, _, err = _run_cli(capsys, "--env", "users_game2:Game-v0", "--out", str(out))
+    assert rc == 2 and err.count("\n") == 1 and "info['pos_px'] = (x, y)" in err, err
+    assert not out.exists()
+
+
 def test_refuses_non_empty_and_unwritable_folders(tmp_path, capsys):
     out = tmp_path / "rec"
     out.mkdir()

@@ -103,7 +103,9 @@ def _pos_px(info: dict[str, Any]) -> tuple[float, float]:
         return float(x), float(y)
     if "bird_x" in info:
         return float(info["bird_x"]), float(info["bird_y"])
-    raise InputError("the env's info has neither 'pos_px' nor 'bird_x'/'bird_y'; cannot write pos_px truth")
+    raise InputError("the env's info has no 'pos_px' (nor Flapper's 'bird_x'/'bird_y'), and record writes the "
+                     "agent's true position beside each video: have reset() and step() put info['pos_px'] = (x, y), "
+                     "the agent's centre in frame pixels")
 
 
 def run_episode(env: Any, expert: Any, seed: int, max_steps: int | None, on_frame: Any = None) -> EpisodeTruth:
