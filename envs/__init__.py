@@ -56,12 +56,19 @@ def action_start(env: Any) -> int:
 
 def make_env(env_id: str, render_mode: str | None = "rgb_array", **kwargs: Any) -> gymnasium.Env:
     """`gymnasium.make` with vidimit's envs registered and user-facing errors as `InputError`; a `Discrete`
-    action space that does not start at 0 is seen through `ActionIndex`."""
+    action space that does not start at 0 is seen through `ActionIndex`, and an env whose constructor takes no
+    `render_mode` is made without one (what its `render()` gives is checked where frames are read)."""
     from vidimit.errors import InputError
 
     env_id = resolve_env_id(env_id)
     try:
-        env = gymnasium.make(env_id, render_mode=render_mode, **kwargs)
+        try:
+            env = gymnasium.make(env_id, render_mode=render_mode, **kwargs)
+        except TypeError as e:
+            if render_mode is None or "render_mode" not in str(e):
+                raise
+            # an env that takes no render_mode (it renders one way): made without it; render_rgb checks its frames
+            env = gymnasium.make(env_id, **kwargs)
         space = env.action_space
         if isinstance(space, gymnasium.spaces.Discrete) and int(space.start) != 0:
             env = ActionIndex(env)
