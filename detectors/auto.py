@@ -125,6 +125,7 @@ def collect_cuts(env_id: str, env_kwargs: dict[str, Any] | None, seed: int,
     rng = np.random.default_rng([seed, 0xA070])
     cuts = []
     groups = plates = 0
+    pieces = uneven = 0  # comparisons given up: the agent's difference in fragments / of differing sizes
     try:
         probe = _random_actions(rng, n_actions, 8, cfg.hold_max)
         a, b = _rollout(env, env_id, seed, probe, 0), _rollout(env, env_id, seed, probe, 0)
@@ -158,6 +159,7 @@ def collect_cuts(env_id: str, env_kwargs: dict[str, Any] | None, seed: int,
                         areas = stats[1:, cv2.CC_STAT_AREA]
                         i = 1 + int(np.argmax(areas))
                         if areas[i - 1] < cfg.min_area_px or (areas >= 0.25 * areas[i - 1]).sum() > 1:
+                            pieces += int(areas[i - 1] >= cfg.min_area_px)
                             break  # nothing, or fragments: branches whose agents overlap spoil the plate here
                         x, y, w, hh = (int(v) for v in stats[i, :4])
                         edge = x == 0 or y == 0 or x + w >= f.shape[1] or y + hh >= f.shape[0]
@@ -168,9 +170,12 @@ def collect_cuts(env_id: str, env_kwargs: dict[str, Any] | None, seed: int,
                         sizes = np.array([c[4] for c in step_cuts])
                         if np.all(np.abs(sizes - np.median(sizes)) <= 0.06 * np.median(sizes)):
                             cuts += [c[:4] for c in step_cuts]
+                        else:
+                            uneven += 1
     finally:
         env.close()
-    return cuts, {"groups": groups, "plates": plates, "cuts": len(cuts), "n_actions": n_actions}
+    return cuts, {"groups": groups, "plates": plates, "cuts": len(cuts), "n_actions": n_actions, "pieces": pieces,
+                  "uneven": uneven}
 
 
 def _choose(cuts: list[tuple[np.ndarray, bool, np.ndarray, tuple[float, float]]], cfg: AutoConfig,
@@ -220,6 +225,12 @@ def build_auto(env_id: str, env_kwargs: dict[str, Any] | None = None, seed: int 
     if key not in _CACHE:
         cuts, info = collect_cuts(env_id, env_kwargs, seed, cfg)
         if not cuts:
+            if info["pieces"] + info["uneven"] > 0:  # something moved, but never as one whole sprite
+                raise InputError(
+                    f"--detector auto: in env {env_id!r} the actions moved things, but in {info['plates']} comparisons "
+                    f"never as one whole sprite ({info['pieces']} in pieces, {info['uneven']} of differing sizes: "
+                    f"an agent that moves less than its own size in {cfg.horizon} steps, or that changes shape); "
+                    "pass --detector template:PNG (the agent, its alpha its shape)")
             raise InputError(f"--detector auto: nothing in env {env_id!r} moved differently with different actions "
                              f"in {info['plates']} comparisons; pass --detector template:PNG")
         sprites, more = _choose(cuts, cfg, name)

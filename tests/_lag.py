@@ -37,8 +37,9 @@ def _pos(info: dict) -> tuple[float, float]:
 
 
 def play(game: str, policy: Callable[[dict, np.random.Generator], int], seed: int, steps: int,
-         duplicate: bool = False) -> tuple[Phi, np.ndarray]:
-    """(phi [T+1] from the true positions, with v[0] = 0 as vidimit.phi defines it; actions [T])."""
+         duplicate: bool = False, pixels: bool = False) -> tuple[Phi, np.ndarray]:
+    """(phi [T+1] from the true positions, with v[0] = 0 as vidimit.phi defines it; actions [T]); `pixels`:
+    the positions rounded to whole pixels, as a detector that finds the sprite's pixel sees them."""
     env = make_env(game, render_mode=None)
     if duplicate:
         env = DuplicateAction(env)
@@ -53,6 +54,8 @@ def play(game: str, policy: Callable[[dict, np.random.Generator], int], seed: in
         if term or trunc:
             break
     p = np.asarray(pos, np.float32)
+    if pixels:
+        p = np.round(p)
     v = np.diff(p, axis=0, prepend=p[:1])
     filled = np.zeros(len(p), bool)
     filled[0] = True
@@ -73,13 +76,13 @@ def expert_policy(game: str) -> Callable[[dict, np.random.Generator], int]:
 
 
 def explorer_transitions(game: str, n_episodes: int, steps: int, seed: int, history: int = 2,
-                         duplicate: bool = False, p_noop: float = 0.5) -> Transitions:
+                         duplicate: bool = False, p_noop: float = 0.5, pixels: bool = False) -> Transitions:
     """(phi, a, phi', prev actions) of random play, skipping each episode's first step as the explorer does."""
     P, A, N, H = [], [], [], []
     n = 3 if game == "catcher" else 2
     n += int(duplicate)
     for e in range(n_episodes):
-        phi, acts = play(game, random_policy(n, p_noop), seed + e, steps, duplicate)
+        phi, acts = play(game, random_policy(n, p_noop), seed + e, steps, duplicate, pixels)
         v = phi.values
         prev = np.full((len(acts), history), -1, np.int64)
         for k in range(1, history + 1):

@@ -103,3 +103,27 @@ def test_auto_is_the_default_for_an_env_without_declared_sprites_and_refuses_wha
     assert make_detector(None, FLAPPER).name == "flapper"  # an env's own sprites still come first
     with pytest.raises(InputError, match="auto"):
         make_detector("auto", "NoSuchGame-v0")
+
+
+def test_auto_says_why_it_found_no_agent():
+    """Two ways auto cannot cut an agent, each its own line: gymnasium's CartPole, whose cart moves less than its
+    own width in the branches' 10 steps (the branches' differences are slivers at its edges), and Catcher with
+    buttons that do nothing (every branch shows the same frames)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import cartpole_user
+    import gymnasium as gym
+
+    from vidimit.envs.catcher import CatcherEnv
+
+    with pytest.raises(InputError, match=r"moved things, but .* never as one whole sprite \(\d+ in pieces") as e:
+        build_auto(cartpole_user.ENV_ID, seed=0)
+    assert "template:PNG" in str(e.value) and "\n" not in str(e.value)
+
+    class Dead(CatcherEnv):
+        def step(self, action):
+            return super().step(0)
+
+    if "DeadCatcher-v0" not in gym.registry:
+        gym.register("DeadCatcher-v0", entry_point=Dead, max_episode_steps=1000)
+    with pytest.raises(InputError, match="nothing in env 'DeadCatcher-v0' moved differently"):
+        build_auto("DeadCatcher-v0", seed=0)

@@ -35,7 +35,7 @@ def test_registration_forms_and_make_env_errors():
     assert make_env("flapper").spec.id == FLAPPER_ID
     with pytest.raises(InputError, match="unknown env"):
         make_env("vidimit/NoSuchEnv-v0")
-    with pytest.raises(InputError, match="cannot import"):
+    with pytest.raises(InputError, match="no module named 'no_such_module_xyz'"):
         make_env("no_such_module_xyz:Thing-v0")
     assert vidimit.envs.resolve_env_id("flapper") == FLAPPER_ID
 

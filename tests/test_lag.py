@@ -163,3 +163,30 @@ def test_pinned_at_a_wall_the_decoder_prefers_the_common_action(fitted):
     assert agreement(inferred[0], acts, inferred[0].valid) >= 0.97
     no_prior, _ = infer_all([phi], dyn, InferenceConfig(prior_weight=0.0))
     assert agreement(inferred[0], acts) >= agreement(no_prior[0], acts)
+
+
+def test_choose_history_sees_a_delay_in_what_the_actions_explain():
+    # (each: select_history on a tiny learn's replay) CartPole, template detector: the error drops far less than 2x ...
+    errs = {0: 0.440, 1: 0.362, 2: 0.419}
+    assert choose_history(errs, 1.0) == 0
+    # ... while the actions explain nothing of the motion without the previous one and 0.08 with it
+    assert choose_history(errs, 1.0, no_action=0.443) == 1
+    # Flapper: the actions explain as much with the previous one as without it
+    assert choose_history({0: 0.436, 1: 0.448, 2: 0.437}, 1.0, no_action=0.646) == 0
+    # Catcher: both measures say 1
+    assert choose_history({0: 0.329, 1: 0.028, 2: 0.050}, 1.0, no_action=0.598) == 1
+
+
+def test_a_delay_small_beside_pixel_rounding_is_found_on_cartpole():
+    import cartpole_user as C  # noqa: N812
+
+    tr = explorer_transitions(C.ENV_ID, 60, 250, seed=0, pixels=True)
+    dyn, choice = select_history(tr, DynamicsConfig(steps=2500), seed=0, names=NAMES, n_actions=2)
+    assert choice.history == 1 and choice.no_action_std_rmse is not None, choice.line()
+    assert choose_history(choice.val_std_rmse, 1.0) == 0  # what the error's ratio alone would have kept
+    assert "no action:" in choice.line()
+    # the expert's pushes decoded as a sequence through the chosen f, against the per-step argmin through H = 0
+    phi, acts = play(C.ENV_ID, lambda info, rng: C.balance(info["state"]), 100, 300, pixels=True)
+    seq = agreement(infer_actions(phi, dyn).actions, acts)
+    flat = agreement(infer_actions(phi, choice.models[0]).actions, acts)
+    assert seq >= flat + 0.1, (seq, flat)

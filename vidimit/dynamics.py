@@ -14,7 +14,12 @@ then f(phi_t, a_t) cannot be exact, and f(phi_t, a_t, a_{t-1}, ..., a_{t-H}) can
 discrete actions are extra one-hot inputs (a zero vector where one is unknown: before an episode's start).
 `select_history` fits H = 0..max_history on the same transitions and keeps the smallest H that no longer H beats
 by more than a factor 1 + `history_tol` on held-out transitions, so a game without lag (Flapper) keeps H = 0 and
-the per-step argmin.
+the per-step argmin. A longer H also beats a shorter one when it explains more than 1 + `history_tol` times as
+much of phi's motion through the actions: the gain over f without the action (`no_action_error`: H = 0's
+predictions averaged over the actions, no extra fit). That is how a pure one-step
+delay shows when the motion the actions cause is small beside the detector's noise (CartPole: the force moves the
+cart's velocity by under half a pixel a step, and only from the next step on; the held-out error drops 0.44 ->
+0.36, far from a factor 2, while the actions' gain goes from nothing to 0.08).
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ class DynamicsConfig:
     history: int = 0  # previous discrete actions f sees (chosen by select_history; 0 = f(phi, a) as in the paper)
     max_history: int = 2  # select_history tries H = 0..max_history
     history_tol: float = 1.0  # the smallest H whose held-out error is <= (1 + tol) x any longer H's (+ 0.01)
+    history_gain: bool = True  # ... and whose gain over an f that sees no action is >= any longer H's / (1 + tol)
 
     def __post_init__(self) -> None:
         if not 0 <= self.history <= self.max_history:
@@ -294,23 +300,51 @@ class HistoryChoice:
     val_std_rmse: dict[int, float]
     val_rmse: dict[int, float]
     models: dict[int, Dynamics] = field(default_factory=dict, repr=False, compare=False)  # every candidate
+    no_action_std_rmse: float | None = None  # an f that sees no action: what the actions explain is measured from it
 
     def line(self) -> str:
         errs = ", ".join(f"H={h}: {e:.3f}" for h, e in sorted(self.val_std_rmse.items()))
+        if self.no_action_std_rmse is not None:
+            errs = f"no action: {self.no_action_std_rmse:.3f}, {errs}"
         why = "no lag seen" if self.history == 0 else f"the last {self.history} action(s) move phi too"
         return (f"dynamics: f sees {self.history} previous action(s) ({why}; held-out error, standardised: "
                 f"{errs})")
 
 
-def choose_history(val_std_rmse: dict[int, float], tol: float) -> int:
+def choose_history(val_std_rmse: dict[int, float], tol: float, no_action: float | None = None) -> int:
     """The smallest H that no longer H beats by more than a factor (1 + tol) (+ 0.01): an extra input must earn its
     place. A lag shows as a drop of several times (Catcher: 0.35 -> 0.06); fit noise between equally good models
-    is well under 2x (Flapper: 0.040 vs 0.028)."""
+    is well under 2x (Flapper: 0.040 vs 0.028). With `no_action` (the held-out error of an f that sees no action),
+    a longer H also beats a shorter one when its gain over that, what the actions explain, is more than (1 + tol)
+    times the shorter one's (+ 0.01): a delay whose effect is small beside the noise (CartPole: no action 0.443,
+    H=0 0.440, H=1 0.362) shows there and not in the error's ratio; Flapper's H=1 explains no more than H=0 does
+    (0.646: 0.436 vs 0.448)."""
     hs = sorted(val_std_rmse)
+
+    def gain(h: int) -> float:
+        return 0.0 if no_action is None else max(0.0, no_action - val_std_rmse[h])
+
     for h in hs:
-        if all(val_std_rmse[h] <= (1 + tol) * val_std_rmse[k] + 0.01 for k in hs if k > h):
+        if all(val_std_rmse[h] <= (1 + tol) * val_std_rmse[k] + 0.01 and gain(k) <= (1 + tol) * gain(h) + 0.01
+               for k in hs if k > h):
             return h
     return hs[-1]
+
+
+def no_action_error(model: Dynamics, transitions: Transitions, cfg: DynamicsConfig, seed: int) -> float:
+    """The held-out error (standardised) of f without the action: the H = 0 model's predictions for every action,
+    averaged with the weights of how often each was taken, on the transitions `train_dynamics(transitions, cfg,
+    seed)` held out. What the actions explain of phi's motion is measured from it, without a fit of its own: where
+    the action changes nothing, this is f's own error; where it decides the motion (a flap), far above it."""
+    N = len(transitions)
+    n_val = round(cfg.val_fraction * N) if N >= 20 else 0
+    if not n_val or not model.discrete:
+        return float("nan")
+    val = np.random.default_rng(seed).permutation(N)[:n_val]  # train_dynamics' split: its rng's first draw
+    w = np.bincount(transitions.actions, minlength=model.n_actions)[: model.n_actions].astype(np.float64)
+    pred = np.einsum("nad,a->nd", model.predict_all(transitions.phi[val]), w / w.sum())
+    err = (pred - transitions.next_phi[val]) / model.stats["delta_std"]
+    return float(np.sqrt(np.mean(err ** 2)))
 
 
 def select_history(transitions: Transitions, cfg: DynamicsConfig, seed: int, *, names: Sequence[str] | None = None,
@@ -339,14 +373,19 @@ def select_history(transitions: Transitions, cfg: DynamicsConfig, seed: int, *, 
         models[h] = train_dynamics(tr, replace(cfg, history=h), seed, names=names, n_actions=n_actions, sample_p=p,
                                    step0=step0, device=device)
     torch.random.set_rng_state(rng_state)
+    no_action = no_action_error(models[0], transitions, H0, seed) if len(models) > 1 and cfg.history_gain else None
     errs = {h: m.val_std_rmse for h, m in models.items()}
-    chosen_h = choose_history(errs, cfg.history_tol) if all(np.isfinite(list(errs.values()))) else 0
-    choice = HistoryChoice(chosen_h, errs, {h: m.val_rmse for h, m in models.items()}, models)
+    if no_action is not None and not np.isfinite(no_action):
+        no_action = None
+    chosen_h = choose_history(errs, cfg.history_tol, no_action) if all(np.isfinite(list(errs.values()))) else 0
+    choice = HistoryChoice(chosen_h, errs, {h: m.val_rmse for h, m in models.items()}, models, no_action)
     chosen = models[choice.history]
     if log is not None:
         log("dynamics/history", step0 + cfg.steps, float(choice.history))
         for h, e in choice.val_std_rmse.items():
             log(f"dynamics/val_std_rmse_h{h}", step0 + cfg.steps, e)
+        if no_action is not None:
+            log("dynamics/val_std_rmse_no_action", step0 + cfg.steps, no_action)
         if np.isfinite(chosen.val_rmse):
             log("dynamics/val_rmse", step0 + cfg.steps, chosen.val_rmse)
     return chosen, choice
