@@ -85,7 +85,8 @@ def main() -> int:
                 a = np.load(run / "inferred" / truth.name)["actions"]
                 eq, n = eq + int((a == t).sum()), n + len(t)
             h = re.search(r"f sees (\d+) previous", line)
-            rows.append((game, rule, int(h.group(1)) if h else -1, eq / n, line.split("(", 1)[-1].rstrip(")")))
+            errs = line.split("standardised: ", 1)[-1].rstrip(")")
+            rows.append((game, rule, int(h.group(1)) if h else -1, eq / n, errs))
             print(f"  {line}", flush=True)
     print("\n== bench_delay ==")
     print(f"{'game':<9} {'rule':<11} {'H':>2} {'inferred = truth':>17}  held-out errors")

@@ -18,8 +18,8 @@ the per-step argmin. A longer H also beats a shorter one when it explains more t
 much of phi's motion through the actions: the gain over f without the action (`no_action_error`: H = 0's
 predictions averaged over the actions, no extra fit). That is how a pure one-step
 delay shows when the motion the actions cause is small beside the detector's noise (CartPole: the force moves the
-cart's velocity by under half a pixel a step, and only from the next step on; the held-out error drops 0.44 ->
-0.36, far from a factor 2, while the actions' gain goes from nothing to 0.08).
+cart's velocity by under half a pixel a step, and only from the next step on; the held-out error drops 0.448 ->
+0.375, far from a factor 2, while the actions' gain goes from nothing to 0.07: bench/bench_delay.py).
 """
 
 from __future__ import annotations
