@@ -224,6 +224,29 @@ def test_a_worker_is_one_core_and_the_warm_pool_is_taken_over():
     assert pmap(abs, [-1, -2], engine, progress=False) == [1, 2]  # a new pool when no warm one is left
 
 
+def test_a_warm_pool_nothing_took_over_is_shut_down_at_exit():
+    """A warm pool left for the interpreter's teardown was collected after concurrent.futures' globals were gone
+    and printed 'Exception ignored ... weakref_cb' at the end of the suite (0e55269): the exit handler must take
+    every warm pool and shut it down while the interpreter is whole (that message itself did not reproduce in a
+    small process). The probe's own exit handler, registered first, runs after vidimit's."""
+    import sys
+
+    code = (
+        "import atexit\n"
+        "import vidimit.parallel as p\n"
+        "def after():\n"
+        "    print(pool._shutdown_thread, len(p._WARM), flush=True)\n"
+        "atexit.register(after)\n"
+        "if __name__ == '__main__':\n"
+        "    p.make_engine(2)\n"
+        "    pool = p._WARM[2]\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["True", "0"], (r.stdout, r.stderr)  # shut down, and no warm pool left
+    assert "Exception ignored" not in r.stderr
+
+
 def test_pmap_keeps_input_order_and_raises_the_first_failure():
     assert pmap(abs, [-3, 1, -2, 5], Engine(2), progress=False) == [3, 1, 2, 5]
     with pytest.raises(InputError, match="no such file"):
