@@ -358,7 +358,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         summary["truth_agreement"] = float(np.mean(agree))
         log("inference/truth_agreement", int(summary["cycles"]), summary["truth_agreement"])
     last = {m: v[-1][1] for m, v in read_metrics(run / "metrics.jsonl").items() if v}
-    for key in ("dynamics/val_rmse", "policy/train_balanced_accuracy"):
+    for key in ("dynamics/val_rmse", "policy/train_balanced_accuracy", "policy/balanced_accuracy"):
         if key in last:
             summary[key.replace("/", "_")] = last[key]
     metrics.close()
@@ -614,6 +614,29 @@ def unsure_warning(fraction: float) -> str | None:
             "(--set dynamics__hidden=128) may help")
 
 
+CHANCE_MARGIN = 0.1  # a clone whose best held-out balanced accuracy is under chance + this x (1 - chance) is told of
+CHANCE_MIN_VAL = 100  # held-out frames the figure needs (a 200-step video's last tenth is too few to say)
+
+
+def clone_chance_warning(stats: Any, n_actions: int) -> str | None:
+    """One line when the clone cannot predict its held-out video's actions better than chance: then it will not
+    play, and cloning more will not help. On gymnasium's CartPole (600x400 frames, the pole a pixel wide at 80x80)
+    even BC from the true actions stays at 0.51 and plays 10 of 500 steps (BENCHMARKS.md, Sessions 22-23), and
+    nothing else in learn shows it: inference was 71% right, the training accuracy 0.69."""
+    if stats is None:
+        return None
+    acc = float(stats.best_val_balanced_accuracy)
+    if stats.n_val < CHANCE_MIN_VAL or not np.isfinite(acc):
+        return None
+    chance = 1.0 / n_actions
+    if acc >= chance + CHANCE_MARGIN * (1.0 - chance):
+        return None
+    return (f"the clone predicts its held-out video's actions no better than chance (balanced accuracy {acc:.2f}, "
+            f"chance {chance:.2f}, {stats.n_val} frames), so it will not play: the 80x80 frames may not show what "
+            "the expert acts on (a detail of a pixel or two), or the inferred actions are noise; `vidimit evaluate "
+            "RUN` tells")
+
+
 def low_confidence_fraction(inferred: Sequence[Any]) -> float:
     """The fraction of the expert's steps inferred with a margin under 1 (as log_inference logs it)."""
     return float(np.mean(np.concatenate([inf.confidence for inf in inferred]) < 1.0))
@@ -629,6 +652,9 @@ def clone_policy(experts: Sequence[ExpertVideo], inferred: Sequence[Any], n_acti
     policy = train_policy([e.frames80 for e in experts], [inf.actions for inf in inferred],
                           [inf.valid & (inf.confidence >= cfg.min_confidence) for inf in inferred],
                           n_actions, cfg.policy, cfg.seed, device=cfg.device, log=log)
+    weak = clone_chance_warning(policy.stats, n_actions)
+    if weak is not None:
+        sys.stderr.write(f"vidimit learn: warning: {weak}\n")
     save_policy(run / "policy.pt", policy, {"env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs),
                                             "detector": cfg.detector, "source": "vidimit learn", "cycle": cycle})
     log("policy/seconds", cycle, time.perf_counter() - t0)
@@ -834,6 +860,8 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
                                                    for g in s["merged_actions"])))
     if "policy_train_balanced_accuracy" in s:
         rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
+    if "policy_balanced_accuracy" in s:  # the kept (last) clone on its held-out video, against the inferred actions
+        rows.append(("policy held-out bal. acc.", f"{s['policy_balanced_accuracy']:.3f}"))
     if s.get("refine_env_steps"):
         grew = (f" (budget grown to {s['refine_budget']}: the kept policy still failed often)"
                 if s.get("refine_extended") else "")
