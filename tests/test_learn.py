@@ -61,7 +61,7 @@ def test_same_seed_same_inferred_actions_and_policy(one_video, tmp_path):
         run = tmp_path / f"run{k}"
         table = io.StringIO()
         s = learn([one_video], _micro(seed=5), run, progress=False, out=table)
-        assert "inferred action rates" in table.getvalue() and "policy held-out bal. acc." in table.getvalue()
+        assert "inferred action rates" in table.getvalue() and "policy val bal. acc." in table.getvalue()
         inf = np.load(run / "inferred" / "flapper_s0007.npz")
         pol, meta = load_policy(run / "policy.pt")
         frames = np.load(run / "tracks" / "flapper_s0007.npz")  # any fixed input will do for the policy check

@@ -861,7 +861,7 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     if "policy_train_balanced_accuracy" in s:
         rows.append(("policy train bal. acc.", f"{s['policy_train_balanced_accuracy']:.3f}"))
     if "policy_balanced_accuracy" in s:  # the kept (last) clone on its held-out video, against the inferred actions
-        rows.append(("policy held-out bal. acc.", f"{s['policy_balanced_accuracy']:.3f}"))
+        rows.append(("policy val bal. acc.", f"{s['policy_balanced_accuracy']:.3f}"))
     if s.get("refine_env_steps"):
         grew = (f" (budget grown to {s['refine_budget']}: the kept policy still failed often)"
                 if s.get("refine_extended") else "")
