@@ -86,6 +86,7 @@ class Dynamics:
         self.history = int(history)  # previous actions among the inputs (discrete only)
         self.val_rmse = float("nan")  # held-out error of the last fit, phi units
         self.val_std_rmse = float("nan")  # the same in standardised delta units (comparable across components)
+        self.val_index = np.zeros(0, np.int64)  # the transitions the last fit held out for them
 
     @property
     def discrete(self) -> bool:
@@ -231,6 +232,7 @@ def train_dynamics(transitions: Transitions, cfg: DynamicsConfig, seed: int, mod
     perm = rng.permutation(N)
     n_val = round(cfg.val_fraction * N) if N >= 20 else 0
     val_idx, fit_idx = perm[:n_val], perm[n_val:]
+    model.val_index = val_idx
     p = None
     if sample_p is not None:
         sample_p = np.asarray(sample_p, np.float64)
@@ -331,16 +333,14 @@ def choose_history(val_std_rmse: dict[int, float], tol: float, no_action: float 
     return hs[-1]
 
 
-def no_action_error(model: Dynamics, transitions: Transitions, cfg: DynamicsConfig, seed: int) -> float:
+def no_action_error(model: Dynamics, transitions: Transitions) -> float:
     """The held-out error (standardised) of f without the action: the H = 0 model's predictions for every action,
-    averaged with the weights of how often each was taken, on the transitions `train_dynamics(transitions, cfg,
-    seed)` held out. What the actions explain of phi's motion is measured from it, without a fit of its own: where
-    the action changes nothing, this is f's own error; where it decides the motion (a flap), far above it."""
-    N = len(transitions)
-    n_val = round(cfg.val_fraction * N) if N >= 20 else 0
-    if not n_val or not model.discrete:
+    averaged with the weights of how often each was taken, on the transitions its last fit (on `transitions`) held
+    out. What the actions explain of phi's motion is measured from it, without a fit of its own: where the action
+    changes nothing, this is f's own error; where it decides the motion (a flap), far above it."""
+    val = model.val_index
+    if not len(val) or not model.discrete:
         return float("nan")
-    val = np.random.default_rng(seed).permutation(N)[:n_val]  # train_dynamics' split: its rng's first draw
     w = np.bincount(transitions.actions, minlength=model.n_actions)[: model.n_actions].astype(np.float64)
     pred = np.einsum("nad,a->nd", model.predict_all(transitions.phi[val]), w / w.sum())
     err = (pred - transitions.next_phi[val]) / model.stats["delta_std"]
@@ -373,7 +373,7 @@ def select_history(transitions: Transitions, cfg: DynamicsConfig, seed: int, *, 
         models[h] = train_dynamics(tr, replace(cfg, history=h), seed, names=names, n_actions=n_actions, sample_p=p,
                                    step0=step0, device=device)
     torch.random.set_rng_state(rng_state)
-    no_action = no_action_error(models[0], transitions, H0, seed) if len(models) > 1 and cfg.history_gain else None
+    no_action = no_action_error(models[0], transitions) if len(models) > 1 and cfg.history_gain else None
     errs = {h: m.val_std_rmse for h, m in models.items()}
     if no_action is not None and not np.isfinite(no_action):
         no_action = None
