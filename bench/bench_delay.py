@@ -17,6 +17,7 @@ game and rule, the history line learn printed, the H chosen, and the inferred ac
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import shutil
@@ -72,21 +73,17 @@ def main() -> int:
         for rule, sets in (("gain", []), ("ratio only", ["--set", "dynamics__history_gain=False"])):
             run = out / game / ("run_gain" if rule == "gain" else "run_ratio")
             cmd = ["learn", str(rec), "--env", g["env"], "--preset", "tiny", "--refine-steps", "0", "--out", str(run),
-                   "--seed", str(args.seed), "--rerun", "off", "--quiet", *extra, *sets]
+                   "--seed", str(args.seed), "--rerun", "off", "--quiet", "--truth", str(rec / "truth"), *extra, *sets]
             print("$ vidimit", " ".join(cmd), flush=True)
             r = _cli(cmd, env)
             if r.returncode != 0:
                 print(r.stderr[-3000:])
                 return 1
             line = next((ln for ln in r.stderr.splitlines() if "previous action" in ln), "?")
-            eq = n = 0
-            for truth in sorted((rec / "truth").glob("*.npz")):
-                t = np.load(truth)["actions"]
-                a = np.load(run / "inferred" / truth.name)["actions"]
-                eq, n = eq + int((a == t).sum()), n + len(t)
+            agree = json.loads((run / "summary.json").read_text())["truth_agreement"]  # learn --truth: after learning
             h = re.search(r"f sees (\d+) previous", line)
             errs = line.split("standardised: ", 1)[-1].rstrip(")")
-            rows.append((game, rule, int(h.group(1)) if h else -1, eq / n, errs))
+            rows.append((game, rule, int(h.group(1)) if h else -1, agree, errs))
             print(f"  {line}", flush=True)
     print("\n== bench_delay ==")
     print(f"{'game':<9} {'rule':<11} {'H':>2} {'inferred = truth':>17}  held-out errors")
