@@ -130,6 +130,14 @@ def test_bad_demos_are_input_errors(tmp_path, demos1):
         load_demos(tmp_path / "missing.npz")
 
 
+def test_state_demos_make_their_env_the_one_way_vidimit_does():
+    """record_state_demos makes its env through vidimit.envs.make_env, so a wrong id or argument is one line."""
+    with pytest.raises(InputError, match="unknown env"):
+        record_state_demos("vidimit/NoSuchEnv-v0", {}, heuristic, 1, 0, PHI_SLICE, PHI_NAMES)
+    with pytest.raises(InputError, match="bad env arguments"):
+        record_state_demos(OBST, {"no_such_argument": 1}, heuristic, 1, 0, PHI_SLICE, PHI_NAMES)
+
+
 def test_dynamics_checkpoint_for_another_phi_is_refused(tmp_path, demos1):
     from vidimit.dynamics import DynamicsConfig, save_dynamics, train_dynamics
     from vidimit.types import Transitions

@@ -212,15 +212,14 @@ def record_state_demos(env_id: str, env_kwargs: dict[str, Any], expert_fn, episo
                        state_names: Sequence[str] = (), progress: bool = False) -> StateDemos:
     """Run `expert_fn(env, obs) -> action` for `episodes` episodes (reset seeds seed, seed+1, ...) and keep
     the observations as states, with the true actions and rewards alongside (for the BC baseline / tests)."""
-    import gymnasium as gym
     from tqdm import tqdm
 
-    import vidimit.envs  # noqa: F401  (registers vidimit's envs)
+    from vidimit.envs import make_env
 
     make_kwargs = dict(env_kwargs)
     if max_steps is not None:
         make_kwargs["max_episode_steps"] = int(max_steps)
-    env = gym.make(env_id, **make_kwargs)
+    env = make_env(env_id, render_mode=None, **make_kwargs)  # the one way vidimit makes envs (errors, actions)
     states, actions, rewards = [], [], []
     for ep in tqdm(range(episodes), desc=f"demos {env_id}", disable=not progress, file=None):
         obs, _ = env.reset(seed=seed + ep)
