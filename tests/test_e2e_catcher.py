@@ -32,6 +32,8 @@ def test_learn_on_catcher_finds_the_lag_and_decodes_the_actions(tmp_path):
     assert any("f sees 1 previous action" in ln for ln in r.stderr.splitlines()), r.stderr[-2000:]
     s = json.loads((run / "summary.json").read_text())
     assert s["dynamics_history"] == 1 and s["merged_actions"] == []
+    # inference settled (tests/test_unsettled.py: the line when it does not)
+    assert s["inference_last_changed_fraction"] < 0.01 and "still changing" not in r.stderr
     eq = n = 0
     for truth in sorted((rec / "truth").glob("*.npz")):
         z = np.load(truth)

@@ -75,6 +75,8 @@ def test_learn_interrupted_and_resumed_leaves_a_complete_run_folder(run, rec):
     assert 2000 <= s["env_steps"] < 2008 and s["cycles"] == 2 and s["resumed"]
     assert s["seed"] == 0 and np.isfinite(s["predictor_val_error"])
     assert "inferred action rates" in r.stdout  # the summary table
+    # inference settled (tests/test_unsettled.py: the line when it does not)
+    assert s["inference_last_changed_fraction"] < 0.01 and "still changing" not in r.stderr
     # The point of it all: the actions inferred from the videos alone match the expert's.
     assert _agreement(run_dir, rec) >= 0.98
 

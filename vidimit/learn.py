@@ -346,6 +346,11 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     unsure = unsure_warning(summary["inferred_low_confidence_fraction"])
     if unsure is not None:
         sys.stderr.write(f"vidimit learn: warning: {unsure}\n")
+    changes = read_metrics(run / "metrics.jsonl").get("inference/changed_fraction", [])
+    summary["inference_last_changed_fraction"] = float(changes[-1][1]) if len(changes) >= 2 else None
+    unsettled = None if drift is not None else unsettled_warning(bool(summary["converged"]), changes)
+    if unsettled is not None:
+        sys.stderr.write(f"vidimit learn: warning: {unsettled}\n")
     summary["inference_cycle"] = inference_cycle  # the cycle whose f and actions the policy learned from
     checks = {"refine_final": "refine_final", "refine_confirmation": "refine_confirm"}  # refine.json key: summary's
     summary.update({k: v for k, v in refined.items() if k != "refine_candidates" and k not in checks})
@@ -612,6 +617,26 @@ def unsure_warning(fraction: float) -> str | None:
     return (f"f cannot tell the actions apart on {100 * fraction:.1f}% of the expert's steps (margin under 1), so "
             "the actions there are left out or may be wrong; more exploration (--steps N) or a larger f "
             "(--set dynamics__hidden=128) may help")
+
+
+UNSETTLED_WARN = 0.01  # from this fraction of the expert's steps changed in the last cycle, learn says so
+
+
+def unsettled_warning(converged: bool, changes: Sequence[tuple[int, float]]) -> str | None:
+    """One line when the cycles ended on the --steps budget while the inferred actions were still changing, else
+    None. Why: the policy then learns from one draw of actions that the next f would have changed, and nothing
+    else says so. On gymnasium's CartPole 5.7-13.0% of the actions changed in every one of its 6 cycles up to the
+    budget (BENCHMARKS.md, Sessions 22-23); Flapper and Catcher converge (under 0.1% twice in a row) in 3-5 cycles.
+    `changes`: the run's (cycle, changed fraction) rows; the first cycle has nothing to compare with, so a run of
+    one cycle cannot tell and says nothing."""
+    if converged or len(changes) < 2:
+        return None
+    cycle, last = int(changes[-1][0]), float(changes[-1][1])
+    if last < UNSETTLED_WARN:
+        return None
+    return (f"the inferred actions were still changing when the --steps budget ran out ({100 * last:.1f}% of the "
+            f"expert's steps changed in cycle {cycle}, the last), so the policy learned from actions that may not "
+            "have settled; more exploration (--steps N) may settle them")
 
 
 CHANCE_MARGIN = 0.1  # a clone whose best held-out balanced accuracy is under chance + this x (1 - chance) is told of
