@@ -66,7 +66,7 @@ def main() -> int:
     bc_returns = []
     for seed in [int(s) for s in args.seeds.split(",")]:
         t1 = time.perf_counter()
-        pol = bc_from_true_actions([args.videos], n_actions, cfg, seed=seed, frames80=frames80)
+        pol = bc_from_true_actions([args.videos], n_actions, cfg, seed=seed, frames80=frames80, env_id=args.env)
         t_train = time.perf_counter() - t1
         res = evaluate(pol, args.env, {}, episodes=args.episodes, seed=args.eval_seed, max_steps=None, progress=False)
         st = pol.stats

@@ -77,6 +77,33 @@ def play_window(policy: TrainedPolicy, size: int, episodes: int, seed: int) -> l
     return lengths
 
 
+def expert_motion(episodes: int, steps: int, seed: int) -> dict[str, float]:
+    """How small the expert's cues are (the true state, which only this bench reads): how often it switches its
+    push, and how far the pole's tip (125 px long at 600x400) sits from upright and moves per step, in px of the
+    full frame (the window shows a third of that, the whole 80x80 frame under a seventh)."""
+    import cartpole_user
+
+    env = make_env(ENV_ID)
+    switch, tip, move = [], [], []
+    for ep in range(episodes):
+        _, info = env.reset(seed=seed + ep)
+        prev_a, prev_tip = None, None
+        for _ in range(steps):
+            state = info["state"]
+            a, t = cartpole_user.balance(state), 125.0 * float(np.sin(state[2]))
+            tip.append(abs(t))
+            if prev_a is not None:
+                switch.append(a != prev_a)
+                move.append(abs(t - prev_tip))
+            prev_a, prev_tip = a, t
+            _, _, term, trunc, info = env.step(a)
+            if term or trunc:
+                break
+    env.close()
+    return {"switch_rate": float(np.mean(switch)), "median_tip_offset_px": float(np.median(tip)),
+            "median_tip_move_px": float(np.median(move))}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--videos", type=int, default=10)
@@ -106,6 +133,10 @@ def main() -> int:
                  for v, t in zip(videos, truth, strict=True)]
     print(f"{args.videos} expert videos, {sum(map(len, actions))} steps, push rate "
           f"{np.mean(np.concatenate(actions)):.3f}", flush=True)
+    out["expert_motion"] = m = expert_motion(args.videos, args.steps, args.seed)
+    print(f"the expert switches its push on {100 * m['switch_rate']:.1f}% of steps; the pole's tip is "
+          f"{m['median_tip_offset_px']:.2f} px from upright and moves {m['median_tip_move_px']:.2f} px a step "
+          "(medians, px of the 600x400 frame)", flush=True)
     cfg = PolicyConfig()
     for name, frames in (("whole", whole), ("window", views)):
         t0 = time.perf_counter()

@@ -134,7 +134,7 @@ def main() -> int:
                 row["clone_std"] = res_c.std_return
                 row["clone_returns"] = [float(x) for x in res_c.returns]
         t1 = time.perf_counter()
-        bc = bc_from_true_actions([videos], n_actions, cfg=bc_cfg, seed=seed, frames80=frames80)
+        bc = bc_from_true_actions([videos], n_actions, cfg=bc_cfg, seed=seed, frames80=frames80, env_id=env_id)
         res_bc = evaluate(bc, env_id, {}, episodes=args.episodes, seed=args.eval_seed, progress=False)
         row["bc_true_return"] = res_bc.mean_return
         row["bc_true_std"] = res_bc.std_return

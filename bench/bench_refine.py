@@ -30,6 +30,7 @@ import torch
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.baselines import bc_from_true_actions, evaluate_expert, load_frames80
 from vidimit.evaluate import evaluate
+from vidimit.frames import shift_levels
 from vidimit.policy import load_policy, train_policy
 from vidimit.refine import RefineConfig
 from vidimit.runs import atomic_write_json, load_npz
@@ -119,9 +120,10 @@ def main() -> int:
         only = args.only.split(",")
         frames, acts, valid = expert_data(run)
         ctrl, ctrl_s, ctrl_rounds, bc, bc_s = None, 0.0, 0, None, 0.0
-        if "control" in only:
-            ctrl, ctrl_s, ctrl_rounds = control(clone, frames, acts, valid, float(s.get("refine_seconds", 0.0)),
-                                                rcfg, seed)
+        if "control" in only:  # fine-tuned as refine fine-tunes: on the expert frames at the env's levels
+            level = int(s.get("video_level_offset", 0))
+            ctrl, ctrl_s, ctrl_rounds = control(clone, [shift_levels(f, level) for f in frames], acts, valid,
+                                                float(s.get("refine_seconds", 0.0)), rcfg, seed)
         if "bc_true" in only:
             t_bc = time.perf_counter()
             bc = bc_from_true_actions([args.videos], n_actions, seed=seed, frames80=frames, env_id=args.env)

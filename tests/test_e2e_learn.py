@@ -77,6 +77,7 @@ def test_learn_interrupted_and_resumed_leaves_a_complete_run_folder(run, rec):
     assert "inferred action rates" in r.stdout  # the summary table
     # inference settled (tests/test_unsettled.py: the line when it does not)
     assert s["inference_last_changed_fraction"] < 0.01 and "still changing" not in r.stderr
+    assert 1 <= s["video_level_offset"] <= 8  # the mp4's darker frames (tests/test_levels.py)
     # The point of it all: the actions inferred from the videos alone match the expert's.
     assert _agreement(run_dir, rec) >= 0.98
 

@@ -59,12 +59,15 @@ def load_frames80(video: str | Path, resize_to: tuple[int, int] | None = None) -
 def bc_from_true_actions(inputs: Sequence[str | Path], n_actions: int = 2, cfg: PolicyConfig | None = None,
                          seed: int = 0, frames80: Sequence[np.ndarray] | None = None,
                          log: Callable[[str, int, float], None] | None = None,
-                         env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None) -> TrainedPolicy:
+                         env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None,
+                         match_levels: bool = True) -> TrainedPolicy:
     """Behaviour cloning on the videos' frames with their TRUE actions (truth/), through `train_policy`.
 
     `inputs`: video files or folders (as for `vidimit learn`). `frames80`: the videos' preprocessed frames
     if the caller has them already (one array per video, in `list_videos(inputs)` order). `env_id`: the env the
-    policy will play; videos of its shape at another resolution are then rescaled to its size first, as learn does.
+    policy will play; videos of its shape at another resolution are then rescaled to its size first, and the
+    policy sees its frames at the videos' grey levels, as learn's does (`match_levels`; the offset from `seed`'s
+    random play; given frames too).
     """
     from vidimit.video import list_videos
 
@@ -84,7 +87,16 @@ def bc_from_true_actions(inputs: Sequence[str | Path], n_actions: int = 2, cfg: 
     for v, f, a in zip(videos, frames80, actions, strict=True):
         if len(f) not in (len(a), len(a) + 1):
             raise InputError(f"{v}: {len(f)} frames but {len(a)} true actions in {truth_path(v)}")
-    return train_policy(list(frames80), actions, None, n_actions, cfg or PolicyConfig(), seed=seed, log=log)
+    policy = train_policy(list(frames80), actions, None, n_actions, cfg or PolicyConfig(), seed=seed, log=log)
+    if env_id is not None and match_levels:
+        from vidimit.explorer import env_frames80
+        from vidimit.frames import LEVEL_MAX, level_offset
+        from vidimit.policy import at_env_levels
+
+        offset = level_offset(frames80, env_frames80(env_id, env_kwargs, seed))
+        if abs(offset) <= LEVEL_MAX:
+            at_env_levels(policy, offset)
+    return policy
 
 
 class ExpertActor:

@@ -19,13 +19,15 @@ from vidimit.errors import InputError
 
 @dataclass(frozen=True)
 class ExpertVideo:
-    """One expert video. frames80: [T+1, 80, 80] uint8 (vidimit.frames.preprocess); phi: T+1 steps."""
+    """One expert video. frames80: [T+1, 80, 80] uint8 (vidimit.frames.preprocess); phi: T+1 steps.
+    level_offset: the grey levels to add to frames80 to see them as the env renders (learn's `at_env_levels`)."""
 
     path: Path
     stem: str
     track: Any
     phi: Any
     frames80: np.ndarray
+    level_offset: int = 0
 
 
 def _stems(paths: Sequence[Path]) -> list[str]:

@@ -122,6 +122,28 @@ def render_rgb(env: Any, env_id: str = "") -> np.ndarray:
     return frame if frame.dtype == np.uint8 else np.clip(frame, 0, 255).astype(np.uint8)
 
 
+def env_frames80(env_id: str, env_kwargs: Mapping[str, Any] | None = None, seed: int = 0, n: int = 200) -> np.ndarray:
+    """[n, 80, 80] preprocessed frames of random play in a fresh env (episodes from seed, seed+1, ...): how the env
+    itself renders its scene, for `vidimit.frames.level_offset`. Its own env and RNG: a run's are left untouched."""
+    from vidimit.frames import preprocess
+
+    env = make_env(env_id, env_kwargs)
+    try:
+        rng = np.random.default_rng(seed)
+        ep = 0
+        env.reset(seed=seed)
+        out = [preprocess(render_rgb(env, env_id))]
+        while len(out) < n:
+            _, _, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))
+            out.append(preprocess(render_rgb(env, env_id)))
+            if term or trunc:
+                ep += 1
+                env.reset(seed=seed + ep)
+    finally:
+        env.close()
+    return np.stack(out)
+
+
 def env_render_size(env_id: str, env_kwargs: dict[str, Any] | None = None) -> tuple[int, int]:
     """(width, height) of the frames `env_id` renders (after a reset with seed 0)."""
     from vidimit.envs import make_env

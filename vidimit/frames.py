@@ -8,6 +8,7 @@ bump `PREPROCESS_VERSION` so checkpoints made with the old one are refused.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -36,6 +37,30 @@ def preprocess(frame_rgb: np.ndarray) -> np.ndarray:
     small = cv2.resize(frame_rgb, (_MID, _MID), interpolation=cv2.INTER_LINEAR)
     gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
     return cv2.resize(gray, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
+
+
+LEVEL_MAX = 8  # a larger offset is not a codec's: other art or another picture (the frames are left as they are)
+
+
+def level_offset(video80: Sequence[np.ndarray], env80: np.ndarray) -> int:
+    """The grey levels to add to preprocessed video frames so that they match the env's own rendering: the median
+    over pixels of the difference of the two median images, rounded. Why: a video codec shifts the levels (the mp4
+    of `vidimit record`: Flapper's and Catcher's frames 2 levels darker than the env's, CartPole's 3), so a net
+    trained on video frames sees every env frame offset. Catcher's BC from the true actions pressed nothing in the
+    env (0.52 of the expert's 31.65 on 50 episodes) and returns 13.90 from frames shifted by +2 (BENCHMARKS.md,
+    "Session 24"). The median images keep the scene (backdrop, floor) and drop what moves, so the expert's and
+    the env frames' other states hardly count. video80: [T, 80, 80] arrays (every 10th frame is used); env80:
+    [N, 80, 80] frames of the env."""
+    v = np.concatenate([np.asarray(f)[::10] for f in video80])
+    d = np.median(np.asarray(env80), axis=0).astype(np.float64) - np.median(v, axis=0)
+    return int(np.round(np.median(d)))
+
+
+def shift_levels(frames80: np.ndarray, offset: int) -> np.ndarray:
+    """frames80 + offset grey levels, clipped to 0..255 (the same array when offset is 0)."""
+    if offset == 0:
+        return frames80
+    return np.clip(np.asarray(frames80, np.int16) + int(offset), 0, 255).astype(np.uint8)
 
 
 def stack_frames(gray80: np.ndarray) -> np.ndarray:

@@ -92,6 +92,8 @@ class LearnConfig:
     threads: torch CPU threads (1 keeps results reproducible and leaves a core for the env and detector).
     frame_stride: video frames per env step (a 60 fps capture of a game that steps at 15: 4); 0 finds it from
     the videos' repeated pictures, checked against the env's own frames (vidimit.stride).
+    match_levels: bring the expert frames to the env's grey levels (vidimit.frames.level_offset: a codec shifts
+    them) before the predictor and the policy see them. A run made before it existed is resumed without it.
     """
 
     env_id: str = DEFAULT_ENV
@@ -108,6 +110,7 @@ class LearnConfig:
     min_confidence: float = 0.0
     threads: int = 1
     frame_stride: int = 0  # video frames per env step; 0: found from the videos (vidimit.stride)
+    match_levels: bool = True  # the expert frames at the env's grey levels (at_env_levels)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     explorer: ExplorerConfig = field(default_factory=ExplorerConfig)
@@ -177,6 +180,7 @@ def config_from_dict(d: dict[str, Any]) -> LearnConfig:
     d.pop("videos", None)
     if made_before_refine(d):
         d["refine"] = {"env_steps": 0}
+    d.setdefault("match_levels", False)  # a run made before the level match is finished as it was configured
     sub = {"predictor": PredictorConfig, "reward": RewardConfig, "explorer": ExplorerConfig, "replay": ReplayConfig,
            "dynamics": DynamicsConfig, "inference": InferenceConfig, "policy": PolicyConfig, "phi": PhiConfig,
            "refine": RefineConfig}
@@ -366,6 +370,7 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     for key in ("dynamics/val_rmse", "policy/train_balanced_accuracy", "policy/balanced_accuracy"):
         if key in last:
             summary[key.replace("/", "_")] = last[key]
+    summary["video_level_offset"] = int(last["detect/level_offset"]) if "detect/level_offset" in last else 0
     metrics.close()
     plot_metrics(run)
     summary["wall_seconds"] = wall_before + time.perf_counter() - t_start
@@ -428,6 +433,8 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
         cfg = dataclasses.replace(cfg, phi=phi_cfg)
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
     experts = at_env_steps(experts, cfg, announce=progress)
+    experts = at_env_levels(experts, cfg, log, announce=progress,
+                            other_shape=(info0.width, info0.height) != env_wh and resize_to is None)
     names = tuple(experts[0].phi.names)
     if any(tuple(e.phi.names) != names for e in experts):
         raise InputError("the videos gave phi with different components; use one detector for all of them")
@@ -480,6 +487,36 @@ def at_env_steps(experts: Sequence[ExpertVideo], cfg: LearnConfig, announce: boo
         out.append(dataclasses.replace(e, track=track, phi=phi,
                                        frames80=e.frames80[step_frames(len(e.frames80), est.stride, phase)]))
     return out
+
+
+def at_env_levels(experts: Sequence[ExpertVideo], cfg: LearnConfig, log: LogFn, announce: bool = True,
+                  other_shape: bool = False) -> list[ExpertVideo]:
+    """The experts with their `level_offset` to the env's grey levels (`cfg.match_levels`; a codec shifts them),
+    measured against 200 frames of random play in an env of its own (vidimit.explorer.env_frames80; not counted in
+    the env steps) and logged as detect/level_offset. The policy is trained on the video frames as they are and then
+    sees env frames through its input mean moved by the offset (vidimit.policy.at_env_levels), and refine's expert
+    samples are shifted by it, so play and fine-tuning meet the net's inputs at the levels it learned them. One
+    past LEVEL_MAX is not a codec's and is left alone, with a warning (none for videos of another shape than the
+    env's, which read_experts has warned about: their pictures differ anyway)."""
+    from vidimit.explorer import env_frames80
+    from vidimit.frames import LEVEL_MAX, level_offset
+
+    if not cfg.match_levels:
+        return list(experts)
+    offset = level_offset([e.frames80 for e in experts], env_frames80(cfg.env_id, cfg.env_kwargs, cfg.seed))
+    log("detect/level_offset", 0, offset)
+    if abs(offset) > LEVEL_MAX:
+        if other_shape:
+            return list(experts)
+        sys.stderr.write(f"vidimit learn: warning: the videos' grey levels differ from {cfg.env_id}'s frames by "
+                         f"{offset:+d}, more than a codec's {LEVEL_MAX}: other art or another picture? The frames are "
+                         "used as they are\n")
+        return list(experts)
+    if offset and announce:
+        sys.stderr.write(f"vidimit learn: the videos are {abs(offset)} grey level{'s' if abs(offset) > 1 else ''} "
+                         f"{'darker' if offset > 0 else 'brighter'} than {cfg.env_id}'s frames (their codec): the "
+                         f"policy sees them {offset:+d} (--set match_levels=False: as they are)\n")
+    return [dataclasses.replace(e, level_offset=offset) for e in experts]
 
 
 def fit_predictor(experts: Sequence[ExpertVideo], cfg: LearnConfig, run: Path, names: tuple[str, ...],
@@ -619,7 +656,7 @@ def unsure_warning(fraction: float) -> str | None:
             "(--set dynamics__hidden=128) may help")
 
 
-UNSETTLED_WARN = 0.01  # from this fraction of the expert's steps changed in the last cycle, learn says so
+UNSETTLED_WARN = 0.02  # from this fraction of the expert's steps changed in the last cycle, learn says so
 
 
 def unsettled_warning(converged: bool, changes: Sequence[tuple[int, float]]) -> str | None:
@@ -671,17 +708,20 @@ def clone_policy(experts: Sequence[ExpertVideo], inferred: Sequence[Any], n_acti
                  run: Path, cycle: int, log: LogFn) -> Any:
     """The CNN policy cloned from the expert frames and the inferred actions (confident ones only), saved as
     RUN/policy.pt with the env it plays in its meta."""
+    from vidimit.policy import at_env_levels as at_env_levels_policy
     from vidimit.policy import save_policy, train_policy
 
     t0 = time.perf_counter()
     policy = train_policy([e.frames80 for e in experts], [inf.actions for inf in inferred],
                           [inf.valid & (inf.confidence >= cfg.min_confidence) for inf in inferred],
                           n_actions, cfg.policy, cfg.seed, device=cfg.device, log=log)
+    at_env_levels_policy(policy, experts[0].level_offset if experts else 0)
     weak = clone_chance_warning(policy.stats, n_actions)
     if weak is not None:
         sys.stderr.write(f"vidimit learn: warning: {weak}\n")
     save_policy(run / "policy.pt", policy, {"env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs),
-                                            "detector": cfg.detector, "source": "vidimit learn", "cycle": cycle})
+                                            "detector": cfg.detector, "source": "vidimit learn", "cycle": cycle,
+                                            "level_offset": experts[0].level_offset if experts else 0})
     log("policy/seconds", cycle, time.perf_counter() - t0)
     return policy
 
@@ -696,6 +736,7 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
     worker makes its own env from the run's id and kwargs); no result depends on it. Returns refine's figures for
     the summary."""
     from vidimit.detectors import make_detector
+    from vidimit.frames import shift_levels
     from vidimit.phi import OnlinePhi
     from vidimit.policy import load_policy, save_policy
     from vidimit.refine import EnvMaker, Signals, refine_policy
@@ -720,8 +761,9 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
         save_policy(run / "policy.pt", policy, {**meta, "refine_round": int(row["round"])})
 
     t0 = time.perf_counter()
-    res = refine_policy(clone, env, [e.frames80 for e in experts], [d["actions"].astype(np.int64) for d in data],
-                        valid, cfg.refine, cfg.seed, signals=signals, log=log, on_best=on_best, progress=progress,
+    expert_frames = [shift_levels(e.frames80, e.level_offset) for e in experts]  # at the env's levels, as play
+    res = refine_policy(clone, env, expert_frames, [d["actions"].astype(np.int64) for d in data], valid,
+                        cfg.refine, cfg.seed, signals=signals, log=log, on_best=on_best, progress=progress,
                         device=cfg.device, say=lambda line: sys.stderr.write(f"vidimit learn: refine: {line}\n"),
                         engine=engine, env_maker=EnvMaker(cfg.env_id, tuple(sorted(dict(cfg.env_kwargs).items()))))
     out = {"refine_env_steps": int(res.env_steps), "refine_best_round": int(res.best_round),

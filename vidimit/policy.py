@@ -325,6 +325,22 @@ class TrainedPolicy:
         return int(rng.choice(self.n_actions, p=p / p.sum()))
 
 
+def at_env_levels(policy: TrainedPolicy, offset: int) -> TrainedPolicy:
+    """The policy, trained on video frames `offset` grey levels darker than its env renders them
+    (vidimit.frames.level_offset), made to see the env's frames as it saw the videos: its input mean moves by the
+    offset, in place (returned for chaining). On its input mean, not the frames: training stays what it was (the
+    frames it learns from are the videos'), and the one net plays at the env's levels. With its frames' mean
+    removed (`frame_mean`) the offset cancels anyway."""
+    import torch
+
+    if offset:
+        with torch.no_grad():
+            for m in policy.model.modules():
+                if isinstance(getattr(m, "in_mean", None), torch.Tensor):
+                    m.in_mean += float(offset) / 255.0
+    return policy
+
+
 def class_weights(labels: np.ndarray, n_actions: int, power: float = 1.0) -> np.ndarray:
     """Weights (N / (K n_c)) ** power for the K classes present; 0 for absent ones.
 
