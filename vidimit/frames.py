@@ -47,10 +47,10 @@ def level_offset(video80: Sequence[np.ndarray], env80: np.ndarray) -> int:
     over pixels of the difference of the two median images, rounded. Why: a video codec shifts the levels (the mp4
     of `vidimit record`: Flapper's and Catcher's frames 2 levels darker than the env's, CartPole's 3), so a net
     trained on video frames sees every env frame offset. Catcher's BC from the true actions pressed nothing in the
-    env (0.52 of the expert's 31.65 on 50 episodes) and returns 13.90 from frames shifted by +2 (BENCHMARKS.md,
-    "Session 24"). The median images keep the scene (backdrop, floor) and drop what moves, so the expert's and
-    the env frames' other states hardly count. video80: [T, 80, 80] arrays (every 10th frame is used); env80:
-    [N, 80, 80] frames of the env."""
+    env (0.52 of the expert's 31.65 on 50 episodes) and returns 13.54 with its input mean moved by +2
+    (vidimit.policy.at_env_levels; BENCHMARKS.md, "Session 24"). The median images keep the scene (backdrop,
+    floor) and drop what moves, so the expert's and the env frames' other states hardly count. video80:
+    [T, 80, 80] arrays (every 10th frame is used); env80: [N, 80, 80] frames of the env."""
     v = np.concatenate([np.asarray(f)[::10] for f in video80])
     d = np.median(np.asarray(env80), axis=0).astype(np.float64) - np.median(v, axis=0)
     return int(np.round(np.median(d)))

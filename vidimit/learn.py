@@ -92,8 +92,9 @@ class LearnConfig:
     threads: torch CPU threads (1 keeps results reproducible and leaves a core for the env and detector).
     frame_stride: video frames per env step (a 60 fps capture of a game that steps at 15: 4); 0 finds it from
     the videos' repeated pictures, checked against the env's own frames (vidimit.stride).
-    match_levels: bring the expert frames to the env's grey levels (vidimit.frames.level_offset: a codec shifts
-    them) before the predictor and the policy see them. A run made before it existed is resumed without it.
+    match_levels: the policy sees the env's frames at the videos' grey levels (a codec shifts them; `at_env_levels`:
+    its input mean moves by vidimit.frames.level_offset, refine's expert samples by the same); the predictor sees
+    the videos as they are. A run made before it existed is resumed without it.
     """
 
     env_id: str = DEFAULT_ENV
@@ -110,7 +111,7 @@ class LearnConfig:
     min_confidence: float = 0.0
     threads: int = 1
     frame_stride: int = 0  # video frames per env step; 0: found from the videos (vidimit.stride)
-    match_levels: bool = True  # the expert frames at the env's grey levels (at_env_levels)
+    match_levels: bool = True  # the policy at the videos' grey levels in the env (at_env_levels)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     explorer: ExplorerConfig = field(default_factory=ExplorerConfig)
