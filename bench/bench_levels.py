@@ -27,8 +27,7 @@ import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.baselines import bc_from_true_actions, load_frames80
 from vidimit.envs import make_env
 from vidimit.evaluate import evaluate
-from vidimit.explorer import env_frames80
-from vidimit.frames import level_offset
+from vidimit.explorer import env_level_offset
 from vidimit.policy import TrainedPolicy, at_env_levels
 from vidimit.runs import atomic_write_json
 from vidimit.video import list_videos
@@ -55,7 +54,7 @@ def main() -> int:
     out: dict = {**stamp(), "command": "python bench/bench_levels.py " + " ".join(sys.argv[1:]), "env": args.env,
                  "videos": args.videos, "episodes": args.episodes, "eval_seed": args.eval_seed, "seeds": {}}
     for seed in (int(s) for s in args.seeds.split(",")):
-        offset = level_offset(frames, env_frames80(args.env, seed=seed))
+        offset = env_level_offset(frames, args.env, seed=seed)  # what bc_from_true_actions(env_id=) measures
         t0 = time.perf_counter()
         raw = bc_from_true_actions([args.videos], n_actions, seed=seed, frames80=frames, env_id=args.env,
                                    match_levels=False)

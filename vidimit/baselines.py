@@ -89,11 +89,11 @@ def bc_from_true_actions(inputs: Sequence[str | Path], n_actions: int = 2, cfg: 
             raise InputError(f"{v}: {len(f)} frames but {len(a)} true actions in {truth_path(v)}")
     policy = train_policy(list(frames80), actions, None, n_actions, cfg or PolicyConfig(), seed=seed, log=log)
     if env_id is not None and match_levels:
-        from vidimit.explorer import env_frames80
-        from vidimit.frames import LEVEL_MAX, level_offset
+        from vidimit.explorer import env_level_offset
+        from vidimit.frames import LEVEL_MAX
         from vidimit.policy import at_env_levels
 
-        offset = level_offset(frames80, env_frames80(env_id, env_kwargs, seed))
+        offset = env_level_offset(frames80, env_id, env_kwargs, seed)
         if abs(offset) <= LEVEL_MAX:
             at_env_levels(policy, offset)
     return policy

@@ -30,7 +30,7 @@ The DQN sees the frame stack and r_t; the env's own reward is kept in info["env_
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -142,6 +142,15 @@ def env_frames80(env_id: str, env_kwargs: Mapping[str, Any] | None = None, seed:
     finally:
         env.close()
     return np.stack(out)
+
+
+def env_level_offset(video80: Sequence[np.ndarray], env_id: str, env_kwargs: Mapping[str, Any] | None = None,
+                     seed: int = 0) -> int:
+    """vidimit.frames.level_offset of the videos' frames against `env_frames80` from `seed`: learn's clone and
+    `bc_from_true_actions` measure it on the same probe, so a clone and its baseline get the same offset."""
+    from vidimit.frames import level_offset
+
+    return level_offset(video80, env_frames80(env_id, env_kwargs, seed))
 
 
 def env_render_size(env_id: str, env_kwargs: dict[str, Any] | None = None) -> tuple[int, int]:

@@ -351,11 +351,6 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     unsure = unsure_warning(summary["inferred_low_confidence_fraction"])
     if unsure is not None:
         sys.stderr.write(f"vidimit learn: warning: {unsure}\n")
-    changes = read_metrics(run / "metrics.jsonl").get("inference/changed_fraction", [])
-    summary["inference_last_changed_fraction"] = float(changes[-1][1]) if len(changes) >= 2 else None
-    unsettled = None if drift is not None else unsettled_warning(bool(summary["converged"]), changes)
-    if unsettled is not None:
-        sys.stderr.write(f"vidimit learn: warning: {unsettled}\n")
     summary["inference_cycle"] = inference_cycle  # the cycle whose f and actions the policy learned from
     checks = {"refine_final": "refine_final", "refine_confirmation": "refine_confirm"}  # refine.json key: summary's
     summary.update({k: v for k, v in refined.items() if k != "refine_candidates" and k not in checks})
@@ -367,7 +362,13 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
         summary["truth_agreement"] = float(np.mean(agree))
         log("inference/truth_agreement", int(summary["cycles"]), summary["truth_agreement"])
-    last = {m: v[-1][1] for m, v in read_metrics(run / "metrics.jsonl").items() if v}
+    rows = read_metrics(run / "metrics.jsonl")  # read once, after the last figure was logged
+    last = {m: v[-1][1] for m, v in rows.items() if v}
+    changes = rows.get("inference/changed_fraction", [])
+    summary["inference_last_changed_fraction"] = float(changes[-1][1]) if len(changes) >= 2 else None
+    unsettled = None if drift is not None else unsettled_warning(bool(summary["converged"]), changes)
+    if unsettled is not None:
+        sys.stderr.write(f"vidimit learn: warning: {unsettled}\n")
     for key in ("dynamics/val_rmse", "policy/train_balanced_accuracy", "policy/balanced_accuracy"):
         if key in last:
             summary[key.replace("/", "_")] = last[key]
@@ -417,8 +418,9 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
     info0 = infos[0]
     env_wh = (int(env_frame.shape[1]), int(env_frame.shape[0]))
     resize_to = resize_to_match((info0.width, info0.height), env_wh)
+    other_shape = (info0.width, info0.height) != env_wh and resize_to is None  # not a rescaled copy of the env's
     if (info0.width, info0.height) != env_wh:
-        if resize_to is not None:  # the same picture at another resolution: see it at the env's scale
+        if not other_shape:  # the same picture at another resolution: see it at the env's scale
             scale = same_shape_scale((info0.width, info0.height), env_wh)
             sys.stderr.write(f"vidimit learn: the videos are {info0.width}x{info0.height} and {cfg.env_id} renders "
                              f"{env_wh[0]}x{env_wh[1]}: frames are rescaled x{scale:.3f} before detection, so phi "
@@ -434,8 +436,7 @@ def read_experts(videos: Sequence[str | Path], cfg: LearnConfig, run: Path, env_
         cfg = dataclasses.replace(cfg, phi=phi_cfg)
         atomic_write_json(run / "config.json", {"videos": [str(v) for v in videos], **config_to_dict(cfg)})
     experts = at_env_steps(experts, cfg, announce=progress)
-    experts = at_env_levels(experts, cfg, log, announce=progress,
-                            other_shape=(info0.width, info0.height) != env_wh and resize_to is None)
+    experts = at_env_levels(experts, cfg, log, announce=progress, other_shape=other_shape)
     names = tuple(experts[0].phi.names)
     if any(tuple(e.phi.names) != names for e in experts):
         raise InputError("the videos gave phi with different components; use one detector for all of them")
@@ -499,12 +500,12 @@ def at_env_levels(experts: Sequence[ExpertVideo], cfg: LearnConfig, log: LogFn, 
     samples are shifted by it, so play and fine-tuning meet the net's inputs at the levels it learned them. One
     past LEVEL_MAX is not a codec's and is left alone, with a warning (none for videos of another shape than the
     env's, which read_experts has warned about: their pictures differ anyway)."""
-    from vidimit.explorer import env_frames80
-    from vidimit.frames import LEVEL_MAX, level_offset
+    from vidimit.explorer import env_level_offset
+    from vidimit.frames import LEVEL_MAX
 
     if not cfg.match_levels:
         return list(experts)
-    offset = level_offset([e.frames80 for e in experts], env_frames80(cfg.env_id, cfg.env_kwargs, cfg.seed))
+    offset = env_level_offset([e.frames80 for e in experts], cfg.env_id, cfg.env_kwargs, cfg.seed)
     log("detect/level_offset", 0, offset)
     if abs(offset) > LEVEL_MAX:
         if other_shape:
@@ -716,13 +717,14 @@ def clone_policy(experts: Sequence[ExpertVideo], inferred: Sequence[Any], n_acti
     policy = train_policy([e.frames80 for e in experts], [inf.actions for inf in inferred],
                           [inf.valid & (inf.confidence >= cfg.min_confidence) for inf in inferred],
                           n_actions, cfg.policy, cfg.seed, device=cfg.device, log=log)
-    at_env_levels_policy(policy, experts[0].level_offset if experts else 0)
+    level = experts[0].level_offset if experts else 0  # one offset for the run (at_env_levels)
+    at_env_levels_policy(policy, level)
     weak = clone_chance_warning(policy.stats, n_actions)
     if weak is not None:
         sys.stderr.write(f"vidimit learn: warning: {weak}\n")
     save_policy(run / "policy.pt", policy, {"env_id": cfg.env_id, "env_kwargs": dict(cfg.env_kwargs),
                                             "detector": cfg.detector, "source": "vidimit learn", "cycle": cycle,
-                                            "level_offset": experts[0].level_offset if experts else 0})
+                                            "level_offset": level})
     log("policy/seconds", cycle, time.perf_counter() - t0)
     return policy
 
