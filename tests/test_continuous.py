@@ -1,6 +1,7 @@
 """Continuous actions from state demos: gradient inference, eq. 4 through the dynamics, the demos format, the CLI."""
 
 import json
+import tempfile
 
 import numpy as np
 import pytest
@@ -154,8 +155,11 @@ def test_dynamics_checkpoint_for_another_phi_is_refused(tmp_path, demos1):
         C.learn_from_demos([tmp_path / "d.npz"], tmp_path / "run", cfg, seed=0, progress=False)
 
 
-def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1, capsys):
+def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1, capsys, monkeypatch):
     """Algorithm 1 on one-obstacle demos through the CLI, then one-shot on two obstacles with its frozen f."""
+    tmp = tmp_path / "tmp"  # the DDPG's learn calls make no SB3-<date> folder in the temp dir
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     d1, d2 = tmp_path / "one.npz", tmp_path / "two.npz"
     save_demos(d1, demos1)
     save_demos(d2, record_state_demos(OBST, {"n_obstacles": 2}, heuristic, 10, 500, PHI_SLICE, PHI_NAMES))
@@ -165,6 +169,7 @@ def test_tiny_one_shot_transfer_end_to_end(tmp_path, demos1, capsys):
                  "--seed", "0"]) == 0
     for f in ("policy.pt", "dynamics.pt", "predictor.pt", "summary.json", "metrics.jsonl", "config.json"):
         assert (run1 / f).is_file(), f
+    assert not list(tmp.glob("SB3-*")), sorted(p.name for p in tmp.iterdir())
     # one-shot: frozen dynamics from run1, no exploration
     tail = ["--preset", "tiny", "--rerun", "off", "--quiet", "--seed", "0", "--dynamics", str(run1 / "dynamics.pt")]
     assert main(["learn", str(d2), "--out", str(run2), *tail]) == 0

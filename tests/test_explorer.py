@@ -3,6 +3,8 @@
 The test reads the env's `info` to check the wrapper's phi against the truth; the wrapper itself never does.
 """
 
+import tempfile
+
 import numpy as np
 import pytest
 import torch
@@ -96,7 +98,11 @@ def test_epsilon_schedule_and_env_checks():
         render_rgb(type("E", (), {"render": lambda self: None})(), "x")
 
 
-def test_dqn_explores_continues_across_calls_and_saves(predictor, tmp_path):
+def test_dqn_explores_continues_across_calls_and_saves(predictor, tmp_path, monkeypatch):
+    # SB3's default logger makes an empty SB3-<date> folder in the temp dir at every learn call: none may appear
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     buf = ReplayBuffer()
     cfg = ExplorerConfig(learning_starts=40, buffer_size=500, train_freq=8, eps_decay_steps=200,
                          target_update_interval=50)
@@ -104,14 +110,18 @@ def test_dqn_explores_continues_across_calls_and_saves(predictor, tmp_path):
     logs = []
     ex.explore(80, log=lambda m, s, v: logs.append(m), progress=False)
     assert ex.steps == 80 and len(buf) > 0
-    ex.explore(80, progress=False)
-    assert ex.steps == 160
-    assert ex.model.exploration_rate == pytest.approx(epsilon(160, cfg), abs=0.03)  # not restarted per call
+    ex.explore(176, log=lambda m, s, v: logs.append(m), progress=False)
+    assert ex.steps == 256
+    assert ex.model.exploration_rate == pytest.approx(epsilon(256, cfg), abs=0.03)  # not restarted per call
+    assert "explorer/td_loss" in logs  # the quiet logger still holds SB3's TD loss (step 250)
     ex.save(tmp_path / "explorer.zip")
     back = Explorer(_wrapped(predictor, ReplayBuffer()), cfg, seed=0, model_path=tmp_path / "explorer.zip")
-    assert back.steps == 160
+    assert back.steps == 256
     obs = np.zeros((4, 80, 80), np.uint8)
     assert back.model.predict(obs, deterministic=True)[0] == ex.model.predict(obs, deterministic=True)[0]
+    back.explore(24, progress=False)  # a loaded model gets the quiet logger too
+    assert back.steps == 280
+    assert not list(tmp.glob("SB3-*")), sorted(p.name for p in tmp.iterdir())
 
 
 def test_episode_ends_when_the_agent_is_lost(predictor):

@@ -257,6 +257,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     from tqdm import tqdm
 
     from vidimit.dynamics import DynamicsConfig, train_dynamics
+    from vidimit.explorer import quiet_logger
     from vidimit.replay import ReplayBuffer, ReplayConfig
 
     rng = np.random.default_rng(seed)
@@ -329,6 +330,7 @@ def run_algorithm1(demos: StateDemos, cfg: ContinuousConfig, seed: int, *, log: 
     ddpg = DDPG("MlpPolicy", wrapped, learning_rate=cfg.ddpg_lr, batch_size=cfg.ddpg_batch, gamma=cfg.ddpg_gamma,
                 learning_starts=cfg.ddpg_learning_starts, action_noise=noise, seed=seed, device="cpu", verbose=0,
                 policy_kwargs={"net_arch": {"pi": list(cfg.policy_hidden), "qf": list(cfg.policy_hidden)}})
+    ddpg.set_logger(quiet_logger())
     # the shared network starts as the DDPG actor's initial weights (identical layout; the state is
     # standardised by the wrapper for DDPG and inside the policy for everyone else)
     copy_actor_into_policy(policy, ddpg)

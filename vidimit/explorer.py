@@ -307,6 +307,17 @@ def _small_cnn_class():
     return SmallCNN
 
 
+def quiet_logger() -> Any:
+    """An SB3 logger that writes nothing and makes no folder.
+
+    Without one, every `learn` call of an SB3 model made with verbose=0 configures a logger whose folder is a new,
+    empty `SB3-<date>` directory in the system's temp dir: one per learn cycle, hundreds per run of the tests.
+    The explorer still reads its TD loss from `name_to_value`, which a logger with no outputs keeps."""
+    from stable_baselines3.common.logger import Logger
+
+    return Logger(folder=None, output_formats=[])
+
+
 def _budget_dqn_class():
     from stable_baselines3 import DQN
 
@@ -370,6 +381,7 @@ class Explorer:
                 exploration_final_eps=cfg.eps_end, policy_kwargs=policy_kwargs, seed=seed, device=device, verbose=0)
         self.model.explorer_cfg = cfg
         self.model.exploration_rate = epsilon(self.model.num_timesteps, cfg)
+        self.model.set_logger(quiet_logger())  # a loaded model has none of its own (SB3 does not save it)
 
     @property
     def steps(self) -> int:
