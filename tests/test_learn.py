@@ -35,6 +35,18 @@ def test_config_round_trip_and_presets():
         config_from_dict({**config_to_dict(LearnConfig()), "no_such_field": 1})
 
 
+def test_a_run_made_before_the_confirmation_resumes_without_it():
+    """The confirmation is on by default (20 fresh pairs); a config.json from before it existed has no such key and
+    is finished as it was configured, without it. One that names it keeps its value."""
+    assert LearnConfig().refine.confirm_episodes == 20
+    d = json.loads(json.dumps(config_to_dict(LearnConfig())))
+    assert config_from_dict(d).refine.confirm_episodes == 20
+    del d["refine"]["confirm_episodes"]
+    assert config_from_dict(d).refine.confirm_episodes == 0
+    d["refine"]["confirm_episodes"] = 7
+    assert config_from_dict(d).refine.confirm_episodes == 7
+
+
 @pytest.fixture(scope="module")
 def one_video(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")

@@ -27,9 +27,10 @@ from vidimit.refine import (
 )
 
 FLAPPER = "vidimit/Flapper-v0"
-# extend_to 1: the tests of the budget mean env_steps (the budget's growth has a test of its own)
+# extend_to 1: the tests of the budget mean env_steps (the budget's growth has a test of its own); confirm_episodes 0:
+# the rules of the selection, each alone (the confirmation has tests of its own)
 TINY = RefineConfig(env_steps=3_000, rounds=2, play_episodes=2, select_episodes=2, max_episode_steps=120,
-                    epochs=1.0, explore=0.05, horizon=10, extend_to=1.0)
+                    epochs=1.0, explore=0.05, horizon=10, extend_to=1.0, confirm_episodes=0)
 
 
 

@@ -182,6 +182,8 @@ def config_from_dict(d: dict[str, Any]) -> LearnConfig:
     if made_before_refine(d):
         d["refine"] = {"env_steps": 0}
     d.setdefault("match_levels", False)  # a run made before the level match is finished as it was configured
+    if isinstance(d.get("refine"), dict):  # one made before the confirmation existed, without it
+        d["refine"] = {"confirm_episodes": 0, **d["refine"]}
     sub = {"predictor": PredictorConfig, "reward": RewardConfig, "explorer": ExplorerConfig, "replay": ReplayConfig,
            "dynamics": DynamicsConfig, "inference": InferenceConfig, "policy": PolicyConfig, "phi": PhiConfig,
            "refine": RefineConfig}

@@ -44,13 +44,18 @@ policy so far (`play_from`). Episode length
 is what a failure-ends-the-episode game rewards and the only outcome refine may see; the estimated reward
 (how expert-like the motion is) ranks candidates that all reach the time limit.
 
-Confirmation (`confirm_episodes` > 0; off by default: at three seeds of both games it changed no kept policy and
-cost ~35,000 env steps, BENCHMARKS.md "Session 16"): after the rounds, the best-looking candidate that was not kept
-(by its selection score) and the kept one play `confirm_episodes` FRESH seeds (`confirm_seeds`), and the runner-up
-replaces the kept one if its lengths there beat the kept one's by `confirm_z` standard errors of the paired
-difference. The fresh seeds carry neither the winner's curse of the selection episodes nor the kept one's luck on
-them (a clone that drew easy selection seeds keeps every round out); only one comparison is made, so no threshold
-has to cover five. It plays as many pairs as the remaining budget allows (worst case), and is skipped below 5.
+Confirmation (`confirm_episodes`, 20 by default; 0 = off): after the rounds, the best-looking candidate that was not
+kept (by its selection score) and the kept one play `confirm_episodes` FRESH seeds (`confirm_seeds`), and the
+runner-up replaces the kept one if its lengths there beat the kept one's by `confirm_z` standard errors of the
+paired difference. The fresh seeds carry neither the winner's curse of the selection episodes nor the kept one's
+luck on them (a clone that drew easy selection seeds keeps every round out); only one comparison is made, so no
+threshold has to cover five. It plays as many pairs as the remaining budget allows (worst case), and is skipped
+below 5. On since session 25: with the grey-level correction, Flapper seed 0's round 1 beat the clone on the 20
+selection episodes (982.25 against 869.6 steps, z +2.02) and played 699.6 on 18 fresh ones, where round 2 played
+965.4 (z +3.62): round 2 is kept, 120.80 on the 50 evaluation episodes against round 1's 111.98. At seeds 1 / 2 it
+keeps the clone, as before, and at Catcher seed 0 it swaps round 4 (27.72) for round 5 (28.48); it costs
+~30,000-38,000 env steps (BENCHMARKS.md, "Session 25"; off, at three seeds of both games in session 16, it had
+changed nothing).
 
 Lives (`marks`): a game that ends on its last life shows refine only that one failure; vidimit.marks finds
 the lives the frames draw (from the env's own episode ends, knowing nothing of the game), and each life lost
@@ -217,7 +222,7 @@ class RefineConfig:
     max_episode_steps: int | None = None
     seed_base: int = 100_000
     promote_z: float = 2.0
-    confirm_episodes: int = 0  # 0 = off; else at most this many fresh paired episodes (see the module docstring)
+    confirm_episodes: int = 20  # 0 = off; else at most this many fresh paired episodes (see the module docstring)
     confirm_z: float = 0.5
     threads: int = 1
     play_from: str = "best"  # "best": each round plays and fine-tunes the best so far; "latest": the newest candidate
