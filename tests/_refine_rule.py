@@ -1,7 +1,7 @@
 """The round refine should have kept, replayed from the candidate rows it logged (refine.json's candidates, or
 RefineResult.rounds): each candidate against the best before it, by `promotes`, then the last one against the kept
-one by `final_z`. Shared by the unit and e2e tests, so both check the loop's bookkeeping against the same rule
-whatever promote_z and final_z are."""
+one by `final_z`, then the confirmation where one ran. Shared by the unit and e2e tests, so both check the loop's
+bookkeeping against the same rule whatever promote_z and final_z are."""
 
 from __future__ import annotations
 
@@ -16,7 +16,10 @@ def score_of(lengths: list[int], terminated: int = 0) -> Score:
     return Score(float(np.mean(lengths)), terminated, float("nan"), int(sum(lengths)), tuple(lengths))
 
 
-def kept_round(rows: list[dict], cfg: RefineConfig) -> int:
+def kept_round(rows: list[dict], cfg: RefineConfig, confirmation: dict | None = None) -> int:
+    """confirmation: refine.json's `refine_confirmation`, where one ran: it must start from the round the rule
+    keeps, judge the best-scored other candidate, and swap them exactly when its z reaches confirm_z."""
+
     def score(r: dict) -> Score:
         est = float("nan") if r["est_reward"] is None else r["est_reward"]
         return Score(r["mean_length"], r["terminated"], est, 0, tuple(r["lengths"]))
@@ -28,4 +31,11 @@ def kept_round(rows: list[dict], cfg: RefineConfig) -> int:
     last = rows[-1]
     if cfg.final_z > 0 and last is not best and promotes(score(last), score(best), cfg, z=cfg.final_z):
         best = last
-    return best["round"]
+    if confirmation is None:
+        return best["round"]
+    assert confirmation["kept_before"] == best["round"], confirmation
+    others = [r for r in rows if r is not best]
+    runner_up = max(others, key=lambda r: (score(r).key(), -r["round"]))
+    assert confirmation["runner_up"] == runner_up["round"], confirmation
+    assert confirmation["promoted"] == (confirmation["z"] >= cfg.confirm_z), confirmation
+    return confirmation["runner_up"] if confirmation["promoted"] else best["round"]

@@ -1,7 +1,8 @@
-"""`vidimit learn` with refine through the CLI (issue 10), on two short recorded videos and the tiny preset:
-the clone and the refined policy, the refine curve in metrics.jsonl, the plot and the .rrd; the env's reward
-replaced by NaN changes nothing (bit-identical); Ctrl-C during refine leaves a playable policy.pt and --resume
-finishes it exactly as an uninterrupted run; a run made before refine existed resumes without it; bad flags."""
+"""`vidimit learn` with refine through the CLI (issue 10), on two short recorded videos and the tiny preset: the clone
+and the refined policy, the refine curve in metrics.jsonl, the plot and the .rrd; the env's reward replaced by NaN
+changes nothing (bit-identical); the confirmation on fresh seeds is played, said and kept; Ctrl-C during refine
+leaves a playable policy.pt and --resume finishes it exactly as an uninterrupted run; a run made before refine
+existed resumes without it; bad flags."""
 
 from __future__ import annotations
 
@@ -83,8 +84,21 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     assert [c["mean_length"] for c in cands] == [r["value"] for r in lengths]
     from vidimit.refine import RefineConfig
 
-    best = kept_round(cands, RefineConfig(**cfg["refine"]))
+    # the confirmation (on by default) fits: the budget grew while the clone failed. It plays as many fresh pairs as
+    # the budget left allows in the worst case (both episodes to the limit), up to confirm_episodes, and is said once
+    ref = json.loads((run / "refine.json").read_text())
+    c = ref["refine_confirmation"]
+    before = c["env_steps"] - sum(c["runner_up_lengths"]) - sum(c["kept_lengths"])
+    limit = cfg["refine"]["max_episode_steps"]
+    assert c["episodes"] == min(cfg["refine"]["confirm_episodes"], (s["refine_budget"] - before) // (2 * limit)) >= 5
+    assert len(c["runner_up_lengths"]) == len(c["kept_lengths"]) == c["episodes"]
+    assert s["refine_env_steps"] == c["env_steps"]
+    assert s["refine_confirm_promoted"] == c["promoted"] and s["refine_confirm_z"] == c["z"]
     said = (run.parent / "tiny.stderr").read_text()
+    lines = [ln for ln in said.splitlines() if f"confirmation on {c['episodes']} fresh episodes" in ln]
+    assert len(lines) == 1 and ("not promoted" in lines[0]) != c["promoted"], said[-3000:]
+    assert [r["step"] for r in rows if r["metric"] == "refine/confirm_z"] == [c["env_steps"]]
+    best = kept_round(cands, RefineConfig(**cfg["refine"]), c)
     assert ("policy.pt is the clone" in said) == (best == 0), said[-3000:]
     assert s["refine_best_round"] == best
     assert _same(run / "policy.pt", run / "policy_bc.pt") == (best == 0)
