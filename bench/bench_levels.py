@@ -29,6 +29,7 @@ from vidimit.envs import make_env
 from vidimit.evaluate import evaluate
 from vidimit.explorer import env_level_offset
 from vidimit.policy import TrainedPolicy, at_env_levels
+from vidimit.refine import paired_z
 from vidimit.runs import atomic_write_json
 from vidimit.video import list_videos
 
@@ -67,7 +68,7 @@ def main() -> int:
                          "failed": int((~r.truncated).sum()), "returns": [float(x) for x in r.returns]}
         d = np.array(row["at_env_levels"]["returns"]) - np.array(row["as_trained"]["returns"])
         row["paired_diff"] = float(d.mean())
-        row["paired_z"] = float(d.mean() / (d.std(ddof=1) / np.sqrt(len(d)))) if d.std(ddof=1) > 0 else 0.0
+        row["paired_z"] = paired_z(row["at_env_levels"]["returns"], row["as_trained"]["returns"])
         out["seeds"][str(seed)] = row
         print(f"seed {seed}: offset {offset:+d}; as trained {row['as_trained']['mean_return']:.2f} "
               f"({row['as_trained']['failed']} failed), at the env's levels {row['at_env_levels']['mean_return']:.2f} "

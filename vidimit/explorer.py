@@ -39,7 +39,7 @@ import gymnasium as gym
 import numpy as np
 
 from vidimit.errors import InputError
-from vidimit.frames import FRAME_SIZE, STACK, FrameStacker
+from vidimit.frames import FRAME_SIZE, STACK, FrameStacker, level_offset, preprocess
 from vidimit.replay import ReplayBuffer
 from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
 
@@ -125,8 +125,6 @@ def render_rgb(env: Any, env_id: str = "") -> np.ndarray:
 def env_frames80(env_id: str, env_kwargs: Mapping[str, Any] | None = None, seed: int = 0, n: int = 200) -> np.ndarray:
     """[n, 80, 80] preprocessed frames of random play in a fresh env (episodes from seed, seed+1, ...): how the env
     itself renders its scene, for `vidimit.frames.level_offset`. Its own env and RNG: a run's are left untouched."""
-    from vidimit.frames import preprocess
-
     env = make_env(env_id, env_kwargs)
     try:
         rng = np.random.default_rng(seed)
@@ -148,8 +146,6 @@ def env_level_offset(video80: Sequence[np.ndarray], env_id: str, env_kwargs: Map
                      seed: int = 0) -> int:
     """vidimit.frames.level_offset of the videos' frames against `env_frames80` from `seed`: learn's clone and
     `bc_from_true_actions` measure it on the same probe, so a clone and its baseline get the same offset."""
-    from vidimit.frames import level_offset
-
     return level_offset(video80, env_frames80(env_id, env_kwargs, seed))
 
 
