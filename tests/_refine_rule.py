@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vidimit.refine import RefineConfig, Score, promotes
+from vidimit.refine import RefineConfig, Score, clears, promotes
 
 
 def score_of(lengths: list[int], terminated: int = 0) -> Score:
@@ -18,7 +18,8 @@ def score_of(lengths: list[int], terminated: int = 0) -> Score:
 
 def kept_round(rows: list[dict], cfg: RefineConfig, confirmation: dict | None = None) -> int:
     """confirmation: refine.json's `refine_confirmation`, where one ran: it must start from the round the rule
-    keeps, judge the best-scored other candidate, and swap them exactly when its z reaches confirm_z."""
+    keeps, judge the best-scored other candidate, and swap them exactly when its fresh lengths clear confirm_z (by
+    cfg.test)."""
 
     def score(r: dict) -> Score:
         est = float("nan") if r["est_reward"] is None else r["est_reward"]
@@ -37,5 +38,6 @@ def kept_round(rows: list[dict], cfg: RefineConfig, confirmation: dict | None = 
     others = [r for r in rows if r is not best]
     runner_up = max(others, key=lambda r: (score(r).key(), -r["round"]))
     assert confirmation["runner_up"] == runner_up["round"], confirmation
-    assert confirmation["promoted"] == (confirmation["z"] >= cfg.confirm_z), confirmation
+    cleared = clears(confirmation["runner_up_lengths"], confirmation["kept_lengths"], cfg.confirm_z, cfg.test)
+    assert confirmation["promoted"] == cleared, confirmation
     return confirmation["runner_up"] if confirmation["promoted"] else best["round"]

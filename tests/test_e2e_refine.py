@@ -82,7 +82,7 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     assert len(est) == len(lengths)
     cands = json.loads((run / "refine.json").read_text())["refine_candidates"]
     assert [c["mean_length"] for c in cands] == [r["value"] for r in lengths]
-    from vidimit.refine import RefineConfig
+    from vidimit.refine import RefineConfig, paired_p
 
     # the confirmation (on by default) fits: the budget grew while the clone failed. It plays as many fresh pairs as
     # the budget left allows in the worst case (both episodes to the limit), up to confirm_episodes, and is said once
@@ -94,9 +94,14 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     assert len(c["runner_up_lengths"]) == len(c["kept_lengths"]) == c["episodes"]
     assert s["refine_env_steps"] == c["env_steps"]
     assert s["refine_confirm_promoted"] == c["promoted"] and s["refine_confirm_z"] == c["z"]
+    assert s["refine_confirm_p"] == c["p"] == paired_p(c["runner_up_lengths"], c["kept_lengths"])
+    for r in cands[1:]:  # each round's comparison with the best before it, as promote_z judged it
+        vs = r["vs_best"]
+        assert vs["p"] == paired_p(r["lengths"], cands[vs["round"]]["lengths"]), r
     said = (run.parent / "tiny.stderr").read_text()
     lines = [ln for ln in said.splitlines() if f"confirmation on {c['episodes']} fresh episodes" in ln]
     assert len(lines) == 1 and ("not promoted" in lines[0]) != c["promoted"], said[-3000:]
+    assert f"(z {c['z']:.2f}, needs {cfg['refine']['confirm_z']:g})" in lines[0], lines[0]  # the default test, "z"
     assert [r["step"] for r in rows if r["metric"] == "refine/confirm_z"] == [c["env_steps"]]
     best = kept_round(cands, RefineConfig(**cfg["refine"]), c)
     assert ("policy.pt is the clone" in said) == (best == 0), said[-3000:]

@@ -97,11 +97,11 @@ def test_refine_keeps_the_best_by_episode_length_and_reports_each_new_best(clone
 def test_refine_promotes_a_candidate_only_when_it_clearly_beats_the_best(clone, monkeypatch, z, kept):
     """The loop applies promote_z: scripted selection lengths (the play and fine-tuning are real) where round 1 is
     longer on average only by luck (paired z 0.52 over the clone) and round 2, shorter on average than round 1, is
-    longer than the clone on every seed but one that ties (z 4.4)."""
+    longer than the clone on every seed (z 5.2; exact sign-flip p 1/64, under the 0.023 that z 2 stands for)."""
     import vidimit.refine as refine_mod
 
     policy, frames, actions = clone
-    scripted = iter([[50, 90, 30, 100, 70, 40], [100, 40, 80, 100, 30, 90], [60, 95, 40, 100, 80, 50]])
+    scripted = iter([[50, 90, 30, 100, 70, 40], [100, 40, 80, 100, 30, 90], [60, 95, 40, 110, 80, 50]])
 
     monkeypatch.setattr(refine_mod, "score_policy", lambda *args, **kwargs: score_of(next(scripted)))
     cfg = RefineConfig(**{**TINY.__dict__, "select_episodes": 6, "promote_z": z})
@@ -371,7 +371,7 @@ def test_selection_play_and_confirmation_seeds_never_meet():
                                 {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
                                 {"branch_stride": 0}, {"branch_weight": 0}, {"branch_span": "first"},
                                 {"play_from": "worst"}, {"final_z": -1.0}, {"play_share": -0.5},
-                                {"anchor": -1.0}, {"branch_noise": 1.0}, {"branch_noise": -0.01}])
+                                {"anchor": -1.0}, {"branch_noise": 1.0}, {"branch_noise": -0.01}, {"test": "t"}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)
@@ -414,6 +414,7 @@ def test_dagger_labels_through_lag_with_the_actions_taken_before(prev, pred_dx, 
 
 
 def test_paired_z_and_promote_z_keep_the_best_unless_clearly_beaten():
+    """The normal z (test "z", the default)."""
     from vidimit.refine import paired_z, promotes
 
     assert paired_z([10, 12, 14], [10, 12, 14]) == 0.0
@@ -427,7 +428,55 @@ def test_paired_z_and_promote_z_keep_the_best_unless_clearly_beaten():
     lucky = score_of([1000, 400, 800, 1000, 300, 900])  # longer on average, by chance on some seeds (z 0.52)
     clear = score_of([700, 1000, 600, 1000, 900, 700])  # longer on every seed but one that ties (z 3.84)
     assert paired_z(lucky.lengths, best.lengths) < 2 < paired_z(clear.lengths, best.lengths)
-    plain, strict = RefineConfig(promote_z=0.0), RefineConfig(promote_z=2.0)
+    plain, strict = RefineConfig(promote_z=0.0, test="z"), RefineConfig(promote_z=2.0, test="z")
     assert promotes(lucky, best, plain) and not promotes(lucky, best, strict)
     assert promotes(clear, best, plain) and promotes(clear, best, strict)
     assert not promotes(best, clear, plain) and not promotes(best, clear, strict)
+
+
+def test_paired_p_is_the_exact_sign_flip_tail():
+    """Against an independent oracle: every one of the 2^k sign patterns of the unequal pairs, counted."""
+    import itertools
+
+    from vidimit.refine import paired_p
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        k = int(rng.integers(0, 10))
+        a, b = rng.integers(0, 40, k), rng.integers(0, 40, k)
+        d = (a - b)[a != b]
+        patterns = itertools.product([1, -1], repeat=len(d))
+        want = np.mean([np.abs(d) @ np.array(s) >= d.sum() for s in patterns]) if len(d) else 1.0
+        assert paired_p(a, b) == pytest.approx(want, abs=1e-12)
+    assert paired_p([5, 5], [5, 5]) == 1.0  # nothing to tell them apart
+    assert paired_p([2, 3, 4, 5], [1, 2, 3, 4]) == pytest.approx(1 / 16)  # 4 of 4 in favour
+    with pytest.raises(ValueError, match="integer"):
+        paired_p([1.5], [1.0])
+
+
+def test_the_exact_test_promotes_only_what_its_level_allows():
+    """Four unequal pairs, all in favour, with 16 that tie at the limit (Flapper's selection): the normal z (the
+    default) says +2.18 and promotes; the exact p is 1/16, above the 0.023 that z 2 stands for, so test "sign_flip"
+    keeps the best. Six in favour (p 1/64) clear both."""
+    from vidimit.refine import clears, judged, paired_z, promotes, z_level
+
+    assert z_level(2.0) == pytest.approx(0.02275, abs=1e-5) and z_level(0.0) == 0.5
+    best = score_of([600] * 4 + [1000] * 16)
+    four = score_of([700] * 4 + [1000] * 16)
+    six = score_of([700] * 6 + [1000] * 14)
+    best6 = score_of([600] * 6 + [1000] * 14)
+    assert paired_z(four.lengths, best.lengths) == pytest.approx(2.179, abs=1e-3)
+    exact = RefineConfig(test="sign_flip")
+    assert RefineConfig().test == "z"
+    assert promotes(four, best, RefineConfig()) and not promotes(four, best, exact)
+    assert promotes(six, best6, exact) and promotes(six, best6, RefineConfig())
+    assert not promotes(best, four, exact)
+    # final_z 1 (level 0.159) and confirm_z 0.5 (0.309) through the same rule: 3 of 3 in favour give p 1/8
+    three = ([700] * 3 + [1000] * 17, [600] * 3 + [1000] * 17)
+    assert clears(*three, 1.0, "sign_flip") and clears(*three, 0.5, "sign_flip")
+    assert not clears(*three, 2.0, "sign_flip") and clears(*three, 0.0, "sign_flip")
+    assert not clears(three[1], three[0], 0.0, "sign_flip") and not clears(three[1], three[0], 0.0, "z")
+    # what learn's lines say of a comparison, by the test that judged it
+    seen = {"z": 2.0238, "p": 0.03125}
+    assert judged(seen, 2.0, "sign_flip") == "z 2.02, exact p 0.031, needs p <= 0.023 (z 2)"
+    assert judged(seen, 2.0, "z") == "z 2.02, needs 2"

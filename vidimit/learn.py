@@ -54,7 +54,7 @@ from vidimit.inference import InferenceConfig
 from vidimit.phi import PhiConfig
 from vidimit.policy import PolicyConfig
 from vidimit.predictor import PredictorConfig
-from vidimit.refine import RefineConfig
+from vidimit.refine import RefineConfig, judged, z_level
 from vidimit.replay import ReplayConfig
 from vidimit.reward import RewardConfig
 from vidimit.runs import (
@@ -359,6 +359,8 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
     for key, name in checks.items():  # a check's outcome, not its episode lengths
         if key in refined:
             summary[f"{name}_z"] = refined[key]["z"]
+            if "p" in refined[key]:  # the exact test's p (since session 26)
+                summary[f"{name}_p"] = refined[key]["p"]
             summary[f"{name}_promoted"] = refined[key]["promoted"]
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
@@ -788,15 +790,16 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
             outcome += ("; no round beat the clone clearly on refine's own episodes either, so policy.pt is the "
                         "clone")
         sys.stderr.write(f"vidimit learn: refine: the last candidate (round {f['round']}) against the kept one "
-                         f"(round {f['kept_before']}, 0 = the clone): z {f['z']:.2f}, needs {cfg.refine.final_z:g} "
+                         f"(round {f['kept_before']}, 0 = the clone): {judged(f, cfg.refine.final_z, cfg.refine.test)} "
                          f"(refine__final_z): {outcome}\n")
     if res.confirmation is not None:
         c = res.confirmation
         out["refine_confirmation"] = c
         sys.stderr.write(f"vidimit learn: refine: confirmation on {c['episodes']} fresh episodes: candidate "
                          f"{c['runner_up']} {c['runner_up_mean_length']:.1f} steps against the kept "
-                         f"{c['kept_before']}'s {c['kept_mean_length']:.1f} (z {c['z']:.2f}, needs "
-                         f"{cfg.refine.confirm_z:g}): {'promoted' if c['promoted'] else 'not promoted'}\n")
+                         f"{c['kept_before']}'s {c['kept_mean_length']:.1f} "
+                         f"({judged(c, cfg.refine.confirm_z, cfg.refine.test)}): "
+                         f"{'promoted' if c['promoted'] else 'not promoted'}\n")
     if any(r.get("branch_skipped") for r in res.rounds):
         sys.stderr.write("vidimit learn: refine: the env does not replay an episode from its seed and cannot be "
                          "copied, so no branch was tried; use another refine__method\n")
@@ -811,8 +814,10 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
                          f"({cfg.refine.select_episodes} episodes of up to {res.episode_limit} steps); refine "
                          "skipped, policy.pt is the clone\n")
     elif not res.improved and res.final is None:
-        clearly = (f" clearly (by {cfg.refine.promote_z:g} standard errors, refine__promote_z)"
-                   if cfg.refine.promote_z > 0 else "")
+        z = cfg.refine.promote_z
+        clearly = ("" if z <= 0 else f" clearly (by {z:g} standard errors, refine__promote_z)" if cfg.refine.test == "z"
+                   else f" clearly (exact sign-flip p <= {z_level(z):.3f}, the level of {z:g} standard errors, "
+                   "refine__promote_z)")
         sys.stderr.write(f"vidimit learn: refine: no refined policy played longer{clearly} than the clone on refine's "
                          "own episodes; policy.pt is the clone\n")
     atomic_write_json(done, out)

@@ -78,6 +78,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Sequence
@@ -96,6 +97,7 @@ from vidimit.reward import RewardConfig, heuristic_reward, reward_dims
 METHODS = ("self_imitation", "dagger", "branch")
 PLAYERS = ("best", "latest")
 SPANS = ("last", "all")
+TESTS = ("sign_flip", "z")
 # one training seed's block of episode seeds, from RefineConfig.seed_base + _SEED_BLOCK * (seed % 1000): selection
 # at +0, round r's play at +_PLAY_OFFSET + r * play_episodes, the confirmation at +_CONFIRM_OFFSET
 _SEED_BLOCK = 10_000
@@ -202,6 +204,14 @@ class RefineConfig:
     evaluated below the clone at seeds 0 and 2), and on Flapper it plays as the plain rule did (seed 1: 115.20
     against 115.01, seeds 0 and 2 the same rounds kept). BENCHMARKS.md, "Session 6". Candidates whose lengths
     tie are not told apart by it.
+    test: how promote_z, final_z and confirm_z are judged. "z": the paired z reaches them. "sign_flip": the exact
+    one-sided p of a paired sign-flip test (`paired_p`) is at most the normal tail each z stands for (`z_level`:
+    z 2 -> 0.023, 1 -> 0.159, 0.5 -> 0.309); most Flapper selection pairs tie at the time limit, and there the
+    normal tail overstates a few unequal pairs (5 of 7 in favour: z +2.02, exact p 0.031). "z", measured (session
+    26; BENCHMARKS.md, "Session 26"): on Flapper seed 0 "sign_flip" refuses round 1 (the promotion the confirmation
+    undid), but then promotes round 3 by final_z (z 1.71, p 0.094), which the confirmation, judging only the
+    runner-up, keeps: 108.99 (55 crashes) on 200 fresh episodes against "z"'s round 2 119.44 (20) and the clone's
+    115.57 (30). Every comparison's p is in refine.json either way.
     """
 
     method: str = "branch"
@@ -233,12 +243,15 @@ class RefineConfig:
     play_share: float = 0.0  # > 0: the kept play's samples in a fine-tuning, at most this x the expert's; 0 = all
     anchor: float = 0.0  # > 0: each fine-tuning also matches the net it starts from (KL, this weight); 0 = off
     branch_noise: float = 0.0  # "branch": per-step probability of a random other action in play; 0 = greedy
+    test: str = "z"  # how promote_z / final_z / confirm_z are judged: "z" (the normal z) or "sign_flip" (exact p)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise InputError(f"refine method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.branch_span not in SPANS:
             raise InputError(f"refine branch_span must be one of {', '.join(SPANS)}, got {self.branch_span!r}")
+        if self.test not in TESTS:
+            raise InputError(f"refine test must be one of {', '.join(TESTS)}, got {self.test!r}")
         if self.play_from not in PLAYERS:
             raise InputError(f"refine play_from must be one of {', '.join(PLAYERS)}, got {self.play_from!r}")
         if self.env_steps < 0:
@@ -780,14 +793,57 @@ def paired_z(a: Sequence[float], b: Sequence[float]) -> float:
     return float(d.mean() / se)
 
 
+def paired_p(a: Sequence[int], b: Sequence[int]) -> float:
+    """The exact one-sided p of a paired sign-flip (permutation) test that a beats b: the chance, were each pair's
+    two episodes exchangeable, that randomly signed |a - b| sum to at least the observed sum(a - b). Pairs that tie
+    drop out. Exact where the normal tail of `paired_z` is not: Flapper's selection pairs mostly tie at the time
+    limit, so a few unequal ones decide, and 4 of 4 in favour give z +2.18 (normal tail 0.015) but p 1/16.
+    Episode lengths are integers; the sum's distribution is built by convolution, one pair at a time."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    if not np.all(d == np.round(d)):
+        raise ValueError("paired_p needs integer differences (episode lengths)")
+    v = np.abs(d[d != 0]).astype(np.int64)
+    if len(v) == 0:
+        return 1.0
+    off = int(v.sum())
+    dist = np.zeros(2 * off + 1)
+    dist[off] = 1.0
+    for x in v:  # each pair adds +x or -x with probability 1/2
+        nxt = np.zeros_like(dist)
+        nxt[x:] += 0.5 * dist[:len(dist) - x]
+        nxt[:len(dist) - x] += 0.5 * dist[x:]
+        dist = nxt
+    return float(min(1.0, dist[off + int(d.sum()):].sum()))
+
+
+def z_level(z: float) -> float:
+    """The one-sided normal tail of z: the p that "z standard errors" stands for (z 2 -> 0.0228)."""
+    return 0.5 * math.erfc(z / math.sqrt(2.0))
+
+
+def clears(a: Sequence[int], b: Sequence[int], need: float, test: str) -> bool:
+    """Whether lengths a beat b on the same seeds by `need` (a z); "sign_flip": the exact p at most the level
+    z_level(need) stands for; "z": paired_z at least need (its normal tail overstates few unequal pairs)."""
+    if test == "z":
+        return paired_z(a, b) >= need
+    return paired_p(a, b) <= z_level(need)
+
+
+def judged(c: dict[str, Any], need: float, test: str) -> str:
+    """One comparison (a dict with its "z" and, since session 26, "p") and what it needed, for a message."""
+    if test == "z" or "p" not in c:
+        return f"z {c['z']:.2f}, needs {need:g}"
+    return f"z {c['z']:.2f}, exact p {c['p']:.3f}, needs p <= {z_level(need):.3f} (z {need:g})"
+
+
 def promotes(cand: Score, best: Score, cfg: RefineConfig, z: float | None = None) -> bool:
     """Whether a candidate replaces the best so far: a better Score.key(), and with a margin z > 0 (default
-    cfg.promote_z; the final check passes cfg.final_z) also paired episode lengths at least that many standard
-    errors above the best's."""
+    cfg.promote_z; the final check passes cfg.final_z) also paired episode lengths that clear it (`clears`, by
+    cfg.test)."""
     need = cfg.promote_z if z is None else z
     if not cand.key() > best.key():
         return False
-    return need <= 0 or paired_z(cand.lengths, best.lengths) >= need
+    return need <= 0 or clears(cand.lengths, best.lengths, need, cfg.test)
 
 
 def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
@@ -1090,6 +1146,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept, **extra})
             cands.append(cand)
             scores.append(sc)
+            row["vs_best"] = {"round": best_round, "z": paired_z(sc.lengths, best_score.lengths),
+                              "p": paired_p(sc.lengths, best_score.lengths)}  # what promote_z judged
             if promotes(sc, best_score, cfg):
                 best, best_score, best_round = cand, sc, r
                 row["best"] = True
@@ -1102,7 +1160,8 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         if cfg.final_z > 0 and last > 0 and best_round != last:
             z = paired_z(scores[last].lengths, best_score.lengths)
             promoted = promotes(scores[last], best_score, cfg, z=cfg.final_z)
-            final = {"round": last, "kept_before": best_round, "z": z, "promoted": promoted}
+            final = {"round": last, "kept_before": best_round, "z": z,
+                     "p": paired_p(scores[last].lengths, best_score.lengths), "promoted": promoted}
             if log is not None:
                 log("refine/final_z", steps, z)
             if promoted:
@@ -1124,10 +1183,11 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             play_s += time.perf_counter() - tp
             steps += a.env_steps + b.env_steps
             z = paired_z(a.lengths, b.lengths)
-            promoted = bool(z >= cfg.confirm_z)
+            promoted = clears(a.lengths, b.lengths, cfg.confirm_z, cfg.test)
             confirmation = {"runner_up": ru, "kept_before": best_round, "episodes": len(seeds),
                             "runner_up_mean_length": a.mean_length, "kept_mean_length": b.mean_length,
                             "runner_up_lengths": list(a.lengths), "kept_lengths": list(b.lengths), "z": z,
+                            "p": paired_p(a.lengths, b.lengths),
                             "promoted": promoted, "env_steps": steps}
             if log is not None:
                 log("refine/confirm_z", steps, z)
