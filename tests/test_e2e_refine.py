@@ -42,6 +42,7 @@ def run(rec, tmp_path_factory) -> Path:
     # refine's outcome is said once: the final check's line carries "the clone is kept" when nothing beat it
     assert r.stderr.count("policy.pt is the clone") <= 1, r.stderr[-3000:]
     (run_dir.parent / "tiny.stderr").write_text(r.stderr)  # beside the run, not in it
+    (run_dir.parent / "tiny.stdout").write_text(r.stdout)
     return run_dir
 
 
@@ -106,6 +107,12 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     best = kept_round(cands, RefineConfig(**cfg["refine"]), c)
     assert ("policy.pt is the clone" in said) == (best == 0), said[-3000:]
     assert s["refine_best_round"] == best
+    # the table's refine row ends with what chose policy.pt: the fresh-seed means, the kept one first
+    other = c["kept_before"] if c["promoted"] else c["runner_up"]
+    means = {c["runner_up"]: c["runner_up_mean_length"], c["kept_before"]: c["kept_mean_length"]}
+    row = next(ln for ln in (run.parent / "tiny.stdout").read_text().splitlines() if ln.startswith("refine "))
+    assert (f"on {c['episodes']} fresh episodes round {best} {means[best]:.0f} against round {other}'s "
+            f"{means[other]:.0f}") in row, row
     assert _same(run / "policy.pt", run / "policy_bc.pt") == (best == 0)
     from vidimit.viewer import read_rrd_summary
 

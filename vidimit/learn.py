@@ -362,6 +362,11 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
             if "p" in refined[key]:  # the exact test's p (since session 26)
                 summary[f"{name}_p"] = refined[key]["p"]
             summary[f"{name}_promoted"] = refined[key]["promoted"]
+    if "refine_confirmation" in refined:  # what the confirmation saw, for the table: its means on the fresh seeds
+        c = refined["refine_confirmation"]
+        summary["refine_confirm_episodes"] = c["episodes"]
+        summary["refine_confirm_mean_lengths"] = {str(c["runner_up"]): c["runner_up_mean_length"],
+                                                  str(c["kept_before"]): c["kept_mean_length"]}
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
         summary["truth_agreement"] = float(np.mean(agree))
@@ -911,6 +916,18 @@ def plot_metrics(run: str | Path) -> list[Path]:
     return written
 
 
+def confirmed(s: dict[str, Any]) -> str:
+    """The confirmation's fresh-seed means, kept one first, for the table's refine row: the selection means before
+    them are the luckiest of several, and after a swap they are not what chose policy.pt."""
+    means = s.get("refine_confirm_mean_lengths")
+    if not means:
+        return ""
+    kept = str(s["refine_best_round"])
+    other = next(k for k in means if k != kept)
+    return (f"; on {s['refine_confirm_episodes']} fresh episodes round {kept} {means[kept]:.0f} against round "
+            f"{other}'s {means[other]:.0f}")
+
+
 def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
     rows: list[tuple[str, str]] = [
         ("run folder", str(run)),
@@ -947,7 +964,8 @@ def format_summary(s: dict[str, Any], run: Path | str = "") -> str:
         rows.append(("refine", f"{s['refine_env_steps']} env steps{grew}, {s['refine_rounds']} rounds "
                                f"({s['refine_method']}), kept round {s['refine_best_round']} (0 = the clone): "
                                f"mean episode length {s['refine_clone_mean_length']:.0f} -> "
-                               f"{s['refine_best_mean_length']:.0f} on refine's episodes, {s['refine_seconds']:.0f} s"))
+                               f"{s['refine_best_mean_length']:.0f} on refine's episodes{confirmed(s)}, "
+                               f"{s['refine_seconds']:.0f} s"))
     else:
         rows.append(("refine", "off"))
     rows.append(("wall time", f"{s['wall_seconds']:.0f} s"))
