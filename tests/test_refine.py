@@ -435,15 +435,17 @@ def test_paired_z_and_promote_z_keep_the_best_unless_clearly_beaten():
 
 
 def test_paired_p_is_the_exact_sign_flip_tail():
-    """Against an independent oracle: every one of the 2^k sign patterns of the unequal pairs, counted."""
+    """Against an independent oracle: every one of the 2^k sign patterns of the unequal pairs, counted. Small
+    differences take paired_p's histogram path, large ones its enumeration; both are checked."""
     import itertools
 
     from vidimit.refine import paired_p
 
     rng = np.random.default_rng(0)
-    for _ in range(300):
-        k = int(rng.integers(0, 10))
-        a, b = rng.integers(0, 40, k), rng.integers(0, 40, k)
+    for i in range(300):
+        k = int(rng.integers(0, 12))
+        top = (4, 40, 1000)[i % 3]
+        a, b = rng.integers(0, top, k), rng.integers(0, top, k)
         d = (a - b)[a != b]
         patterns = itertools.product([1, -1], repeat=len(d))
         want = np.mean([np.abs(d) @ np.array(s) >= d.sum() for s in patterns]) if len(d) else 1.0

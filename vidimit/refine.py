@@ -798,14 +798,22 @@ def paired_p(a: Sequence[int], b: Sequence[int]) -> float:
     two episodes exchangeable, that randomly signed |a - b| sum to at least the observed sum(a - b). Pairs that tie
     drop out. Exact where the normal tail of `paired_z` is not: Flapper's selection pairs mostly tie at the time
     limit, so a few unequal ones decide, and 4 of 4 in favour give z +2.18 (normal tail 0.015) but p 1/16.
-    Episode lengths are integers; the sum's distribution is built by convolution, one pair at a time."""
+    Episode lengths are integers; the sum's null distribution is built exactly, by whichever is smaller: every one
+    of the 2^k signed sums (few unequal pairs), or its histogram by convolution, one pair at a time (many pairs of
+    short episodes)."""
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
     if not np.all(d == np.round(d)):
         raise ValueError("paired_p needs integer differences (episode lengths)")
     v = np.abs(d[d != 0]).astype(np.int64)
+    obs = int(d.sum())
     if len(v) == 0:
         return 1.0
     off = int(v.sum())
+    if 2 ** len(v) <= 2 * off + 1:
+        sums = np.zeros(1, np.int64)
+        for x in v:
+            sums = np.concatenate([sums + x, sums - x])
+        return float(np.mean(sums >= obs))
     dist = np.zeros(2 * off + 1)
     dist[off] = 1.0
     for x in v:  # each pair adds +x or -x with probability 1/2
@@ -813,7 +821,7 @@ def paired_p(a: Sequence[int], b: Sequence[int]) -> float:
         nxt[x:] += 0.5 * dist[:len(dist) - x]
         nxt[:len(dist) - x] += 0.5 * dist[x:]
         dist = nxt
-    return float(min(1.0, dist[off + int(d.sum()):].sum()))
+    return float(min(1.0, dist[off + obs:].sum()))
 
 
 def z_level(z: float) -> float:
