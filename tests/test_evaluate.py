@@ -236,6 +236,35 @@ def test_cli_compare_side_by_side(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert main(["compare"]) == 2
 
 
+@pytest.mark.parametrize("env_id, n_actions", [(FLAPPER, 2), ("vidimit/Catcher-v0", 3)])
+def test_cli_compare_pairs_every_method_with_the_first_policy(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                              env_id: str, n_actions: int) -> None:
+    """Every other row against the first RUN|POLICY (not the expert before it), episode by episode: against an
+    oracle, each policy evaluated alone on the same seeds. A policy against itself is "cannot tell apart"."""
+    paths = []
+    for a in (0, n_actions - 1):
+        paths.append(tmp_path / f"always{a}.pt")
+        save_policy(paths[-1], constant_policy(a, n_actions), {"env_id": env_id, "env_kwargs": {}})
+    args = ["compare", *map(str, paths), str(paths[0]), "--expert", "--episodes", "4", "--max-steps", "150"]
+    assert main([*args, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["paired_against"] == str(paths[0])
+    expert, first, other, again = out["methods"]
+    assert "paired" not in first
+    alone = [evaluate(constant_policy(a, n_actions), env_id, {}, episodes=4, seed=1000, max_steps=150,
+                      progress=False).returns for a in (0, n_actions - 1)]
+    for row, ret in ((other, alone[1]), (expert, np.asarray(expert["returns"]))):
+        d = ret - alone[0]
+        p = row["paired"]
+        assert p["mean_diff"] == pytest.approx(d.mean()) and p["se"] == pytest.approx(d.std(ddof=1) / 2)
+        assert (p["better"], p["equal"], p["worse"]) == ((d > 0).sum(), (d == 0).sum(), (d < 0).sum())
+    assert again["paired"] == {"mean_diff": 0.0, "se": 0.0, "z": 0.0, "better": 0, "equal": 4, "worse": 0}
+    assert main(args) == 0
+    said = capsys.readouterr().out.splitlines()
+    assert "vs the first" in said[1] and said[-1].startswith("paired: every method on the same 4 seeds")
+    assert str(paths[0]) in said[-1].split("apart: ")[1].split(", ")  # itself: within the noise
+
+
 def test_cli_rerun_save_writes_eval_recording(run_dir: Path) -> None:
     pytest.importorskip("vidimit.viewer")
     assert main(["evaluate", str(run_dir), "--episodes", "1", "--max-steps", "20", "--rerun", "save", "--quiet"]) == 0

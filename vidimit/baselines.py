@@ -278,22 +278,30 @@ def compare_command(policies: Sequence[str], *, expert: bool = False, bc_true: s
         rows.append((name, evaluate(policy, env_id, kwargs, progress=True, **common)))
 
     ref = {name: res.mean_return for name, res in rows if name in ("expert", "bc-true")}
-    out = {"env_id": env_id, "env_kwargs": kwargs, "methods": []}
-    for name, res in rows:
+    base = len(rows) - len(loaded) if loaded else 0  # the first RUN|POLICY, else the first row
+    out = {"env_id": env_id, "env_kwargs": kwargs, "methods": [], "paired_against": rows[base][0]}
+    for i, (name, res) in enumerate(rows):
         d = {"name": name, **res.to_dict()}
         for r, v in ref.items():
             d[f"pct_of_{r.replace('-', '_')}"] = 100 * res.mean_return / v if v else None
+        if i != base:
+            d["paired"] = paired_returns(res.returns, rows[base][1].returns)
         out["methods"].append(d)
     if as_json:
         sys.stdout.write(json.dumps(out) + "\n")
         return out
-    head = ["method", "return", "length", "score", "action rates"] + [f"% {r}" for r in ref]
+    paired = len(rows) > 1
+    head = (["method", "return", "length", "score", "action rates"] + [f"% {r}" for r in ref]
+            + (["vs the first: paired diff (z; better/equal/worse)"] if paired else []))
     table = [head]
     for d in out["methods"]:
         score = "-" if d["mean_score"] is None else f"{d['mean_score']:.2f} ± {d['std_score']:.2f}"
+        pr = d.get("paired")
+        vs = "-" if pr is None else (f"{pr['mean_diff']:+.2f} ± {fmt(pr['se'], '.2f')} (z {fmt(pr['z'], '+.2f')}; "
+                                     f"{pr['better']}/{pr['equal']}/{pr['worse']})")
         table.append([d["name"], f"{d['mean_return']:.2f} ± {d['std_return']:.2f}",
                       f"{d['mean_length']:.1f}", score, " ".join(f"{r:.3f}" for r in d["action_rates"])]
-                     + [f"{d[f'pct_of_{r.replace(chr(45), chr(95))}']:.1f}" for r in ref])
+                     + [f"{d[f'pct_of_{r.replace(chr(45), chr(95))}']:.1f}" for r in ref] + ([vs] if paired else []))
     widths = [max(len(row[i]) for row in table) for i in range(len(head))]
     lines = [f"compare on {env_id}{' ' + str(kwargs) if kwargs else ''}, {episodes} episodes, "
              f"seeds {seed}..{seed + episodes - 1}"]
@@ -301,5 +309,30 @@ def compare_command(policies: Sequence[str], *, expert: bool = False, bc_true: s
         lines.append("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
         if k == 0:
             lines.append("  ".join("-" * w for w in widths))
+    if paired:
+        close = [d["name"] for d in out["methods"]
+                 if d.get("paired") and d["paired"]["z"] is not None and abs(d["paired"]["z"]) < 2]
+        lines.append(f"paired: every method on the same {episodes} seeds, its return minus {rows[base][0]}'s, ± its "
+                     "standard error" + (f"; within 2 standard errors, so {episodes} episodes cannot tell them "
+                                         f"apart: {', '.join(close)}" if close else ""))
     sys.stdout.write("\n".join(lines) + "\n")
     return out
+
+
+def fmt(v: float | None, spec: str) -> str:
+    """A figure for a table, "-" where there is none."""
+    return "-" if v is None else format(v, spec)
+
+
+def paired_returns(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
+    """a against b, episode by episode on the same seeds: the mean difference, its standard error, the paired z
+    (vidimit.refine.paired_z) and how many episodes a did better, the same, worse. Two policies' means on 50
+    episodes differ by a few points by luck alone; the pairing removes the seeds' share of it."""
+    from vidimit.refine import paired_z
+
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None  # None: one episode has no spread
+    z = paired_z(a, b) if len(d) > 1 else None
+    z = None if z is None or not np.isfinite(z) else z  # +-inf (every episode by the same amount) is no JSON
+    return {"mean_diff": float(d.mean()), "se": se, "z": z, "better": int((d > 0).sum()),
+            "equal": int((d == 0).sum()), "worse": int((d < 0).sum())}
