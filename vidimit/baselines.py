@@ -297,7 +297,7 @@ def compare_command(policies: Sequence[str], *, expert: bool = False, bc_true: s
     for d in out["methods"]:
         score = "-" if d["mean_score"] is None else f"{d['mean_score']:.2f} ± {d['std_score']:.2f}"
         pr = d.get("paired")
-        vs = "-" if pr is None else (f"{pr['mean_diff']:+.2f} ± {fmt(pr['se'], '.2f')} (z {fmt(pr['z'], '+.2f')}; "
+        vs = "-" if pr is None else (f"{pr['mean_diff']:+.2f} ± {_fmt(pr['se'], '.2f')} (z {_fmt(pr['z'], '+.2f')}; "
                                      f"{pr['better']}/{pr['equal']}/{pr['worse']})")
         table.append([d["name"], f"{d['mean_return']:.2f} ± {d['std_return']:.2f}",
                       f"{d['mean_length']:.1f}", score, " ".join(f"{r:.3f}" for r in d["action_rates"])]
@@ -319,7 +319,7 @@ def compare_command(policies: Sequence[str], *, expert: bool = False, bc_true: s
     return out
 
 
-def fmt(v: float | None, spec: str) -> str:
+def _fmt(v: float | None, spec: str) -> str:
     """A figure for a table, "-" where there is none."""
     return "-" if v is None else format(v, spec)
 
