@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vidimit.refine import RefineConfig, Score, clears, promotes
+from vidimit.refine import RefineConfig, Score, clears, compared, promotes
 
 
 def score_of(lengths: list[int], terminated: int = 0) -> Score:
@@ -38,6 +38,7 @@ def kept_round(rows: list[dict], cfg: RefineConfig, confirmation: dict | None = 
     others = [r for r in rows if r is not best]
     runner_up = max(others, key=lambda r: (score(r).key(), -r["round"]))
     assert confirmation["runner_up"] == runner_up["round"], confirmation
-    cleared = clears(confirmation["runner_up_lengths"], confirmation["kept_lengths"], cfg.confirm_z, cfg.test)
+    fresh = compared(confirmation["runner_up_lengths"], confirmation["kept_lengths"])
+    cleared = clears(fresh, cfg.confirm_z, cfg.test)
     assert confirmation["promoted"] == cleared, confirmation
     return confirmation["runner_up"] if confirmation["promoted"] else best["round"]

@@ -460,7 +460,7 @@ def test_the_exact_test_promotes_only_what_its_level_allows():
     """Four unequal pairs, all in favour, with 16 that tie at the limit (Flapper's selection): the normal z (the
     default) says +2.18 and promotes; the exact p is 1/16, above the 0.023 that z 2 stands for, so test "sign_flip"
     keeps the best. Six in favour (p 1/64) clear both."""
-    from vidimit.refine import clears, judged, paired_z, promotes, z_level
+    from vidimit.refine import clears, compared, judged, paired_z, promotes, z_level
 
     assert z_level(2.0) == pytest.approx(0.02275, abs=1e-5) and z_level(0.0) == 0.5
     best = score_of([600] * 4 + [1000] * 16)
@@ -474,10 +474,12 @@ def test_the_exact_test_promotes_only_what_its_level_allows():
     assert promotes(six, best6, exact) and promotes(six, best6, RefineConfig())
     assert not promotes(best, four, exact)
     # final_z 1 (level 0.159) and confirm_z 0.5 (0.309) through the same rule: 3 of 3 in favour give p 1/8
-    three = ([700] * 3 + [1000] * 17, [600] * 3 + [1000] * 17)
-    assert clears(*three, 1.0, "sign_flip") and clears(*three, 0.5, "sign_flip")
-    assert not clears(*three, 2.0, "sign_flip") and clears(*three, 0.0, "sign_flip")
-    assert not clears(three[1], three[0], 0.0, "sign_flip") and not clears(three[1], three[0], 0.0, "z")
+    won, lost = [700] * 3 + [1000] * 17, [600] * 3 + [1000] * 17
+    three, lost = compared(won, lost), compared(lost, won)
+    assert three["p"] == pytest.approx(1 / 8)
+    assert clears(three, 1.0, "sign_flip") and clears(three, 0.5, "sign_flip")
+    assert not clears(three, 2.0, "sign_flip") and clears(three, 0.0, "sign_flip")
+    assert not clears(lost, 0.0, "sign_flip") and not clears(lost, 0.0, "z")
     # what learn's lines say of a comparison, by the test that judged it
     seen = {"z": 2.0238, "p": 0.03125}
     assert judged(seen, 2.0, "sign_flip") == "z 2.02, exact p 0.031, needs p <= 0.023 (z 2)"

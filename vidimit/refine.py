@@ -829,17 +829,23 @@ def z_level(z: float) -> float:
     return 0.5 * math.erfc(z / math.sqrt(2.0))
 
 
-def clears(a: Sequence[int], b: Sequence[int], need: float, test: str) -> bool:
-    """Whether lengths a beat b on the same seeds by `need` (a z); "sign_flip": the exact p at most the level
-    z_level(need) stands for; "z": paired_z at least need (its normal tail overstates few unequal pairs)."""
+def compared(a: Sequence[int], b: Sequence[int]) -> dict[str, float]:
+    """Lengths a against b on the same seeds: {"z": paired_z, "p": paired_p}, what refine records of a comparison
+    and what `clears` judges, so the record is what was judged."""
+    return {"z": paired_z(a, b), "p": paired_p(a, b)}
+
+
+def clears(c: dict[str, float], need: float, test: str) -> bool:
+    """Whether a comparison (`compared`) beats by `need` (a z); "sign_flip": its exact p at most the level
+    z_level(need) stands for; "z": its paired z at least need (the normal tail overstates few unequal pairs)."""
     if test == "z":
-        return paired_z(a, b) >= need
-    return paired_p(a, b) <= z_level(need)
+        return c["z"] >= need
+    return c["p"] <= z_level(need)
 
 
 def judged(c: dict[str, Any], need: float, test: str) -> str:
-    """One comparison (a dict with its "z" and, since session 26, "p") and what it needed, for a message."""
-    if test == "z" or "p" not in c:
+    """One comparison (a dict with its "z" and "p") and what it needed, for a message."""
+    if test == "z":
         return f"z {c['z']:.2f}, needs {need:g}"
     return f"z {c['z']:.2f}, exact p {c['p']:.3f}, needs p <= {z_level(need):.3f} (z {need:g})"
 
@@ -851,7 +857,7 @@ def promotes(cand: Score, best: Score, cfg: RefineConfig, z: float | None = None
     need = cfg.promote_z if z is None else z
     if not cand.key() > best.key():
         return False
-    return need <= 0 or clears(cand.lengths, best.lengths, need, cfg.test)
+    return need <= 0 or clears(compared(cand.lengths, best.lengths), need, cfg.test)
 
 
 def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
@@ -1154,8 +1160,7 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept, **extra})
             cands.append(cand)
             scores.append(sc)
-            row["vs_best"] = {"round": best_round, "z": paired_z(sc.lengths, best_score.lengths),
-                              "p": paired_p(sc.lengths, best_score.lengths)}  # what promote_z judged
+            row["vs_best"] = {"round": best_round, **compared(sc.lengths, best_score.lengths)}  # promote_z's
             if promotes(sc, best_score, cfg):
                 best, best_score, best_round = cand, sc, r
                 row["best"] = True
@@ -1166,12 +1171,11 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         final = None
         last = len(cands) - 1
         if cfg.final_z > 0 and last > 0 and best_round != last:
-            z = paired_z(scores[last].lengths, best_score.lengths)
             promoted = promotes(scores[last], best_score, cfg, z=cfg.final_z)
-            final = {"round": last, "kept_before": best_round, "z": z,
-                     "p": paired_p(scores[last].lengths, best_score.lengths), "promoted": promoted}
+            final = {"round": last, "kept_before": best_round, **compared(scores[last].lengths, best_score.lengths),
+                     "promoted": promoted}
             if log is not None:
-                log("refine/final_z", steps, z)
+                log("refine/final_z", steps, final["z"])
             if promoted:
                 best, best_score, best_round = cands[last], scores[last], last
                 rows[last]["best"] = True
@@ -1190,15 +1194,14 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             b = score_policy(best, src, seeds, limit, engine=eng, each=tick)
             play_s += time.perf_counter() - tp
             steps += a.env_steps + b.env_steps
-            z = paired_z(a.lengths, b.lengths)
-            promoted = clears(a.lengths, b.lengths, cfg.confirm_z, cfg.test)
+            cmp = compared(a.lengths, b.lengths)
+            promoted = clears(cmp, cfg.confirm_z, cfg.test)
             confirmation = {"runner_up": ru, "kept_before": best_round, "episodes": len(seeds),
                             "runner_up_mean_length": a.mean_length, "kept_mean_length": b.mean_length,
-                            "runner_up_lengths": list(a.lengths), "kept_lengths": list(b.lengths), "z": z,
-                            "p": paired_p(a.lengths, b.lengths),
+                            "runner_up_lengths": list(a.lengths), "kept_lengths": list(b.lengths), **cmp,
                             "promoted": promoted, "env_steps": steps}
             if log is not None:
-                log("refine/confirm_z", steps, z)
+                log("refine/confirm_z", steps, cmp["z"])
             if promoted:
                 best, best_round = cands[ru], ru
                 rows[ru]["best"] = True
