@@ -202,6 +202,10 @@ def main() -> int:
                   f"{c['runner_up_mean_length']:.1f} against the kept round {c['kept_before']}'s "
                   f"{c['kept_mean_length']:.1f}, z {c['z']:+.2f}: "
                   + ("promoted" if c["promoted"] else "not promoted"))
+            if "clone" in c:
+                k = c["clone"]
+                print(f"  the clone on the same episodes: {k['mean_length']:.1f} against round {k['against']}, z "
+                      f"{k['z']:+.2f}: " + ("the clone is kept" if k["promoted"] else f"round {k['against']} is kept"))
         print(f"rank correlation, selection against evaluation: {rho:+.2f}; best on the evaluation: round "
               f"{best_eval} ({max(evs):.2f}), kept: round {res.best_round} ({kept_eval:.2f})", flush=True)
         atomic_write_json(args.json, out)

@@ -19,7 +19,8 @@ def score_of(lengths: list[int], terminated: int = 0) -> Score:
 def kept_round(rows: list[dict], cfg: RefineConfig, confirmation: dict | None = None) -> int:
     """confirmation: refine.json's `refine_confirmation`, where one ran: it must start from the round the rule
     keeps, judge the best-scored other candidate, and swap them exactly when its fresh lengths clear confirm_z (by
-    cfg.test)."""
+    cfg.test); where the clone played too, it replaces the one chosen exactly when its lengths clear confirm_z
+    against that one's."""
 
     def score(r: dict) -> Score:
         est = float("nan") if r["est_reward"] is None else r["est_reward"]
@@ -41,4 +42,15 @@ def kept_round(rows: list[dict], cfg: RefineConfig, confirmation: dict | None = 
     fresh = compared(confirmation["runner_up_lengths"], confirmation["kept_lengths"])
     cleared = clears(fresh, cfg.confirm_z, cfg.test)
     assert confirmation["promoted"] == cleared, confirmation
-    return confirmation["runner_up"] if confirmation["promoted"] else best["round"]
+    chosen = confirmation["runner_up"] if confirmation["promoted"] else best["round"]
+    # the clone plays the same fresh seeds when neither of the two is the clone (confirm_clone, if 5 triples fit)
+    if "clone" in confirmation:
+        assert cfg.confirm_clone and 0 not in (best["round"], runner_up["round"]), confirmation
+        k = confirmation["clone"]
+        assert k["against"] == chosen, confirmation
+        against = confirmation["runner_up_lengths"] if confirmation["promoted"] else confirmation["kept_lengths"]
+        assert k["promoted"] == clears(compared(k["lengths"], against), cfg.confirm_z, cfg.test), confirmation
+        if k["promoted"]:
+            chosen = 0
+    assert confirmation["chosen"] == chosen, confirmation
+    return chosen

@@ -89,9 +89,16 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     # the budget left allows in the worst case (both episodes to the limit), up to confirm_episodes, and is said once
     ref = json.loads((run / "refine.json").read_text())
     c = ref["refine_confirmation"]
-    before = c["env_steps"] - sum(c["runner_up_lengths"]) - sum(c["kept_lengths"])
+    clone = c.get("clone", {"lengths": []})
+    before = c["env_steps"] - sum(c["runner_up_lengths"]) - sum(c["kept_lengths"]) - sum(clone["lengths"])
     limit = cfg["refine"]["max_episode_steps"]
-    assert c["episodes"] == min(cfg["refine"]["confirm_episodes"], (s["refine_budget"] - before) // (2 * limit)) >= 5
+
+    def fit(players: int) -> int:
+        return min(cfg["refine"]["confirm_episodes"], (s["refine_budget"] - before) // (players * limit))
+
+    # the clone plays too exactly when neither of the two is the clone and 5 triples fit
+    assert ("clone" in c) == (0 not in (c["runner_up"], c["kept_before"]) and fit(3) >= 5), c
+    assert c["episodes"] == fit(3 if "clone" in c else 2) >= 5
     assert len(c["runner_up_lengths"]) == len(c["kept_lengths"]) == c["episodes"]
     assert s["refine_env_steps"] == c["env_steps"]
     assert s["refine_confirm_promoted"] == c["promoted"] and s["refine_confirm_z"] == c["z"]
@@ -108,11 +115,16 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     assert ("policy.pt is the clone" in said) == (best == 0), said[-3000:]
     assert s["refine_best_round"] == best
     # the table's refine row ends with what chose policy.pt: the fresh-seed means, the kept one first
-    other = c["kept_before"] if c["promoted"] else c["runner_up"]
     means = {c["runner_up"]: c["runner_up_mean_length"], c["kept_before"]: c["kept_mean_length"]}
+    if "clone" in c:
+        means[0] = c["clone"]["mean_length"]
+
+    def name(r: int) -> str:
+        return "the clone" if r == 0 else f"round {r}"
+
+    others = " and ".join(f"{name(r)}'s {m:.0f}" for r, m in means.items() if r != best)
     row = next(ln for ln in (run.parent / "tiny.stdout").read_text().splitlines() if ln.startswith("refine "))
-    assert (f"on {c['episodes']} fresh episodes round {best} {means[best]:.0f} against round {other}'s "
-            f"{means[other]:.0f}") in row, row
+    assert f"on {c['episodes']} fresh episodes {name(best)} {means[best]:.0f} against {others}" in row, row
     assert _same(run / "policy.pt", run / "policy_bc.pt") == (best == 0)
     from vidimit.viewer import read_rrd_summary
 

@@ -45,6 +45,37 @@ def test_a_run_made_before_the_confirmation_resumes_without_it():
     assert config_from_dict(d).refine.confirm_episodes == 0
     d["refine"]["confirm_episodes"] = 7
     assert config_from_dict(d).refine.confirm_episodes == 7
+    # the clone's place in the confirmation (session 27) likewise: on by default, off for a run from before it
+    assert LearnConfig().refine.confirm_clone is True and config_from_dict(d).refine.confirm_clone is True
+    del d["refine"]["confirm_clone"]
+    assert config_from_dict(d).refine.confirm_clone is False
+
+
+def test_refine_png_shows_the_one_off_checks_in_a_panel_of_their_own(tmp_path):
+    """refine/final_z and refine/confirm_z are one point each: not curves, but what chose policy.pt, so refine.png
+    draws them together in one more panel; a one-point metric that is not a z (a stage's seconds) gets none."""
+    import matplotlib.image as mpimg
+
+    from vidimit.learn import plot_metrics
+    from vidimit.runs import MetricsLog
+
+    def heights(with_checks: bool) -> tuple[int, int]:
+        run = tmp_path / str(with_checks)
+        log = MetricsLog(run / "metrics.jsonl")
+        for step, v in ((0, 870.0), (9000, 980.0), (18000, 960.0)):
+            log.log("refine/mean_length", v, step)
+            log.log("refine/best_mean_length", 980.0, step)
+        log.log("policy/train_balanced_accuracy", 0.9, 0)  # one point, not a z: no panel, no figure
+        if with_checks:
+            log.log("refine/final_z", -0.78, 18000)
+            log.log("refine/confirm_z", 3.62, 30000)
+        log.close()
+        paths = plot_metrics(run)
+        assert [p.name for p in paths] == ["refine.png"]
+        return mpimg.imread(paths[0]).shape[:2]
+
+    (h0, w0), (h1, w1) = heights(False), heights(True)
+    assert w0 == w1 and h1 == pytest.approx(h0 * 3 / 2, abs=2)  # 2 panels, then 3
 
 
 @pytest.fixture(scope="module")

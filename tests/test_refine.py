@@ -278,6 +278,69 @@ def test_confirmation_judges_the_runner_up_on_fresh_seeds_only(clone, monkeypatc
     assert res.env_steps <= cfg.env_steps and [s for s, _ in logged["refine/confirm_z"]] == [c["env_steps"]]
 
 
+@pytest.mark.parametrize("fresh, chosen", [
+    (([90, 100, 80, 100, 95, 85], [70, 90, 50, 100, 70, 60], [60, 80, 40, 90, 60, 50]), 2),  # round 2 wins
+    (([50, 60, 40, 70, 50, 45], [70, 90, 50, 100, 70, 60], [95, 100, 85, 100, 90, 80]), 0),  # the clone beats round 1
+    (([90, 100, 80, 100, 95, 85], [70, 90, 50, 100, 70, 60], [80, 95, 60, 100, 85, 70]), 2),  # ... not round 2
+    (([50, 60, 40, 70, 50, 45], [70, 90, 50, 100, 70, 60], None), 1),  # confirm_clone off: two-way, as before
+])
+def test_confirmation_plays_the_clone_too_when_a_round_is_kept(clone, monkeypatch, fresh, chosen):
+    """Round 1 beat the clone by promote_z on the selection seeds and round 2 is the runner-up: neither is the
+    clone, so the clone plays the fresh seeds too, and replaces the one the runner-up's comparison chose if it
+    beats THAT one there by confirm_z. The selection seeds' luck cannot keep a round the clone plays better than."""
+    import vidimit.refine as refine_mod
+
+    policy, frames, actions = clone
+    ru, kept, clone_fresh = fresh
+    scripted = iter([[50, 60, 40, 70, 50, 45], [100, 100, 95, 100, 100, 98], [95, 100, 90, 100, 100, 96],
+                     ru, kept] + ([clone_fresh] if clone_fresh is not None else []))
+    calls: list[tuple[object, list[int]]] = []
+
+    def fake(pol, env, seeds, *args, **kwargs):
+        calls.append((pol, list(seeds)))
+        return score_of(next(scripted))
+
+    monkeypatch.setattr(refine_mod, "score_policy", fake)
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 6_000, "select_episodes": 6, "confirm_episodes": 6,
+                          "confirm_clone": clone_fresh is not None})
+    logged: dict[str, list[tuple[int, float]]] = {}
+    seen: list[int] = []
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=3, progress=False,
+                        on_best=lambda p, row: seen.append(row["round"]),
+                        log=lambda m, s, v: logged.setdefault(m, []).append((s, v)))
+    c = res.confirmation
+    assert c is not None and c["kept_before"] == 1 and c["runner_up"] == 2 and c["episodes"] == 6
+    assert c["chosen"] == res.best_round == chosen == kept_round(res.rounds, cfg, c)
+    assert res.policy is res.candidates[chosen] and seen[-1] == chosen and seen[:2] == [0, 1]
+    assert ("clone" in c) == (clone_fresh is not None) and res.env_steps <= cfg.env_steps
+    if clone_fresh is None:
+        assert len(calls) == 5 and "refine/confirm_clone_z" not in logged
+        return
+    (pc, sc) = calls[-1]  # the clone, on the same fresh seeds as the other two
+    assert pc is res.candidates[0] and sc == calls[-2][1] == calls[-3][1] == confirm_seeds(cfg, 3)
+    k = c["clone"]
+    assert k["against"] == (2 if c["promoted"] else 1) and k["promoted"] == (chosen == 0)
+    assert k["z"] == pytest.approx(refine_mod.paired_z(clone_fresh, ru if c["promoted"] else kept))
+    assert [s for s, _ in logged["refine/confirm_clone_z"]] == [c["env_steps"]]
+
+
+def test_the_clone_sits_out_the_confirmation_when_five_triples_do_not_fit(clone, monkeypatch):
+    """Room for 5 pairs but not 5 triples: the confirmation is the two-way one, not skipped."""
+    import vidimit.refine as refine_mod
+
+    policy, frames, actions = clone
+    scripted = iter([[50, 60, 40, 70, 50, 45], [100, 100, 95, 100, 100, 98], [95, 100, 90, 100, 100, 96],
+                     [90, 100, 80, 100, 95], [70, 90, 50, 100, 70]])
+    monkeypatch.setattr(refine_mod, "score_policy", lambda *a, **k: score_of(next(scripted)))
+    # the selection scores as scripted (315 + 593 + 581 = 1489 steps) and the rounds' play (at most 2 x 2 x 120 =
+    # 480) leave 1680 - play >= 1200: always 5 pairs of 120-step episodes, never 5 triples (1800)
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 1489 + 1200 + 480, "select_episodes": 6,
+                          "confirm_episodes": 5})
+    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=3, progress=False)
+    c = res.confirmation
+    assert c is not None and c["episodes"] == 5 and "clone" not in c and c["kept_before"] == 1
+
+
 def test_confirmation_is_skipped_when_the_budget_cannot_fit_five_pairs(clone):
     policy, frames, actions = clone
     # room for the clone's score and a round (worst case 6 x 120 steps), not for 5 pairs of 120-step episodes more

@@ -182,8 +182,9 @@ def config_from_dict(d: dict[str, Any]) -> LearnConfig:
     if made_before_refine(d):
         d["refine"] = {"env_steps": 0}
     d.setdefault("match_levels", False)  # a run made before the level match is finished as it was configured
-    if isinstance(d.get("refine"), dict):  # one made before the confirmation existed, without it
+    if isinstance(d.get("refine"), dict):  # one made before the confirmation (or its clone) existed, without it
         d["refine"] = {"confirm_episodes": 0, **d["refine"]}
+        d["refine"].setdefault("confirm_clone", False)
     sub = {"predictor": PredictorConfig, "reward": RewardConfig, "explorer": ExplorerConfig, "replay": ReplayConfig,
            "dynamics": DynamicsConfig, "inference": InferenceConfig, "policy": PolicyConfig, "phi": PhiConfig,
            "refine": RefineConfig}
@@ -367,6 +368,11 @@ def learn(videos: Sequence[str | Path], cfg: LearnConfig, run_dir: str | Path, *
         summary["refine_confirm_episodes"] = c["episodes"]
         summary["refine_confirm_mean_lengths"] = {str(c["runner_up"]): c["runner_up_mean_length"],
                                                   str(c["kept_before"]): c["kept_mean_length"]}
+        if "clone" in c:  # the clone played the fresh seeds too (confirm_clone)
+            summary["refine_confirm_mean_lengths"]["0"] = c["clone"]["mean_length"]
+            summary["refine_confirm_clone_z"] = c["clone"]["z"]
+            summary["refine_confirm_clone_p"] = c["clone"]["p"]
+            summary["refine_confirm_clone_promoted"] = c["clone"]["promoted"]
     if truth_dir is not None:  # diagnosis only; computed after everything learned was written
         agree = np.concatenate([a == t for (a, _), t in zip(inferred_arrays, truths, strict=True)])
         summary["truth_agreement"] = float(np.mean(agree))
@@ -805,6 +811,12 @@ def refine_clone(env: Any, experts: Sequence[ExpertVideo], predictor: Any, dynam
                          f"{c['kept_before']}'s {c['kept_mean_length']:.1f} "
                          f"({judged(c, cfg.refine.confirm_z, cfg.refine.test)}): "
                          f"{'promoted' if c['promoted'] else 'not promoted'}\n")
+        if "clone" in c:
+            k = c["clone"]
+            sys.stderr.write(f"vidimit learn: refine: confirmation: the clone {k['mean_length']:.1f} steps on the "
+                             f"same episodes against round {k['against']} "
+                             f"({judged(k, cfg.refine.confirm_z, cfg.refine.test)}): "
+                             f"{'the clone is kept' if k['promoted'] else 'round ' + str(k['against']) + ' is kept'}\n")
     if any(r.get("branch_skipped") for r in res.rounds):
         sys.stderr.write("vidimit learn: refine: the env does not replay an episode from its seed and cannot be "
                          "copied, so no branch was tried; use another refine__method\n")
@@ -894,17 +906,30 @@ def plot_metrics(run: str | Path) -> list[Path]:
     run = Path(run)
     metrics = read_metrics(run / "metrics.jsonl", last_attempt=True)  # a resumed stage's curve, not both tries
     by_stage: dict[str, list[str]] = {}
+    checks: dict[str, list[str]] = {}  # one-off paired z's (refine's final check and confirmation): one panel
     for m, rows in metrics.items():
         if len(rows) >= 2 and not m.endswith("/seconds"):
             by_stage.setdefault(m.split("/", 1)[0], []).append(m)
+        elif len(rows) == 1 and m.endswith("_z"):
+            checks.setdefault(m.split("/", 1)[0], []).append(m)
     written = []
     for stage, ms in sorted(by_stage.items()):
-        fig, axes = plt.subplots(len(ms), 1, figsize=(7, 2.2 * len(ms)), squeeze=False)
-        for ax, m in zip(axes[:, 0], sorted(ms), strict=True):
+        zs = sorted(checks.get(stage, []))
+        fig, axes = plt.subplots(len(ms) + bool(zs), 1, figsize=(7, 2.2 * (len(ms) + bool(zs))), squeeze=False)
+        for ax, m in zip(axes[: len(ms), 0], sorted(ms), strict=True):
             steps, values = zip(*metrics[m], strict=True)
             # a few points (refine's rounds, the cycles) are values, not a curve: each one drawn
             ax.plot(steps, values, lw=1, marker="o" if len(steps) <= 30 else None, ms=3)
             ax.set_title(m, fontsize=9)
+            ax.grid(alpha=0.3)
+        if zs:  # each check is one comparison, a point with its name, on the same env-step axis
+            ax = axes[-1, 0]
+            for m in zs:
+                (step, value), = metrics[m]
+                ax.plot([step], [value], marker="o", ms=5, ls="none", label=f"{m.split('/', 1)[1]} {value:+.2f}")
+            ax.axhline(0.0, color="grey", lw=0.8, ls="--")
+            ax.set_title(f"{stage}: the checks' paired z (> 0: the challenger played longer)", fontsize=9)
+            ax.legend(fontsize=7, loc="best")
             ax.grid(alpha=0.3)
         axes[-1, 0].set_xlabel({"inference": "cycle", "refine": "refine's env steps"}.get(stage, "step"))
         fig.tight_layout()
@@ -923,9 +948,10 @@ def confirmed(s: dict[str, Any]) -> str:
     if not means:
         return ""
     kept = str(s["refine_best_round"])
-    other = next(k for k in means if k != kept)
-    return (f"; on {s['refine_confirm_episodes']} fresh episodes round {kept} {means[kept]:.0f} against round "
-            f"{other}'s {means[other]:.0f}")
+    others = " and ".join(f"{'the clone' if k == '0' else 'round ' + k}'s {means[k]:.0f}" for k in means
+                          if k != kept)
+    name = "the clone" if kept == "0" else f"round {kept}"
+    return f"; on {s['refine_confirm_episodes']} fresh episodes {name} {means[kept]:.0f} against {others}"
 
 
 def format_summary(s: dict[str, Any], run: Path | str = "") -> str:

@@ -55,7 +55,11 @@ selection episodes (982.25 against 869.6 steps, z +2.02) and played 699.6 on 18 
 965.4 (z +3.62): round 2 is kept, 120.80 on the 50 evaluation episodes against round 1's 111.98. At seeds 1 / 2 it
 keeps the clone, as before, and at Catcher seed 0 it swaps round 4 (27.72) for round 5 (28.48); it costs
 ~30,000-38,000 env steps (BENCHMARKS.md, "Session 25"; off, at three seeds of both games in session 16, it had
-changed nothing).
+changed nothing). Where neither the kept one nor the runner-up is the clone (both are rounds), the clone plays the
+same fresh seeds too (`confirm_clone`, since session 27; only if 5 triples fit the budget, else the two-way
+confirmation) and replaces the one the runner-up's comparison chose if it beats THAT one there by `confirm_z`: the
+selection seeds' luck, or a looser final_z, can keep a round that plays below the clone, and this is the one
+comparison that can take it back (BENCHMARKS.md, "Session 27").
 
 Lives (`marks`): a game that ends on its last life shows refine only that one failure; vidimit.marks finds
 the lives the frames draw (from the env's own episode ends, knowing nothing of the game), and each life lost
@@ -151,6 +155,13 @@ class RefineConfig:
     max_episode_steps: cap on an episode; None = the env's time limit, or the longest expert video if it has none.
     seed_base: play and selection episodes use seeds from here up (evaluation uses seeds below it).
     confirm_episodes / confirm_z: the confirmation of the runner-up on fresh seeds (module docstring); 0 = off.
+    confirm_clone: where the kept one and the runner-up are both rounds, the clone plays the confirmation's seeds
+    too and is kept if it beats the one chosen there by confirm_z. It shares the budget (a third of it each, so at
+    Flapper seed 0 12 pairs instead of 18). Measured in session 27 (BENCHMARKS.md, "Session 27") on session 25 /
+    26's runs: it changes no kept policy (Flapper seed 0 keeps round 2 under "z", clone 903.9 against its 948.2 on
+    12 fresh episodes; under "sign_flip" round 3 stays, clone 895.2 against 876.6 on 11, z +0.23, although it
+    plays 6.58 below the clone on 200 episodes: 11 pairs cannot see that either). On by default as a guard that
+    can only fall back to the clone; off for a run made before it.
     play_from: "best", each round plays and fine-tunes the best policy so far; "latest", the newest candidate
     (DAgger's on-policy data, whether or not it was promoted).
     final_z: after the rounds, the last candidate (the one fine-tuned on the most play, chosen before any score)
@@ -234,6 +245,7 @@ class RefineConfig:
     promote_z: float = 2.0
     confirm_episodes: int = 20  # 0 = off; else at most this many fresh paired episodes (see the module docstring)
     confirm_z: float = 0.5
+    confirm_clone: bool = True  # the clone plays the confirmation too when both others are rounds (docstring)
     threads: int = 1
     play_from: str = "best"  # "best": each round plays and fine-tunes the best so far; "latest": the newest candidate
     final_z: float = 1.0  # > 0: after the rounds the last candidate replaces the kept one if it beats it by this z
@@ -760,6 +772,12 @@ def play_seeds(cfg: RefineConfig, seed: int, round_: int) -> list[int]:
 CONFIRM_MIN = 5  # fewer fresh pairs than this cannot tell two candidates apart: the confirmation is skipped
 
 
+def confirm_pairs(cfg: RefineConfig, left: int, limit: int, players: int) -> int:
+    """How many fresh seeds the confirmation can play with `players` policies on each, all to the limit (worst
+    case), within the `left` env steps of the budget, up to confirm_episodes."""
+    return min(cfg.confirm_episodes, max(0, left) // (players * limit))
+
+
 def confirm_seeds(cfg: RefineConfig, seed: int) -> list[int]:
     """The confirmation's fresh seeds: disjoint from selection's and from every round's play."""
     base = _seed_block(cfg, seed) + _CONFIRM_OFFSET
@@ -1184,16 +1202,20 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 if log is not None:
                     log("refine/best_mean_length", steps, best_score.mean_length)
         confirmation = None
-        n_pairs = min(cfg.confirm_episodes, max(0, budget - steps) // (2 * limit))
+        others = [i for i in range(len(cands)) if i != best_round]
+        ru = max(others, key=lambda i: (scores[i].key(), -i)) if others else 0  # ties: the earlier one
+        # the clone plays too where neither the kept one nor the runner-up is the clone, if 5 triples fit
+        with_clone = cfg.confirm_clone and 0 not in (ru, best_round) and \
+            confirm_pairs(cfg, budget - steps, limit, 3) >= CONFIRM_MIN
+        n_pairs = confirm_pairs(cfg, budget - steps, limit, 3 if with_clone else 2)
         if cfg.confirm_episodes > 0 and len(cands) > 1 and n_pairs >= CONFIRM_MIN:
-            others = [i for i in range(len(cands)) if i != best_round]
-            ru = max(others, key=lambda i: (scores[i].key(), -i))  # ties: the earlier one
             seeds = confirm_seeds(cfg, seed)[:n_pairs]
             tp = time.perf_counter()
             a = score_policy(cands[ru], src, seeds, limit, engine=eng, each=tick)
             b = score_policy(best, src, seeds, limit, engine=eng, each=tick)
+            c0 = score_policy(cands[0], src, seeds, limit, engine=eng, each=tick) if with_clone else None
             play_s += time.perf_counter() - tp
-            steps += a.env_steps + b.env_steps
+            steps += a.env_steps + b.env_steps + (c0.env_steps if c0 is not None else 0)
             cmp = compared(a.lengths, b.lengths)
             promoted = clears(cmp, cfg.confirm_z, cfg.test)
             confirmation = {"runner_up": ru, "kept_before": best_round, "episodes": len(seeds),
@@ -1204,9 +1226,21 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
                 log("refine/confirm_z", steps, cmp["z"])
             if promoted:
                 best, best_round = cands[ru], ru
-                rows[ru]["best"] = True
+            if c0 is not None:  # the guard: no round is kept that the clone beats on the fresh seeds
+                kept = a if promoted else b
+                cc = compared(c0.lengths, kept.lengths)
+                back = clears(cc, cfg.confirm_z, cfg.test)
+                confirmation["clone"] = {"against": best_round, "mean_length": c0.mean_length,
+                                         "lengths": list(c0.lengths), **cc, "promoted": back}
+                if log is not None:
+                    log("refine/confirm_clone_z", steps, cc["z"])
+                if back:
+                    best, best_round = cands[0], 0
+            confirmation["chosen"] = best_round
+            if best_round != confirmation["kept_before"]:
+                rows[best_round]["best"] = True
                 if on_best is not None:
-                    on_best(best, rows[ru])
+                    on_best(best, rows[best_round])
             if log is not None:
                 log("refine/best_mean_length", steps, rows[best_round]["mean_length"])
     finally:
