@@ -122,7 +122,8 @@ def test_learn_with_refine_keeps_the_clone_and_logs_the_curve(run):
     def name(r: int) -> str:
         return "the clone" if r == 0 else f"round {r}"
 
-    others = " and ".join(f"{name(r)}'s {m:.0f}" for r, m in means.items() if r != best)
+    # the other rounds in their order, then the clone
+    others = " and ".join(f"{name(r)}'s {means[r]:.0f}" for r in sorted(means, key=lambda r: (r == 0, r)) if r != best)
     row = next(ln for ln in (run.parent / "tiny.stdout").read_text().splitlines() if ln.startswith("refine "))
     assert f"on {c['episodes']} fresh episodes {name(best)} {means[best]:.0f} against {others}" in row, row
     assert _same(run / "policy.pt", run / "policy_bc.pt") == (best == 0)

@@ -246,3 +246,19 @@ def test_a_set_value_of_the_wrong_kind_is_refused_in_one_line():
                       ("refine__env_steps=True", "int"), ("refine__method=3", "str")]:
         with pytest.raises(InputError, match=f"--set {bad.split('=')[0]}=.*expected {word}"):
             apply_settings(cfg, [bad])
+
+
+def test_the_refine_rows_confirmation_names_the_kept_one_first_then_the_rounds_then_the_clone():
+    """The table's refine row after a confirmation: the kept one's fresh-seed mean first, then every other one that
+    played there, the rounds in order and the clone last, whatever order summary.json keeps them in."""
+    from vidimit.learn import confirmed
+
+    three = {"refine_best_round": 4, "refine_confirm_episodes": 20,
+             "refine_confirm_mean_lengths": {"0": 511.9, "5": 876.0, "4": 946.1}}
+    assert confirmed(three) == "; on 20 fresh episodes round 4 946 against round 5's 876 and the clone's 512"
+    back = {**three, "refine_best_round": 0}  # the clone beat the one chosen: it is kept, and named so
+    assert confirmed(back) == "; on 20 fresh episodes the clone 512 against round 4's 946 and round 5's 876"
+    two = {"refine_best_round": 0, "refine_confirm_episodes": 18, "refine_confirm_mean_lengths": {"2": 965.4,
+                                                                                               "0": 869.6}}
+    assert confirmed(two) == "; on 18 fresh episodes the clone 870 against round 2's 965"
+    assert confirmed({"refine_best_round": 0}) == ""  # no confirmation ran

@@ -948,8 +948,8 @@ def confirmed(s: dict[str, Any]) -> str:
     if not means:
         return ""
     kept = str(s["refine_best_round"])
-    others = " and ".join(f"{'the clone' if k == '0' else 'round ' + k}'s {means[k]:.0f}" for k in means
-                          if k != kept)
+    order = sorted((k for k in means if k != kept), key=lambda k: (k == "0", int(k)))  # the rounds, then the clone
+    others = " and ".join(f"{'the clone' if k == '0' else 'round ' + k}'s {means[k]:.0f}" for k in order)
     name = "the clone" if kept == "0" else f"round {kept}"
     return f"; on {s['refine_confirm_episodes']} fresh episodes {name} {means[kept]:.0f} against {others}"
 
