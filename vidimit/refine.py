@@ -160,8 +160,9 @@ class RefineConfig:
     Flapper seed 0 12 pairs instead of 18). Measured in session 27 (BENCHMARKS.md, "Session 27") on session 25 /
     26's runs: it changes no kept policy (Flapper seed 0 keeps round 2 under "z", clone 903.9 against its 948.2 on
     12 fresh episodes; under "sign_flip" round 3 stays, clone 895.2 against 876.6 on 11, z +0.23, although it
-    plays 6.58 below the clone on 200 episodes: 11 pairs cannot see that either). On by default as a guard that
-    can only fall back to the clone; off for a run made before it.
+    plays 6.58 below the clone on 200 episodes: 11 pairs cannot see that either; Catcher seeds 0-2 keep the same
+    rounds, the clone 512-579 steps against their 946-965, for 10,200-11,600 env steps more). On by default as a
+    guard that can only fall back to the clone; off for a run made before it.
     play_from: "best", each round plays and fine-tunes the best policy so far; "latest", the newest candidate
     (DAgger's on-policy data, whether or not it was promoted).
     final_z: after the rounds, the last candidate (the one fine-tuned on the most play, chosen before any score)
