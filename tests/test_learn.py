@@ -262,3 +262,39 @@ def test_the_refine_rows_confirmation_names_the_kept_one_first_then_the_rounds_t
                                                                                                "0": 869.6}}
     assert confirmed(two) == "; on 18 fresh episodes the clone 870 against round 2's 965"
     assert confirmed({"refine_best_round": 0}) == ""  # no confirmation ran
+
+
+def test_when_the_clone_wins_the_confirmation_policy_pt_is_the_clone_again(one_video, tmp_path, monkeypatch, capsys):
+    """Round 1 beat the clone on the selection seeds and was written as policy.pt; round 2 is the runner-up. On the
+    fresh seeds round 2 loses to round 1 and the clone beats round 1: policy.pt must be the clone again (the same
+    weights as policy_bc.pt), and refine.json, summary.json, the line and the table say so. The selection lengths
+    are scripted (score_policy), everything else is the real learn."""
+    from _refine_rule import score_of
+
+    import vidimit.refine as refine_mod
+    from vidimit.policy import load_policy
+    from vidimit.refine import RefineConfig
+
+    scripted = iter([[20, 30, 25, 20], [60, 60, 60, 60], [55, 60, 58, 60],  # clone, round 1, round 2: selection
+                     [40, 41, 42, 43, 44], [50, 51, 52, 53, 54], [60, 60, 59, 60, 60]])  # fresh: round 2, 1, clone
+    monkeypatch.setattr(refine_mod, "score_policy", lambda *a, **k: score_of(next(scripted)))
+    refine = RefineConfig(env_steps=2_000, rounds=2, play_episodes=1, select_episodes=4, signal_episodes=1,
+                          max_episode_steps=60, epochs=1.0, extend_to=1.0, confirm_episodes=5)
+    cfg = dataclasses.replace(_micro(seed=5), refine=refine)
+    table = io.StringIO()
+    run = tmp_path / "run"
+    s = learn([one_video], cfg, run, progress=False, out=table)
+    c = json.loads((run / "refine.json").read_text())["refine_confirmation"]
+    assert (c["kept_before"], c["runner_up"], c["promoted"], c["episodes"]) == (1, 2, False, 5)
+    assert c["clone"]["against"] == 1 and c["clone"]["promoted"] is True and c["chosen"] == 0
+    assert s["refine_best_round"] == 0 and s["refine_confirm_clone_promoted"] is True
+    assert s["refine_confirm_mean_lengths"] == {"2": 42.0, "1": 52.0, "0": 59.8}
+    assert s["refine_confirm_clone_z"] == pytest.approx(refine_mod.paired_z([60, 60, 59, 60, 60],
+                                                                            [50, 51, 52, 53, 54]))
+    kept, _ = load_policy(run / "policy.pt")
+    clone, _ = load_policy(run / "policy_bc.pt")
+    stacks = np.random.default_rng(0).integers(0, 255, (8, 4, 80, 80), dtype=np.uint8)
+    assert np.array_equal(kept.logits(stacks), clone.logits(stacks))
+    said = capsys.readouterr().err
+    assert "the clone 59.8 steps on the same episodes against round 1 (z " in said and "the clone is kept" in said
+    assert "on 5 fresh episodes the clone 60 against round 1's 52 and round 2's 42" in table.getvalue()
