@@ -243,15 +243,12 @@ def test_anchor_reaches_every_fine_tuning(clone, monkeypatch):
         assert seen[0][1] is policy
 
 
-@pytest.mark.parametrize("fresh, promoted", [([90, 100, 80, 100, 95, 85], True), ([60, 95, 40, 100, 80, 50], False)])
-def test_confirmation_judges_the_runner_up_on_fresh_seeds_only(clone, monkeypatch, fresh, promoted):
-    """The clone drew lucky selection seeds, so promote_z 2 keeps it; the runner-up (round 2, the best-looking
-    round) then plays fresh seeds beside the clone and replaces it only if it is better THERE by confirm_z."""
+def _scripted_refine(clone, monkeypatch, scripted, cfg: RefineConfig):
+    """refine_policy at seed 3 with every score_policy call answered from `scripted` (lists of episode lengths, in
+    call order). Returns the result, the calls (policy, seeds), the logged curve and the rounds on_best saw."""
     import vidimit.refine as refine_mod
 
     policy, frames, actions = clone
-    scripted = iter([[100, 100, 90, 100, 100, 95], [50, 90, 30, 100, 70, 40], [95, 100, 60, 100, 90, 70],
-                     fresh, [70, 90, 50, 100, 70, 60]])  # clone, round 1, round 2; then runner-up, kept, fresh
     calls: list[tuple[object, list[int]]] = []
 
     def fake(pol, env, seeds, *args, **kwargs):
@@ -259,12 +256,24 @@ def test_confirmation_judges_the_runner_up_on_fresh_seeds_only(clone, monkeypatc
         return score_of(next(scripted))
 
     monkeypatch.setattr(refine_mod, "score_policy", fake)
-    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 6_000, "select_episodes": 6, "confirm_episodes": 6})
     logged: dict[str, list[tuple[int, float]]] = {}
     seen: list[int] = []
     res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=3, progress=False,
                         on_best=lambda p, row: seen.append(row["round"]),
                         log=lambda m, s, v: logged.setdefault(m, []).append((s, v)))
+    return res, calls, logged, seen
+
+
+@pytest.mark.parametrize("fresh, promoted", [([90, 100, 80, 100, 95, 85], True), ([60, 95, 40, 100, 80, 50], False)])
+def test_confirmation_judges_the_runner_up_on_fresh_seeds_only(clone, monkeypatch, fresh, promoted):
+    """The clone drew lucky selection seeds, so promote_z 2 keeps it; the runner-up (round 2, the best-looking
+    round) then plays fresh seeds beside the clone and replaces it only if it is better THERE by confirm_z."""
+    import vidimit.refine as refine_mod
+
+    scripted = iter([[100, 100, 90, 100, 100, 95], [50, 90, 30, 100, 70, 40], [95, 100, 60, 100, 90, 70],
+                     fresh, [70, 90, 50, 100, 70, 60]])  # clone, round 1, round 2; then runner-up, kept, fresh
+    cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 6_000, "select_episodes": 6, "confirm_episodes": 6})
+    res, calls, logged, seen = _scripted_refine(clone, monkeypatch, scripted, cfg)
     c = res.confirmation
     assert c is not None and c["runner_up"] == 2 and c["kept_before"] == 0 and c["episodes"] == 6
     # the two confirmation calls: the runner-up and the kept clone, on the same fresh seeds
@@ -290,24 +299,12 @@ def test_confirmation_plays_the_clone_too_when_a_round_is_kept(clone, monkeypatc
     beats THAT one there by confirm_z. The selection seeds' luck cannot keep a round the clone plays better than."""
     import vidimit.refine as refine_mod
 
-    policy, frames, actions = clone
     ru, kept, clone_fresh = fresh
     scripted = iter([[50, 60, 40, 70, 50, 45], [100, 100, 95, 100, 100, 98], [95, 100, 90, 100, 100, 96],
                      ru, kept] + ([clone_fresh] if clone_fresh is not None else []))
-    calls: list[tuple[object, list[int]]] = []
-
-    def fake(pol, env, seeds, *args, **kwargs):
-        calls.append((pol, list(seeds)))
-        return score_of(next(scripted))
-
-    monkeypatch.setattr(refine_mod, "score_policy", fake)
     cfg = RefineConfig(**{**TINY.__dict__, "env_steps": 6_000, "select_episodes": 6, "confirm_episodes": 6,
                           "confirm_clone": clone_fresh is not None})
-    logged: dict[str, list[tuple[int, float]]] = {}
-    seen: list[int] = []
-    res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=3, progress=False,
-                        on_best=lambda p, row: seen.append(row["round"]),
-                        log=lambda m, s, v: logged.setdefault(m, []).append((s, v)))
+    res, calls, logged, seen = _scripted_refine(clone, monkeypatch, scripted, cfg)
     c = res.confirmation
     assert c is not None and c["kept_before"] == 1 and c["runner_up"] == 2 and c["episodes"] == 6
     assert c["chosen"] == res.best_round == chosen == kept_round(res.rounds, cfg, c)
