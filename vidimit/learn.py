@@ -915,7 +915,9 @@ def plot_metrics(run: str | Path) -> list[Path]:
     written = []
     for stage, ms in sorted(by_stage.items()):
         zs = sorted(checks.get(stage, []))
-        fig, axes = plt.subplots(len(ms) + bool(zs), 1, figsize=(7, 2.2 * (len(ms) + bool(zs))), squeeze=False)
+        # refine's curves all count refine's env steps: one shared axis lines the rounds up across the panels
+        fig, axes = plt.subplots(len(ms) + bool(zs), 1, figsize=(7, 2.2 * (len(ms) + bool(zs))), squeeze=False,
+                                 sharex=stage == "refine")
         for ax, m in zip(axes[: len(ms), 0], sorted(ms), strict=True):
             steps, values = zip(*metrics[m], strict=True)
             # a few points (refine's rounds, the cycles) are values, not a curve: each one drawn
