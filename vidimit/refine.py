@@ -869,14 +869,15 @@ def judged(c: dict[str, Any], need: float, test: str) -> str:
     return f"z {c['z']:.2f}, exact p {c['p']:.3f}, needs p <= {z_level(need):.3f} (z {need:g})"
 
 
-def promotes(cand: Score, best: Score, cfg: RefineConfig, z: float | None = None) -> bool:
+def promotes(cand: Score, best: Score, cfg: RefineConfig, z: float | None = None,
+             c: dict[str, float] | None = None) -> bool:
     """Whether a candidate replaces the best so far: a better Score.key(), and with a margin z > 0 (default
     cfg.promote_z; the final check passes cfg.final_z) also paired episode lengths that clear it (`clears`, by
-    cfg.test)."""
+    cfg.test). c: `compared(cand.lengths, best.lengths)` where the caller has recorded it already."""
     need = cfg.promote_z if z is None else z
     if not cand.key() > best.key():
         return False
-    return need <= 0 or clears(compared(cand.lengths, best.lengths), need, cfg.test)
+    return need <= 0 or clears(compared(cand.lengths, best.lengths) if c is None else c, need, cfg.test)
 
 
 def score_policy(policy: TrainedPolicy, env: Any, seeds: Sequence[int], max_steps: int,
@@ -1179,8 +1180,9 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept, **extra})
             cands.append(cand)
             scores.append(sc)
-            row["vs_best"] = {"round": best_round, **compared(sc.lengths, best_score.lengths)}  # promote_z's
-            if promotes(sc, best_score, cfg):
+            vs = compared(sc.lengths, best_score.lengths)
+            row["vs_best"] = {"round": best_round, **vs}  # the comparison promote_z judges
+            if promotes(sc, best_score, cfg, c=vs):
                 best, best_score, best_round = cand, sc, r
                 row["best"] = True
                 if on_best is not None:
@@ -1190,9 +1192,9 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
         final = None
         last = len(cands) - 1
         if cfg.final_z > 0 and last > 0 and best_round != last:
-            promoted = promotes(scores[last], best_score, cfg, z=cfg.final_z)
-            final = {"round": last, "kept_before": best_round, **compared(scores[last].lengths, best_score.lengths),
-                     "promoted": promoted}
+            vs = compared(scores[last].lengths, best_score.lengths)
+            promoted = promotes(scores[last], best_score, cfg, z=cfg.final_z, c=vs)
+            final = {"round": last, "kept_before": best_round, **vs, "promoted": promoted}
             if log is not None:
                 log("refine/final_z", steps, final["z"])
             if promoted:
