@@ -163,6 +163,40 @@ def test_distill_keeps_a_fine_tuning_near_its_init_and_its_labels_still_win() ->
     np.testing.assert_array_equal(a.logits(x), b.logits(x))
 
 
+def test_distill_spares_the_videos_it_is_told_to_spare() -> None:
+    """`unanchored` (refine's anchor_at="play"): a KL weight far above the class weights holds a fine-tuning to its
+    init everywhere, so labels that contradict the init lose; spared from the KL term, the same labels win at their
+    own states while the rest stays the init's. Sparing every video is no distill at all."""
+    frames, actions = _square_task(n_videos=1, T=80)
+    cfg = dataclasses.replace(TINY, epochs=20, lr=3e-3, shift_px=0, brightness=0.0, val_fraction=0.0,
+                              calibrate=False)  # the logits alone decide: no bias calibrated on the new labels
+    base = train_policy(frames, actions, None, 2, cfg, seed=3)
+    x0 = stack_frames(frames[0])[:80]
+    own = base.act_batch(x0)
+    # the labels' states: frames the base never saw (a mid-grey square), labelled against the base's own choice,
+    # each counted 5 times (as refine counts its branch labels)
+    rng = np.random.default_rng(7)
+    marked = rng.integers(20, 60, size=(21, 80, 80), dtype=np.uint8)
+    for t in range(21):
+        y, x = rng.integers(10, 50, size=2)
+        marked[t, y:y + 20, x:x + 20] = 140
+    xm = stack_frames(marked)[:20]
+    against = 1 - base.act_batch(xm)
+    data = ([frames[0]] + [marked] * 5, [own] + [against] * 5)
+    strong = dataclasses.replace(cfg, epochs=30, distill=30.0)
+    held = train_policy(*data, None, 2, strong, seed=5, init=base)
+    spared = train_policy(*data, None, 2, strong, seed=5, init=base, unanchored=[False] + [True] * 5)
+    assert float((held.act_batch(xm) == against).mean()) <= 0.1
+    assert float((spared.act_batch(xm) == against).mean()) >= 0.9
+    assert float((spared.act_batch(x0) == own).mean()) >= 0.95
+    one = dataclasses.replace(cfg, epochs=1)
+    a = train_policy(*data, None, 2, dataclasses.replace(one, distill=30.0), seed=4, init=base, unanchored=[True] * 6)
+    b = train_policy(*data, None, 2, one, seed=4, init=base)
+    np.testing.assert_array_equal(a.logits(x0), b.logits(x0))
+    with pytest.raises(ValueError, match="one unanchored flag per video"):
+        train_policy(*data, None, 2, one, seed=4, init=base, unanchored=[True])
+
+
 def test_average_policies_means_the_weights_and_calibrates_the_bias() -> None:
     """refine's weight average: the mean of each weight, input standardisation kept, the decision bias calibrated
     on the given samples so the averaged net picks each action as often as their labels do; ensembles refused."""

@@ -12,6 +12,7 @@ from nan_reward_env import NaNReward
 import vidimit  # noqa: F401  (headless SDL before pygame)
 from vidimit.errors import InputError
 from vidimit.explorer import make_env
+from vidimit.frames import STACK
 from vidimit.refine import (
     Episode,
     RefineConfig,
@@ -243,6 +244,38 @@ def test_anchor_reaches_every_fine_tuning(clone, monkeypatch):
         assert seen[0][1] is policy
 
 
+def test_anchor_at_play_spares_the_branch_labels(clone, monkeypatch):
+    """anchor_at="play": each fine-tuning is told to spare exactly the branch labels from the KL term (what that
+    does: tests/test_policy.py); "all" (the default) spares nothing, as does an anchor of 0."""
+    import vidimit.refine as refine_mod
+
+    policy, frames, actions = clone
+    real_train = refine_mod.train_policy
+    for at, w in (("play", 1.0), ("all", 1.0), ("play", 0.0)):
+        seen = []
+
+        def train(fr, ac, va, n, ft_cfg, *args, seen=seen, **kwargs):
+            seen.append((fr, va, kwargs.get("unanchored")))
+            return real_train(fr, ac, va, n, ft_cfg, *args, **kwargs)
+
+        monkeypatch.setattr(refine_mod, "train_policy", train)
+        cfg = RefineConfig(**{**TINY.__dict__, "anchor": w, "anchor_at": at})
+        res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
+        assert len(seen) == 2
+        if at == "all" or w == 0:
+            assert all(free is None for _, _, free in seen)
+            continue
+        n_labels = 0
+        for fr, va, free in seen:
+            assert len(free) == len(fr) and not any(free[:len(frames)])
+            label_shaped = [i >= len(frames) and len(f) == STACK and va[i].tolist() == [False] * (STACK - 1) + [True]
+                            for i, f in enumerate(fr)]
+            assert list(free) == label_shaped
+            n_labels = sum(free)
+        rounds = [row for row in res.rounds if row.get("round", 0) >= 1]
+        assert n_labels == TINY.branch_weight * sum(row["branch_labels"] for row in rounds) > 0
+
+
 def _scripted_refine(clone, monkeypatch, scripted, cfg: RefineConfig):
     """refine_policy at seed 3 with every score_policy call answered from `scripted` (lists of episode lengths, in
     call order). Returns the result, the calls (policy, seeds), the logged curve and the rounds on_best saw."""
@@ -431,7 +464,8 @@ def test_selection_play_and_confirmation_seeds_never_meet():
                                 {"rounds": 4, "play_episodes": 801}, {"confirm_episodes": 5001},
                                 {"branch_stride": 0}, {"branch_weight": 0}, {"branch_span": "first"},
                                 {"play_from": "worst"}, {"final_z": -1.0}, {"play_share": -0.5},
-                                {"anchor": -1.0}, {"branch_noise": 1.0}, {"branch_noise": -0.01}, {"test": "t"}])
+                                {"anchor": -1.0}, {"anchor_at": "labels"},
+                                {"branch_noise": 1.0}, {"branch_noise": -0.01}, {"test": "t"}])
 def test_bad_refine_settings_are_input_errors(kw):
     with pytest.raises(InputError):
         RefineConfig(**kw)

@@ -534,12 +534,14 @@ def _predict_logits(model: nn.Module, samples: _Samples, sel: np.ndarray, batch:
 
 def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_actions: int, cfg: PolicyConfig,
          seed: int, weights: np.ndarray, log: LogFn | None, n_steps: int | None = None,
-         init: nn.Module | None = None, step0: int = 0, device: str = "cpu") -> tuple[nn.Module, int, float, int]:
+         init: nn.Module | None = None, step0: int = 0, device: str = "cpu",
+         unanchored: np.ndarray | None = None) -> tuple[nn.Module, int, float, int]:
     """One training run. Returns (model at the best held-out evaluation, best step, best val bal. acc., steps).
     It trains on `device` and returns the model on the CPU (where evaluation and refine's play use it).
 
     init: start from a copy of this net, its input standardisation included (fine-tuning), instead of fresh weights.
     step0: offset of the logged steps (so fine-tuning rounds follow one another in metrics.jsonl).
+    unanchored: per sample (of `samples`), True where the distill term does not apply (None: it applies everywhere).
     """
     import torch
     from torch import nn
@@ -564,6 +566,7 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
     total = n_steps if n_steps is not None else steps_per_epoch * int(cfg.epochs)
     eval_every = max(1, steps_per_epoch // max(1, int(cfg.evals_per_epoch)))
     labels_t = torch.from_numpy(samples.labels).to(dev)
+    anchored_t = None if unanchored is None else torch.from_numpy(~np.asarray(unanchored, bool)).to(dev)
     best_state, best_step, best_acc = None, 0, -1.0
     step = 0
     order = np.zeros(0, np.int64)
@@ -581,11 +584,19 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
         x = _augment(samples.stacks(sel), cfg, rng, background).to(dev)
         out = model(x)
         loss = loss_fn(out, labels_t[torch.from_numpy(sel).to(dev)])
-        if teacher is not None:
+        if teacher is not None and anchored_t is None:
             with torch.no_grad():
                 target = torch.log_softmax(teacher(x), dim=1)
             loss = loss + cfg.distill * nn.functional.kl_div(torch.log_softmax(out, dim=1), target,
                                                              reduction="batchmean", log_target=True)
+        elif teacher is not None:  # only at the anchored samples, still per sample of the whole batch
+            m = anchored_t[torch.from_numpy(sel).to(dev)]
+            if bool(m.any()):
+                with torch.no_grad():
+                    target = torch.log_softmax(teacher(x[m]), dim=1)
+                kl = nn.functional.kl_div(torch.log_softmax(out[m], dim=1), target, reduction="sum",
+                                          log_target=True)
+                loss = loss + cfg.distill * kl / len(sel)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -625,7 +636,8 @@ def member_seed(seed: int, k: int) -> int:
 def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
                  valid: Sequence[np.ndarray] | None, n_actions: int, cfg: PolicyConfig = PolicyConfig(),
                  seed: int = 0, device: str = "cpu", log: LogFn | None = None, init: TrainedPolicy | None = None,
-                 log_prefix: str = "policy", step0: int = 0) -> TrainedPolicy:
+                 log_prefix: str = "policy", step0: int = 0,
+                 unanchored: Sequence[bool] | None = None) -> TrainedPolicy:
     """Behaviour cloning on expert videos: frames80[i] [T+1, 80, 80] uint8, actions[i] [T] int64.
 
     Samples where `valid[i]` is False (a gap-filled phi, an unsure inferred action) are left out.
@@ -634,6 +646,8 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
     init: fine-tune this policy's network (vidimit.refine) instead of training fresh weights; its input
     standardisation is kept, so what it learned about the frames still applies, and the decision bias is
     calibrated anew on the new training labels. log_prefix / step0: where the curves go in metrics.jsonl.
+    unanchored: per video, True where cfg.distill does not hold the net to `init` (refine's branch labels, which
+    are there to change it); None = it holds everywhere.
     """
     import time
 
@@ -648,6 +662,11 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
         samples = _Samples(frames80, actions, valid, n_actions)
         if len(samples.labels) == 0:
             raise ValueError("no valid training samples")
+        free = None
+        if unanchored is not None:
+            if len(unanchored) != samples.n_videos:
+                raise ValueError(f"need one unanchored flag per video, got {len(unanchored)} for {samples.n_videos}")
+            free = np.asarray(unanchored, bool)[samples.video]
         rng = np.random.default_rng(seed)
         n_val_videos = 0
         if cfg.val_fraction > 0 and samples.n_videos >= 2:
@@ -677,7 +696,8 @@ def train_policy(frames80: Sequence[np.ndarray], actions: Sequence[np.ndarray],
                                                   weights,
                                                   plog if k == 0 else None, init=init_k, step0=step0,
                                                   device="cuda" if device == "cuda" and torch.cuda.is_available()
-                                                  else "cpu")
+                                                  else "cpu",
+                                                  unanchored=free)
             members.append(member)
             accs.append(best_acc)
             steps += n

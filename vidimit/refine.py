@@ -209,6 +209,14 @@ class RefineConfig:
     against the clone's 3, so the clone is kept), and what refine keeps only gets worse: Flapper seed 1 promotes
     round 3 by final_z (119.88 against the clone's 122.99), Catcher keeps 27.80 / 26.62 / 29.70 against 29.64 /
     28.34 / 28.60 (at seeds 0 / 1 one round fewer fits the budget).
+    anchor_at: where anchor holds. "all": every sample. "play": every sample but the branch labels, so a label
+    changes the net at its own state while the KL term holds the behaviour of the net the round starts from
+    everywhere else: one round's full fine-tuning moves a Flapper policy by +-9 whatever its labels (session 27),
+    and this is the fine-tuning that changes least away from the failures. "all", measured (session 28;
+    BENCHMARKS.md, "Session 28", anchor 5): on Flapper the anchored rounds play closer to their clone (the first
+    round's fine-tuning, two training seeds: 122.77 / 121.45 and 120.76 / 116.84 at clones of 121.83 and 115.56,
+    where the full one gives 111.98 / 114.82 and 120.25 / 114.63), but what refine keeps is within noise of the
+    default (seeds 0 / 1 / 2: 122.77 / 120.53 / 115.56 against 120.80 / 120.98 / 115.56).
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
@@ -255,6 +263,7 @@ class RefineConfig:
     marks: bool = True  # find a lives counter in the frames (vidimit.marks); treat each lost life as a failure
     play_share: float = 0.0  # > 0: the kept play's samples in a fine-tuning, at most this x the expert's; 0 = all
     anchor: float = 0.0  # > 0: each fine-tuning also matches the net it starts from (KL, this weight); 0 = off
+    anchor_at: str = "all"  # where anchor holds: "all" samples, or "play" (all but the branch labels; docstring)
     branch_noise: float = 0.0  # "branch": per-step probability of a random other action in play; 0 = greedy
     test: str = "z"  # how promote_z / final_z / confirm_z are judged: "z" (the normal z) or "sign_flip" (exact p)
 
@@ -287,6 +296,8 @@ class RefineConfig:
             raise InputError(f"refine branch_noise must be in [0, 1) (0 = greedy play), got {self.branch_noise}")
         if self.anchor < 0:
             raise InputError(f"refine anchor must be >= 0 (0 = off), got {self.anchor}")
+        if self.anchor_at not in ("all", "play"):
+            raise InputError(f"refine anchor_at must be 'all' or 'play', got {self.anchor_at!r}")
         if self.play_share < 0:
             raise InputError(f"refine play_share must be >= 0 (0 = no cap), got {self.play_share}")
         if self.branch_stride < 1 or self.branch_weight < 1:
@@ -1174,8 +1185,12 @@ def refine_policy(policy: TrainedPolicy, env: Any, expert_frames: Sequence[np.nd
             if sum(int(v.sum()) for v in kept_valid) == 0:
                 cand = player  # nothing to learn from this round's play
             else:
+                free = None
+                if cfg.anchor > 0 and cfg.anchor_at == "play":  # the labels are there to change the net
+                    free = [False] * len(expert_frames) + kept_label
                 cand = train_policy(frames, actions, valid, n, ft_cfg, seed=int(seed) * 100 + r, log=log,
-                                    init=player, log_prefix="refine_policy", step0=(r - 1) * 100_000, device=device)
+                                    init=player, log_prefix="refine_policy", step0=(r - 1) * 100_000, device=device,
+                                    unanchored=free)
             train_s += time.perf_counter() - tt
             sc, row = scored(cand, r, {"play_mean_length": play_len, "kept_steps": n_kept, **extra})
             cands.append(cand)
