@@ -244,12 +244,14 @@ def test_anchor_reaches_every_fine_tuning(clone, monkeypatch):
         assert seen[0][1] is policy
 
 
-def test_anchor_at_play_spares_the_branch_labels(clone, monkeypatch):
+@pytest.mark.parametrize("env_id,n", [(FLAPPER, 2), ("vidimit/Catcher-v0", 3)])
+def test_anchor_at_play_spares_the_branch_labels(clone, monkeypatch, env_id, n):
     """anchor_at="play": each fine-tuning is told to spare exactly the branch labels from the KL term (what that
-    does: tests/test_policy.py); "all" (the default) spares nothing, as does an anchor of 0."""
+    does: tests/test_policy.py), on both built-in games (Catcher's labels include its lost lives); "all" (the
+    default) spares nothing, as does an anchor of 0."""
     import vidimit.refine as refine_mod
 
-    policy, frames, actions = clone
+    policy, frames, actions = clone if env_id == FLAPPER else tiny_clone(env_id, n)
     real_train = refine_mod.train_policy
     for at, w in (("play", 1.0), ("all", 1.0), ("play", 0.0)):
         seen = []
@@ -260,7 +262,7 @@ def test_anchor_at_play_spares_the_branch_labels(clone, monkeypatch):
 
         monkeypatch.setattr(refine_mod, "train_policy", train)
         cfg = RefineConfig(**{**TINY.__dict__, "anchor": w, "anchor_at": at})
-        res = refine_policy(policy, make_env(FLAPPER), frames, actions, None, cfg, seed=0, progress=False)
+        res = refine_policy(policy, make_env(env_id), frames, actions, None, cfg, seed=0, progress=False)
         assert len(seen) == 2
         if at == "all" or w == 0:
             assert all(free is None for _, _, free in seen)

@@ -216,7 +216,9 @@ class RefineConfig:
     BENCHMARKS.md, "Session 28", anchor 5): on Flapper the anchored rounds play closer to their clone (the first
     round's fine-tuning, two training seeds: 122.77 / 121.45 and 120.76 / 116.84 at clones of 121.83 and 115.56,
     where the full one gives 111.98 / 114.82 and 120.25 / 114.63), but what refine keeps is within noise of the
-    default (seeds 0 / 1 / 2: 122.77 / 120.53 / 115.56 against 120.80 / 120.98 / 115.56).
+    default (seeds 0 / 1 / 2: 122.77 / 120.53 / 115.56 against 120.80 / 120.98 / 115.56), and on Catcher, whose
+    rounds must move the clone far, it climbs more slowly and keeps less at every seed (27.30 / 27.10 / 27.78
+    against 28.48 / 28.50 / 29.46).
     promote_z: a candidate replaces the best so far only if its episode lengths beat the best's on the same
     selection seeds by this many standard errors of the paired difference (`paired_z`); 0 = the better
     Score.key() alone. 2, against the winner's curse of 20 noisy episodes: on Catcher it keeps the clone where
