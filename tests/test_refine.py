@@ -256,9 +256,9 @@ def test_anchor_at_play_spares_the_branch_labels(clone, monkeypatch, env_id, n):
     for at, w in (("play", 1.0), ("all", 1.0), ("play", 0.0)):
         seen = []
 
-        def train(fr, ac, va, n, ft_cfg, *args, seen=seen, **kwargs):
+        def train(fr, ac, va, k, ft_cfg, *args, seen=seen, **kwargs):
             seen.append((fr, va, kwargs.get("unanchored")))
-            return real_train(fr, ac, va, n, ft_cfg, *args, **kwargs)
+            return real_train(fr, ac, va, k, ft_cfg, *args, **kwargs)
 
         monkeypatch.setattr(refine_mod, "train_policy", train)
         cfg = RefineConfig(**{**TINY.__dict__, "anchor": w, "anchor_at": at})

@@ -583,14 +583,15 @@ def _fit(samples: _Samples, train_sel: np.ndarray, val_sel: np.ndarray, n_action
                 g["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total))
         x = _augment(samples.stacks(sel), cfg, rng, background).to(dev)
         out = model(x)
-        loss = loss_fn(out, labels_t[torch.from_numpy(sel).to(dev)])
+        sel_t = torch.from_numpy(sel).to(dev)
+        loss = loss_fn(out, labels_t[sel_t])
         if teacher is not None and anchored_t is None:
             with torch.no_grad():
                 target = torch.log_softmax(teacher(x), dim=1)
             loss = loss + cfg.distill * nn.functional.kl_div(torch.log_softmax(out, dim=1), target,
                                                              reduction="batchmean", log_target=True)
         elif teacher is not None:  # only at the anchored samples, still per sample of the whole batch
-            m = anchored_t[torch.from_numpy(sel).to(dev)]
+            m = anchored_t[sel_t]
             if bool(m.any()):
                 with torch.no_grad():
                     target = torch.log_softmax(teacher(x[m]), dim=1)
